@@ -1,0 +1,520 @@
+"""HMM recursions in log space: forward-backward, Viterbi and transition posteriors.
+
+Notation (HTK): an HMM with ``S`` emitting states, log transition probabilities ``log a_ij``,
+entry probabilities ``log a_{entry,j}`` (``log_initial``), exit probabilities ``log a_{j,exit}``
+(``log_final``; all zero when omitted, i.e. the sequence may end in any state, as in hmmlearn) and
+log emission densities ``log b_j(o_t)`` (``log_emissions``). A batch holds ``B`` sequences padded on the
+right to ``T`` frames; ``lengths`` gives the true number of frames of each. Padding frames are masked:
+their values are never read, they contribute nothing and their posteriors are zero.
+
+Transitions come in two layouts that share one recursion:
+
+* dense: ``log_transitions`` of shape ``(S, S)`` or ``(B, S, S)`` with ``[i, j] = log a_ij``; cost
+  ``O(B T S^2)``;
+* banded (left-to-right: self-loop, next, optional skips), ``banded=True``: ``log_transitions`` of shape
+  ``(S, K)`` or ``(B, S, K)`` with ``[i, k] = log a_{i, i+k}``; entries with ``i + k >= S`` are ignored.
+  Cost ``O(B T S K)``; this is the layout of composite sentence HMMs.
+
+The recursion is written once, over a semiring: ``(logsumexp, +)`` gives the forward variables
+``alpha_t(j) = log b_j(o_t) + logsumexp_i(alpha_{t-1}(i) + log a_ij)``; run on the time-reversed chain
+with transposed transitions it gives the backward variables ``beta``; ``(max, +)`` gives Viterbi.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional, Sequence, Union
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+__all__ = [
+    "forward_backward",
+    "viterbi",
+    "log_partition",
+    "ForwardBackward",
+    "Viterbi",
+    "check_lengths",
+    "diag_gmm_log_likelihood",
+    "msd_log_likelihood",
+]
+
+_NEG_INF = float("-inf")
+# Elements per chunk when summing transition posteriors over time.
+_CHUNK_ELEMENTS = 1 << 23
+
+
+class ForwardBackward(NamedTuple):
+    """Result of :func:`forward_backward`.
+
+    ``log_likelihood (B,)``: ``log p(O_b)``; ``state_posteriors (B, T, S)``: ``gamma_t(j) = p(q_t = j | O_b)``
+    (zero on padding frames); ``transition_posteriors``: ``sum_t xi_t(i, j)`` with the layout of
+    ``log_transitions`` (``(B, S, S)`` dense or ``(B, S, K)`` banded), or ``None`` if not requested.
+    """
+
+    log_likelihood: Tensor
+    state_posteriors: Tensor
+    transition_posteriors: Optional[Tensor] = None
+
+
+class Viterbi(NamedTuple):
+    """Result of :func:`viterbi`: ``best_log_likelihood (B,)`` and ``paths (B, T)`` (long, -1 on padding)."""
+
+    best_log_likelihood: Tensor
+    paths: Tensor
+
+
+# ----------------------------------------------------------------------------------------------
+# input checking
+# ----------------------------------------------------------------------------------------------
+
+
+def check_lengths(lengths: Union[None, Tensor, Sequence[int]], batch: int, frames: int, device=None) -> Tensor:
+    """Validate ``lengths`` against a ``(batch, frames, ...)`` tensor; ``None`` means all ``frames``.
+
+    Returns a ``(batch,)`` long tensor; raises ``ValueError`` for wrong shape, zero or too long lengths.
+    """
+    if lengths is None:
+        return torch.full((batch,), frames, dtype=torch.long, device=device)
+    lengths = torch.as_tensor(lengths, device=device)
+    if lengths.dtype.is_floating_point or lengths.dtype == torch.bool or lengths.is_complex():
+        raise ValueError(f"lengths: expected integers, got dtype {lengths.dtype}")
+    if lengths.shape != (batch,):
+        raise ValueError(f"lengths: expected shape ({batch},), got {tuple(lengths.shape)}")
+    lengths = lengths.long()
+    if batch and int(lengths.min()) < 1:
+        raise ValueError(f"lengths: zero-length sequence (lengths must be >= 1, got min {int(lengths.min())})")
+    if batch and int(lengths.max()) > frames:
+        raise ValueError(f"lengths: {int(lengths.max())} exceeds the padded length {frames}")
+    return lengths
+
+
+def _check_finite_or_neg_inf(name: str, x: Tensor) -> None:
+    if torch.isnan(x).any():
+        raise ValueError(f"{name}: contains NaN")
+    if (x == float("inf")).any():
+        raise ValueError(f"{name}: contains +inf (log probabilities must be <= 0 or finite)")
+
+
+class _Chain(NamedTuple):
+    emissions: Tensor  # (T, B, S) time-major, padding frames set to 0
+    initial: Tensor  # (B, S)
+    final: Tensor  # (B, S)
+    transitions: Tensor  # (B, S, S) dense or (B, S, K) banded (outgoing layout)
+    lengths: Tensor  # (B,)
+    mask: Optional[Tensor]  # (T, B, 1) bool, None when no padding
+    banded: bool
+
+
+def _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded) -> _Chain:
+    if not isinstance(log_emissions, Tensor):
+        raise ValueError("log_emissions: expected a tensor of shape (B, T, S)")
+    if log_emissions.dim() != 3:
+        raise ValueError(f"log_emissions: expected shape (B, T, S), got {tuple(log_emissions.shape)}")
+    if not log_emissions.dtype.is_floating_point:
+        raise ValueError(f"log_emissions: expected a floating dtype, got {log_emissions.dtype}")
+    B, T, S = log_emissions.shape
+    if B == 0:
+        raise ValueError("log_emissions: empty batch (B = 0)")
+    if T == 0:
+        raise ValueError("log_emissions: zero-length sequences (T = 0)")
+    if S == 0:
+        raise ValueError("log_emissions: no states (S = 0)")
+    dtype, device = log_emissions.dtype, log_emissions.device
+    lengths = check_lengths(lengths, B, T, device)
+
+    emissions = log_emissions
+    mask = None
+    if bool((lengths != T).any()):
+        frame_mask = torch.arange(T, device=device)[None, :] < lengths[:, None]  # (B, T)
+        emissions = torch.where(frame_mask[..., None], emissions, emissions.new_zeros(()))
+        mask = frame_mask.t()[..., None]
+    _check_finite_or_neg_inf("log_emissions", emissions)
+
+    def vec(name, x):
+        x = torch.as_tensor(x, device=device)
+        if not x.dtype.is_floating_point:
+            raise ValueError(f"{name}: expected a floating dtype, got {x.dtype}")
+        x = x.to(dtype)
+        if x.shape not in ((S,), (B, S)):
+            raise ValueError(f"{name}: expected shape ({S},) or ({B}, {S}), got {tuple(x.shape)}")
+        _check_finite_or_neg_inf(name, x)
+        return x.expand(B, S)
+
+    initial = vec("log_initial", log_initial)
+    final = emissions.new_zeros(B, S) if log_final is None else vec("log_final", log_final)
+
+    A = torch.as_tensor(log_transitions, device=device)
+    if not A.dtype.is_floating_point:
+        raise ValueError(f"log_transitions: expected a floating dtype, got {A.dtype}")
+    A = A.to(dtype)
+    if banded:
+        if A.dim() not in (2, 3) or A.shape[-2] != S or (A.dim() == 3 and A.shape[0] != B) or A.shape[-1] < 1:
+            raise ValueError(
+                f"log_transitions: banded layout expects shape ({S}, K) or ({B}, {S}, K), got {tuple(A.shape)}"
+            )
+        K = A.shape[-1]
+        # entries leaving the chain (i + k >= S) are not transitions
+        inside = (torch.arange(S, device=device)[:, None] + torch.arange(K, device=device)[None, :]) < S
+        A = torch.where(inside, A, A.new_full((), _NEG_INF))
+    else:
+        if A.dim() not in (2, 3) or A.shape[-2:] != (S, S) or (A.dim() == 3 and A.shape[0] != B):
+            raise ValueError(
+                f"log_transitions: dense layout expects shape ({S}, {S}) or ({B}, {S}, {S}), got {tuple(A.shape)}"
+            )
+    _check_finite_or_neg_inf("log_transitions", A)
+    A = A.expand(B, *A.shape[-2:])
+    return _Chain(emissions.transpose(0, 1), initial, final, A, lengths, mask, banded)
+
+
+# ----------------------------------------------------------------------------------------------
+# the recursion
+# ----------------------------------------------------------------------------------------------
+
+
+class _LogSumExp(torch.autograd.Function):
+    """``logsumexp`` over the last dim whose gradient is 0 (not NaN) where every input is ``-inf``."""
+
+    @staticmethod
+    def forward(ctx, x):
+        out = torch.logsumexp(x, -1)
+        ctx.save_for_backward(x, out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, out = ctx.saved_tensors
+        finite = torch.isfinite(out)
+        safe = torch.where(finite, out, out.new_zeros(()))
+        w = torch.exp(x - safe[..., None]) * finite[..., None]
+        return grad[..., None] * w
+
+
+def _logsumexp(x: Tensor) -> Tensor:
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _LogSumExp.apply(x)
+    return torch.logsumexp(x, -1)
+
+
+def _scan(emissions: Tensor, init: Tensor, weights: Tensor, mask: Optional[Tensor], pad: tuple, use_max: bool):
+    """One left-to-right pass of ``v_t(j) = e_t(j) + reduce_k(v_{t-1}(src(j, k)) + W(j, k))``.
+
+    ``emissions (T, B, S)``; ``init (B, S)``; ``weights W (B, S, K)``; ``pad``: ``None`` for the dense
+    layout (``src(j, k) = k``) or ``(left, right)``: ``src(j, k) = j - left + k`` (banded). ``reduce`` is
+    logsumexp, or max when ``use_max``. Frames where ``mask`` is False carry the previous value.
+
+    Returns ``(post (T, B, S), pre (T, B, S), argmax (T, B, S) or None)`` with ``pre_t = reduce(...)``
+    (``pre_0 = init``) and ``post_t = pre_t + e_t``.
+    """
+    T, B, S = emissions.shape
+    K = weights.shape[-1]
+    post = init + emissions[0]
+    posts, pres, args = [post], [init], []
+    for t in range(1, T):
+        if pad is None:
+            view = post.unsqueeze(1)  # (B, 1, S) -> src = k
+        else:
+            view = F.pad(post, pad, value=_NEG_INF).unfold(1, K, 1)  # (B, S, K)
+        cand = view + weights
+        if use_max:
+            pre, arg = cand.max(-1)
+            args.append(arg)
+        else:
+            pre = _logsumexp(cand)
+        new = pre + emissions[t]
+        if mask is not None:
+            new = torch.where(mask[t], new, post)
+        post = new
+        posts.append(post)
+        pres.append(pre)
+    return torch.stack(posts), torch.stack(pres), (torch.stack(args) if use_max else None)
+
+
+def _forward_weights(chain: _Chain):
+    """Weights and padding of the forward pass (incoming layout)."""
+    A = chain.transitions
+    if not chain.banded:
+        return A.transpose(1, 2), None  # W[j, i] = log a_ij
+    B, S, K = A.shape
+    # W[j, k'] = log a_{j - (K-1-k'), K-1-k'} with src(j, k') = j - (K-1) + k'
+    Apad = F.pad(A, (0, 0, K - 1, 0), value=_NEG_INF)  # (B, S+K-1, K): row r -> state r-(K-1)
+    j = torch.arange(S, device=A.device)[:, None]
+    kp = torch.arange(K, device=A.device)[None, :]
+    k = K - 1 - kp
+    rows = (j - k + K - 1).expand(S, K)
+    W = Apad[:, rows, k.expand(S, K)]  # (B, S, K)
+    return W, (K - 1, 0)
+
+
+def _reverse_weights(chain: _Chain):
+    """Weights and padding of the backward pass run as a forward pass on the reversed chain."""
+    A = chain.transitions
+    if not chain.banded:
+        return A, None  # W[i, j] = log a_ij, src = j
+    K = A.shape[-1]
+    return A, (0, K - 1)  # src(i, k) = i + k
+
+
+def _flip_index(lengths: Tensor, T: int) -> Tensor:
+    """``(T, B)`` index reversing each sequence within its length (padding frames stay in place)."""
+    t = torch.arange(T, device=lengths.device)[:, None]
+    L = lengths[None, :]
+    return torch.where(t < L, L - 1 - t, t)
+
+
+def _time_gather(x: Tensor, index: Tensor) -> Tensor:
+    """``x (T, B, S)`` gathered along time by ``index (T, B)``."""
+    return x.gather(0, index[..., None].expand_as(x))
+
+
+def _last(x: Tensor, lengths: Tensor) -> Tensor:
+    """``x (T, B, S) -> (B, S)`` at frame ``lengths - 1`` of each sequence."""
+    return x.gather(0, (lengths - 1)[None, :, None].expand(1, *x.shape[1:]))[0]
+
+
+def log_partition(
+    log_emissions: Tensor,
+    log_transitions: Tensor,
+    log_initial: Tensor,
+    lengths: Union[None, Tensor, Sequence[int]] = None,
+    *,
+    log_final: Optional[Tensor] = None,
+    banded: bool = False,
+) -> Tensor:
+    """Differentiable log-likelihood ``log p(O) = logsumexp_j(alpha_{L-1}(j) + log a_{j,exit})``, shape ``(B,)``.
+
+    Shapes: ``log_emissions (B, T, S)``, ``log_transitions`` ``(S, S)``/``(B, S, S)`` (or ``(S, K)``/``(B, S, K)``
+    with ``banded=True``), ``log_initial`` and ``log_final`` ``(S,)``/``(B, S)``, ``lengths (B,)``.
+    Its gradient with respect to ``log_emissions`` is the state posteriors.
+    """
+    chain = _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
+    W, pad = _forward_weights(chain)
+    alpha, _, _ = _scan(chain.emissions, chain.initial, W, chain.mask, pad, use_max=False)
+    return _logsumexp(_last(alpha, chain.lengths) + chain.final)
+
+
+def forward_backward(
+    log_emissions: Tensor,
+    log_transitions: Tensor,
+    log_initial: Tensor,
+    lengths: Union[None, Tensor, Sequence[int]] = None,
+    *,
+    log_final: Optional[Tensor] = None,
+    banded: bool = False,
+    return_transitions: bool = False,
+    method: str = "backward",
+) -> ForwardBackward:
+    """Forward-backward in log space.
+
+    Args:
+        log_emissions: ``(B, T, S)`` ``log b_j(o_t)``; float32 or float64; padding frames are ignored.
+        log_transitions: ``(S, S)`` / ``(B, S, S)`` ``log a_ij``, or with ``banded=True`` ``(S, K)`` /
+            ``(B, S, K)`` ``log a_{i,i+k}``.
+        log_initial: ``(S,)`` / ``(B, S)`` ``log a_{entry,j}``.
+        lengths: ``(B,)`` frames per sequence (``1 <= L <= T``); ``None``: all ``T``.
+        log_final: ``(S,)`` / ``(B, S)`` ``log a_{j,exit}``; ``None``: zeros (free end).
+        return_transitions: also return ``sum_{t<L-1} xi_t`` in the layout of ``log_transitions``.
+        method: ``"backward"`` (hand-written beta recursion, the same scan on the reversed chain) or
+            ``"autograd"`` (``gamma = d log p(O) / d log_emissions``, ``xi = d log p(O) / d log a``).
+
+    Returns:
+        :class:`ForwardBackward` ``(log_likelihood (B,), state_posteriors (B, T, S), transition_posteriors)``.
+        ``gamma_t(j) = softmax_j(alpha_t(j) + beta_t(j))``, i.e. normalised by
+        ``log Z_t = logsumexp_j(alpha_t + beta_t)`` (equal to ``log p(O)`` up to rounding), so that every frame
+        sums to 1 to machine precision. A sequence with
+        ``log p(O) = -inf`` (no path) gets zero posteriors, never NaN.
+        With ``method="backward"`` the log-likelihood is differentiable when autograd is enabled (use
+        :func:`log_partition` for gradients in general); posteriors are not.
+    """
+    if method not in ("backward", "autograd"):
+        raise ValueError(f"method: expected 'backward' or 'autograd', got {method!r}")
+    if method == "autograd":
+        return _forward_backward_autograd(
+            log_emissions, log_transitions, log_initial, lengths, log_final, banded, return_transitions
+        )
+    chain = _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
+    T, B, S = chain.emissions.shape
+    W, pad = _forward_weights(chain)
+    alpha, _, _ = _scan(chain.emissions, chain.initial, W, chain.mask, pad, use_max=False)
+    log_likelihood = _logsumexp(_last(alpha, chain.lengths) + chain.final)
+    with torch.no_grad():
+        alpha = alpha.detach()
+        flip = None if chain.mask is None else _flip_index(chain.lengths, T)
+        rev_em = chain.emissions.flip(0) if flip is None else _time_gather(chain.emissions, flip)
+        Wr, padr = _reverse_weights(chain)
+        rpost, rpre, _ = _scan(rev_em, chain.final, Wr.detach(), chain.mask, padr, use_max=False)
+        unflip = (lambda x: x.flip(0)) if flip is None else (lambda x: _time_gather(x, flip))
+        beta = unflip(rpre)  # beta_t(i)
+        ab = alpha + beta
+        log_z = torch.logsumexp(ab, -1, keepdim=True)  # (T, B, 1)
+        dead = ~torch.isfinite(log_z)
+        if chain.mask is not None:
+            dead = dead | ~chain.mask
+        log_z_safe = torch.where(dead, log_z.new_zeros(()), log_z)
+        gamma = torch.where(dead, ab.new_zeros(()), torch.softmax(ab, -1))
+        xi = None
+        if return_transitions:
+            xi = _transition_posteriors(chain, alpha, unflip(rpost), log_z_safe, dead)
+    return ForwardBackward(log_likelihood, gamma.transpose(0, 1), xi)
+
+
+def _transition_posteriors(chain: _Chain, alpha: Tensor, ebeta: Tensor, log_z: Tensor, dead: Tensor) -> Tensor:
+    """``sum_{t < L-1} exp(alpha_t(i) + log a_ij + log b_j(o_{t+1}) + beta_{t+1}(j) - log Z_t)``.
+
+    ``ebeta_t = log b(o_t) + beta_t`` ``(T, B, S)``. Result ``(B, S, S)`` dense or ``(B, S, K)`` banded.
+    """
+    T, B, S = alpha.shape
+    A = chain.transitions
+    K = A.shape[-1]
+    out = A.new_zeros(B, S, K)
+    if T == 1:
+        return out
+    # a transition t -> t+1 exists iff t+1 < L; dead frames contribute nothing
+    valid = ~dead[:-1]  # (T-1, B, 1)
+    if chain.mask is not None:
+        valid = valid & chain.mask[1:]
+    step = max(1, _CHUNK_ELEMENTS // max(1, B * S * K))
+    for t0 in range(0, T - 1, step):
+        t1 = min(T - 1, t0 + step)
+        a = alpha[t0:t1, :, :, None]  # (c, B, S, 1)
+        nxt = ebeta[t0 + 1 : t1 + 1]  # (c, B, S)
+        if chain.banded:
+            nxt = F.pad(nxt, (0, K - 1), value=_NEG_INF).unfold(2, K, 1)  # (c, B, S, K): [i, k] -> i + k
+        else:
+            nxt = nxt[:, :, None, :]
+        lx = a + A + nxt - log_z[t0:t1, :, :, None]
+        lx = torch.where(valid[t0:t1, :, :, None], lx, lx.new_full((), _NEG_INF))
+        out = out + torch.exp(lx).sum(0)
+    return out
+
+
+def _forward_backward_autograd(log_emissions, log_transitions, log_initial, lengths, log_final, banded, want_xi):
+    B = log_emissions.shape[0] if isinstance(log_emissions, Tensor) and log_emissions.dim() == 3 else 0
+    with torch.enable_grad():
+        em = log_emissions.detach().requires_grad_(True)
+        A = torch.as_tensor(log_transitions).detach()
+        if want_xi:
+            A = A.to(em.dtype).expand(B, *A.shape[-2:]).clone().requires_grad_(True)
+        ll = log_partition(em, A, log_initial, lengths, log_final=log_final, banded=banded)
+        ok = torch.isfinite(ll)
+        target = torch.where(ok, ll, ll.new_zeros(())).sum()
+        grads = torch.autograd.grad(target, (em, A) if want_xi else (em,))
+    gamma = torch.where(ok[:, None, None], torch.nan_to_num(grads[0], nan=0.0), grads[0].new_zeros(()))
+    xi = None
+    if want_xi:
+        xi = torch.where(ok[:, None, None], torch.nan_to_num(grads[1], nan=0.0), grads[1].new_zeros(()))
+    return ForwardBackward(ll.detach(), gamma, xi)
+
+
+def viterbi(
+    log_emissions: Tensor,
+    log_transitions: Tensor,
+    log_initial: Tensor,
+    lengths: Union[None, Tensor, Sequence[int]] = None,
+    *,
+    log_final: Optional[Tensor] = None,
+    banded: bool = False,
+) -> Viterbi:
+    """Most likely state sequence: the forward recursion in the ``(max, +)`` semiring plus backtracking.
+
+    Shapes as :func:`forward_backward`. Returns :class:`Viterbi` ``(best_log_likelihood (B,), paths (B, T))``
+    with ``best = max_q log p(O, q)``; ``paths`` is long, ``-1`` on padding frames and for sequences with no
+    path (``best = -inf``). Ties go to the lowest-numbered predecessor.
+    """
+    chain = _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
+    T, B, S = chain.emissions.shape
+    W, pad = _forward_weights(chain)
+    with torch.no_grad():
+        delta, _, arg = _scan(chain.emissions, chain.initial, W.detach(), chain.mask, pad, use_max=True)
+        best, cur = (_last(delta, chain.lengths) + chain.final).max(-1)  # (B,)
+        if pad is not None:  # banded: src(j, k) = j - left + k
+            src = arg + (torch.arange(S, device=arg.device) - pad[0])[None, None, :]
+        else:
+            src = arg
+        lengths = chain.lengths
+        ok = torch.isfinite(best)
+        paths = torch.full((B, T), -1, dtype=torch.long, device=best.device)
+        for t in range(T - 1, -1, -1):
+            active = t < lengths
+            paths[:, t] = torch.where(active & ok, cur, -1)
+            if t > 0:
+                prev = src[t - 1].gather(1, cur[:, None])[:, 0]
+                cur = torch.where(active, prev, cur)
+    return Viterbi(best, paths)
+
+
+# ----------------------------------------------------------------------------------------------
+# emission densities
+# ----------------------------------------------------------------------------------------------
+
+_LOG_2PI = 1.8378770664093453
+
+
+def diag_gmm_log_likelihood(
+    observations: Tensor,
+    means: Tensor,
+    log_variances: Tensor,
+    log_weights: Tensor,
+    *,
+    return_components: bool = False,
+):
+    """Log densities of a pool of diagonal-covariance Gaussian mixtures, computed as matrix products.
+
+    ``log b_j(o) = logsumexp_m [log c_jm + log N(o; mu_jm, diag(sigma^2_jm))]`` with
+    ``log N = -1/2 [D log 2 pi + sum_d log sigma^2 + sum_d o_d^2 / sigma^2 - 2 o_d mu_d / sigma^2 + mu_d^2 / sigma^2]``:
+    the quadratic form is expanded so that all ``S * M`` components are one ``(N, D) @ (D, S M)`` product.
+    Observations and means are first centred on the mean of the means (less cancellation in float32).
+
+    Shapes: ``observations (..., D)``, ``means (S, M, D)``, ``log_variances (S, M, D)``, ``log_weights (S, M)``
+    (normalised here with ``log_softmax`` over ``M``; ``-inf`` marks an unused component).
+    Returns ``(..., S)``, and with ``return_components`` also the per-component terms
+    ``log c_jm + log N_jm(o)`` of shape ``(..., S, M)``.
+    """
+    S, M, D = means.shape
+    if observations.shape[-1] != D:
+        raise ValueError(f"observations: expected feature dimension {D}, got {observations.shape[-1]}")
+    lead = observations.shape[:-1]
+    x = observations.reshape(-1, D)
+    centre = means.detach().reshape(-1, D).mean(0)
+    x = x - centre
+    mu = means - centre
+    prec = torch.exp(-log_variances)
+    quad = (
+        (x * x) @ prec.reshape(S * M, D).t()
+        - 2.0 * (x @ (mu * prec).reshape(S * M, D).t())
+        + (mu * mu * prec).sum(-1).reshape(1, S * M)
+    )
+    log_norm = -0.5 * (D * _LOG_2PI + log_variances.sum(-1).reshape(1, S * M) + quad)
+    comp = (log_norm.reshape(-1, S, M) + torch.log_softmax(log_weights, -1)).reshape(*lead, S, M)
+    out = torch.logsumexp(comp, -1)
+    return (out, comp) if return_components else out
+
+
+def msd_log_likelihood(
+    observations: Tensor,
+    voiced: Tensor,
+    means: Tensor,
+    log_variances: Tensor,
+    log_weights: Tensor,
+    log_space_weights: Tensor,
+    *,
+    return_components: bool = False,
+):
+    """Multi-space distribution (Tokuda et al. 2002) with a voiced ``D``-dim space and an unvoiced 0-dim space.
+
+    ``log b_j(o) = log w_j,voiced + log GMM_j(o)`` for voiced frames and ``log w_j,unvoiced`` otherwise.
+
+    Shapes: ``observations (..., D)`` (values on unvoiced frames are ignored), ``voiced (...)`` bool,
+    ``means``/``log_variances (S, M, D)``, ``log_weights (S, M)``, ``log_space_weights (S, 2)``
+    (``[voiced, unvoiced]``, normalised here with ``log_softmax``). Returns ``(..., S)``; with
+    ``return_components`` also ``(..., S, M)`` component terms of the voiced space (``-inf`` on unvoiced frames).
+    """
+    x = torch.where(voiced[..., None], observations, observations.new_zeros(()))
+    gmm, comp = diag_gmm_log_likelihood(x, means, log_variances, log_weights, return_components=True)
+    lw = torch.log_softmax(log_space_weights, -1)
+    v = voiced[..., None]
+    out = torch.where(v, gmm + lw[:, 0], lw[:, 1].expand_as(gmm))
+    if not return_components:
+        return out
+    comp = torch.where(v[..., None], comp + lw[:, 0, None], comp.new_full((), _NEG_INF))
+    return out, comp
