@@ -1,0 +1,113 @@
+"""Pools of tied emitting states for one stream: diagonal-covariance Gaussian mixtures.
+
+A pool holds ``S`` states (after decision-tree tying: the distinct leaves of the stream's tree); it is
+evaluated once per batch, ``(B, T, D) -> (B, T, S)``, and composite HMMs index into it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+from torch import Tensor, nn
+
+from torchlip.functional.hmm import diag_gmm_log_likelihood
+
+__all__ = ["GaussianMixturePool"]
+
+
+class GaussianMixturePool(nn.Module):
+    """``S`` states, each a mixture of ``M`` diagonal-covariance Gaussians over ``D`` dimensions.
+
+    Parameters: ``means (S, M, D)``, ``log_variances (S, M, D)``, ``log_weights (S, M)`` (log mixture weights;
+    ``-inf`` marks an unused component). Buffer ``variance_floor (D,)``: absolute floor applied by the M-step
+    (set it with :meth:`set_variance_floor`, HCompV ``-f`` style, a fraction of the global variance).
+    """
+
+    kind = "gmm"
+
+    def __init__(self, num_states: int, num_mixtures: int, dim: int, *, dtype=None, device=None):
+        super().__init__()
+        if num_states < 1 or num_mixtures < 1 or dim < 1:
+            raise ValueError(
+                f"num_states, num_mixtures, dim: must be >= 1, got {num_states}, {num_mixtures}, {dim}"
+            )
+        kw = dict(dtype=dtype, device=device)
+        self.means = nn.Parameter(torch.zeros(num_states, num_mixtures, dim, **kw))
+        self.log_variances = nn.Parameter(torch.zeros(num_states, num_mixtures, dim, **kw))
+        self.log_weights = nn.Parameter(torch.full((num_states, num_mixtures), -math.log(num_mixtures), **kw))
+        self.register_buffer("variance_floor", torch.zeros(dim, **kw))
+
+    @property
+    def num_states(self) -> int:
+        return self.means.shape[0]
+
+    @property
+    def num_mixtures(self) -> int:
+        return self.means.shape[1]
+
+    @property
+    def dim(self) -> int:
+        return self.means.shape[2]
+
+    def check_observations(self, name: str, x: Tensor) -> Tensor:
+        """Validate ``x (B, T, D)``: a floating tensor with this pool's ``D``; no NaN or inf."""
+        if not isinstance(x, Tensor) or x.dim() != 3:
+            raise ValueError(f"{name}: expected a tensor of shape (B, T, {self.dim})")
+        if x.shape[-1] != self.dim:
+            raise ValueError(f"{name}: expected feature dimension {self.dim}, got {x.shape[-1]}")
+        if not x.dtype.is_floating_point:
+            raise ValueError(f"{name}: expected a floating dtype, got {x.dtype}")
+        if not torch.isfinite(x).all():
+            raise ValueError(f"{name}: contains NaN or inf")
+        return x
+
+    def forward(self, observations: Tensor, *, return_components: bool = False):
+        """``observations (..., D) -> log b_j(o) (..., S)`` (and ``(..., S, M)`` component terms if asked)."""
+        if observations.shape[-1] != self.dim:
+            raise ValueError(f"observations: expected feature dimension {self.dim}, got {observations.shape[-1]}")
+        return diag_gmm_log_likelihood(
+            observations, self.means, self.log_variances, self.log_weights, return_components=return_components
+        )
+
+    @torch.no_grad()
+    def set_variance_floor(self, global_variance: Tensor, fraction: float = 0.01) -> None:
+        """HCompV ``-f``: ``variance_floor = fraction * global_variance`` (``(D,)``)."""
+        gv = torch.as_tensor(global_variance, dtype=self.variance_floor.dtype, device=self.variance_floor.device)
+        if gv.shape != (self.dim,):
+            raise ValueError(f"global_variance: expected shape ({self.dim},), got {tuple(gv.shape)}")
+        if fraction < 0:
+            raise ValueError(f"fraction: must be >= 0, got {fraction}")
+        self.variance_floor.copy_(fraction * gv)
+
+    @torch.no_grad()
+    def flat_start(self, mean: Tensor, variance: Tensor, *, floor_fraction: float = 0.01) -> None:
+        """HCompV flat start: every state and component gets the global ``mean (D,)`` and ``variance (D,)``."""
+        mean = torch.as_tensor(mean, dtype=self.means.dtype)
+        variance = torch.as_tensor(variance, dtype=self.means.dtype)
+        if mean.shape != (self.dim,) or variance.shape != (self.dim,):
+            raise ValueError(f"mean, variance: expected shape ({self.dim},)")
+        if not (variance > 0).all():
+            raise ValueError("variance: must be > 0")
+        self.set_variance_floor(variance, floor_fraction)
+        self.means.copy_(mean.expand_as(self.means))
+        self.log_variances.copy_(torch.log(variance).expand_as(self.log_variances))
+        self.log_weights.copy_(torch.full_like(self.log_weights, -math.log(self.num_mixtures)))
+
+    @torch.no_grad()
+    def resize_mixtures(self, num_mixtures: int) -> None:
+        """Grow the component capacity to ``num_mixtures``; new components are unused (weight 0)."""
+        S, M, D = self.means.shape
+        if num_mixtures < M:
+            raise ValueError(f"num_mixtures: cannot shrink from {M} to {num_mixtures}")
+        extra = num_mixtures - M
+        if extra == 0:
+            return
+        self.means = nn.Parameter(torch.cat([self.means, self.means[:, :1].expand(S, extra, D)], 1))
+        self.log_variances = nn.Parameter(
+            torch.cat([self.log_variances, self.log_variances[:, :1].expand(S, extra, D)], 1)
+        )
+        self.log_weights = nn.Parameter(
+            torch.cat([self.log_weights, self.log_weights.new_full((S, extra), float("-inf"))], 1)
+        )

@@ -1,0 +1,185 @@
+"""Multi-stream HMM: an :class:`HMMSet` (topology, shared transitions) plus one state pool per stream.
+
+``log b_j(o_t) = sum_s gamma_s log b_{s, pool_s(j)}(o_{t,s})``: stream ``s`` maps global emitting state ``j`` to
+an entry of its (tied) pool through ``state_to_pool_<s> (N,)``. Each pool is evaluated once per batch; a
+stream with weight 0 is not evaluated and its features may be absent.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Mapping, Optional
+
+import torch
+from torch import Tensor, nn
+
+from torchlip.functional.hmm import ForwardBackward, Viterbi, check_lengths, forward_backward, log_partition, viterbi
+from torchlip.hmm.emissions import GaussianMixturePool
+from torchlip.hmm.topology import Composite, HMMSet
+
+__all__ = ["MultiStreamHMM"]
+
+
+class MultiStreamHMM(nn.Module):
+    """Multi-stream HMM over an :class:`HMMSet`.
+
+    Args:
+        hmm_set: unit topologies and transitions (shared by all streams).
+        streams: ``name -> pool`` (:class:`GaussianMixturePool` or :class:`~torchlip.hmm.msd.MSDPool`).
+        stream_weights: ``name -> gamma_s`` (default 1); 0 switches a stream off.
+        state_to_pool: ``name -> (N,)`` long, the tying of global states to pool entries (default identity,
+            which needs ``pool.num_states == N``).
+    """
+
+    def __init__(
+        self,
+        hmm_set: HMMSet,
+        streams: Mapping[str, GaussianMixturePool],
+        *,
+        stream_weights: Optional[Mapping[str, float]] = None,
+        state_to_pool: Optional[Mapping[str, Tensor]] = None,
+    ):
+        super().__init__()
+        if len(streams) == 0:
+            raise ValueError("streams: at least one stream is needed")
+        self.hmm_set = hmm_set
+        self.streams = nn.ModuleDict(dict(streams))
+        self.stream_names = list(streams.keys())
+        N = hmm_set.num_states
+        state_to_pool = dict(state_to_pool or {})
+        for name, pool in self.streams.items():
+            idx = state_to_pool.pop(name, None)
+            if idx is None:
+                if pool.num_states != N:
+                    raise ValueError(
+                        f"state_to_pool: stream {name!r} has {pool.num_states} pool states for {N} HMM states; "
+                        "give its tying"
+                    )
+                idx = torch.arange(N)
+            idx = torch.as_tensor(idx, device=hmm_set.unit_offset.device)
+            if idx.shape != (N,) or idx.dtype.is_floating_point:
+                raise ValueError(f"state_to_pool[{name!r}]: expected integers of shape ({N},)")
+            if int(idx.min()) < 0 or int(idx.max()) >= pool.num_states:
+                raise ValueError(f"state_to_pool[{name!r}]: ids must be in [0, {pool.num_states})")
+            self.register_buffer(f"state_to_pool_{name}", idx.long())
+        if state_to_pool:
+            raise ValueError(f"state_to_pool: unknown streams {sorted(state_to_pool)}")
+        self.register_buffer("stream_weights", torch.ones(len(self.stream_names), dtype=torch.float64))
+        if stream_weights:
+            self.set_stream_weights(**stream_weights)
+
+    # -- configuration ------------------------------------------------------------------------
+
+    def set_stream_weights(self, **weights: float) -> None:
+        """Set ``gamma_s`` by name; 0 switches a stream off (e.g. ``lips=0`` for recognition)."""
+        for name, w in weights.items():
+            if name not in self.streams:
+                raise ValueError(f"stream_weights: unknown stream {name!r}; streams are {self.stream_names}")
+            w = float(w)
+            if not w >= 0 or w == float("inf"):
+                raise ValueError(f"stream_weights[{name!r}]: must be finite and >= 0, got {w}")
+            self.stream_weights[self.stream_names.index(name)] = w
+
+    def active_streams(self):
+        return [n for i, n in enumerate(self.stream_names) if float(self.stream_weights[i]) != 0.0]
+
+    def stream_weight(self, name: str) -> float:
+        return float(self.stream_weights[self.stream_names.index(name)])
+
+    def state_to_pool(self, name: str) -> Tensor:
+        return getattr(self, f"state_to_pool_{name}")
+
+    # -- emissions ------------------------------------------------------------------------------
+
+    def check_features(self, features: Mapping[str, Tensor], lengths=None):
+        """Validate the active streams' features ``name -> (B, T, D_s)``; returns ``(features, lengths)``.
+
+        Padding frames are replaced (zeros; unvoiced for MSD streams) so that they are never read.
+        """
+        if not isinstance(features, Mapping):
+            raise ValueError("features: expected a mapping from stream name to a (B, T, D) tensor")
+        active = self.active_streams()
+        if not active:
+            raise ValueError("stream_weights: every stream is switched off")
+        unknown = set(features) - set(self.stream_names)
+        if unknown:
+            raise ValueError(f"features: unknown streams {sorted(unknown)}; streams are {self.stream_names}")
+        shape = None
+        out = {}
+        for name in active:
+            if name not in features:
+                raise ValueError(f"features: missing stream {name!r} (its weight is non-zero)")
+            x = features[name]
+            if not isinstance(x, Tensor) or x.dim() != 3:
+                raise ValueError(f"features[{name!r}]: expected a tensor of shape (B, T, D)")
+            if shape is None:
+                shape = x.shape[:2]
+            elif x.shape[:2] != shape:
+                raise ValueError(f"features[{name!r}]: (B, T) = {tuple(x.shape[:2])} differs from {tuple(shape)}")
+            out[name] = x
+        B, T = shape
+        if B == 0:
+            raise ValueError("features: empty batch (B = 0)")
+        if T == 0:
+            raise ValueError("features: zero-length sequences (T = 0)")
+        lengths = check_lengths(lengths, B, T, device=next(iter(out.values())).device)
+        pad = torch.arange(T, device=lengths.device)[None, :] >= lengths[:, None]
+        for name, x in out.items():
+            pool = self.streams[name]
+            if pad.any():
+                fill = float("nan") if pool.kind == "msd" else 0.0
+                x = torch.where(pad[..., None], x.new_full((), fill), x)
+            pool.check_observations(f"features[{name!r}]", x)
+            out[name] = x.to(pool.means.dtype)
+        return out, lengths
+
+    def pool_log_likelihoods(self, features: Mapping[str, Tensor], *, return_components: bool = False) -> Dict:
+        """``name -> (B, T, S_pool)`` for every active stream (``(ll, components)`` pairs if asked)."""
+        return {n: self.streams[n](features[n], return_components=return_components) for n in self.active_streams()}
+
+    def state_log_emissions(self, pool_ll: Mapping[str, Tensor], states: Optional[Tensor] = None) -> Tensor:
+        """``log b_j(o_t) = sum_s gamma_s pool_ll_s[..., pool_s(j)]`` for ``states (B, S)`` (default: all ``N``)."""
+        total = None
+        for n in self.active_streams():
+            ll = pool_ll[n]
+            ll = ll[0] if isinstance(ll, tuple) else ll
+            idx = self.state_to_pool(n)
+            if states is None:
+                g = ll[..., idx]
+            else:
+                g = ll.gather(-1, idx[states][:, None, :].expand(ll.shape[0], ll.shape[1], states.shape[1]))
+            w = self.stream_weight(n)
+            g = g if w == 1.0 else w * g
+            total = g if total is None else total + g
+        return total
+
+    # -- inference ------------------------------------------------------------------------------
+
+    def composite(self, units: Tensor, unit_lengths: Optional[Tensor] = None) -> Composite:
+        return self.hmm_set.composite(units, unit_lengths)
+
+    def _emissions(self, features, lengths, units, unit_lengths):
+        features, lengths = self.check_features(features, lengths)
+        comp = self.composite(units, unit_lengths)
+        if comp.states.shape[0] != lengths.shape[0]:
+            raise ValueError(f"units: batch {comp.states.shape[0]} differs from features' batch {lengths.shape[0]}")
+        em = self.state_log_emissions(self.pool_log_likelihoods(features), comp.states)
+        return em, comp, lengths
+
+    def forward(self, features: Mapping[str, Tensor], units: Tensor, lengths=None, unit_lengths=None) -> Tensor:
+        """Differentiable ``log p(O | composite(units))``, shape ``(B,)``."""
+        em, comp, lengths = self._emissions(features, lengths, units, unit_lengths)
+        return log_partition(em, comp.log_transitions, comp.log_initial, lengths, log_final=comp.log_final, banded=True)
+
+    def forward_backward(self, features, units, lengths=None, unit_lengths=None) -> ForwardBackward:
+        """Forward-backward on the composite HMMs; posteriors ``(B, T, S)`` over composite states."""
+        em, comp, lengths = self._emissions(features, lengths, units, unit_lengths)
+        return forward_backward(
+            em, comp.log_transitions, comp.log_initial, lengths, log_final=comp.log_final, banded=True
+        )
+
+    def align(self, features, units, lengths=None, unit_lengths=None):
+        """Viterbi (forced) alignment: ``(best_log_likelihood (B,), state ids (B, T))`` (global ids, -1 on padding)."""
+        em, comp, lengths = self._emissions(features, lengths, units, unit_lengths)
+        v = viterbi(em, comp.log_transitions, comp.log_initial, lengths, log_final=comp.log_final, banded=True)
+        ids = torch.where(v.paths >= 0, comp.states.gather(1, v.paths.clamp(min=0)), v.paths)
+        return Viterbi(v.best_log_likelihood, ids)
