@@ -90,6 +90,9 @@ def check_lengths(lengths: Union[None, Tensor, Sequence[int]], batch: int, frame
 
 
 def _check_finite_or_neg_inf(name: str, x: Tensor) -> None:
+    total = x.detach().sum()  # NaN or +inf anywhere make the sum NaN or +inf (overflow: checked in full below)
+    if bool(torch.isfinite(total)) or float(total) == _NEG_INF:
+        return
     if torch.isnan(x).any():
         raise ValueError(f"{name}: contains NaN")
     if (x == float("inf")).any():
@@ -97,13 +100,14 @@ def _check_finite_or_neg_inf(name: str, x: Tensor) -> None:
 
 
 class _Chain(NamedTuple):
-    emissions: Tensor  # (T, B, S) time-major, padding frames set to 0
+    emissions: Tensor  # (T, B, S) time-major, shifted by the per-frame max; padding frames 0
     initial: Tensor  # (B, S)
     final: Tensor  # (B, S)
     transitions: Tensor  # (B, S, S) dense or (B, S, K) banded (outgoing layout)
     lengths: Tensor  # (B,)
     mask: Optional[Tensor]  # (T, B, 1) bool, None when no padding
     banded: bool
+    offset: Tensor  # (B,) sum over frames of the per-frame shifts (no gradient)
 
 
 def _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded) -> _Chain:
@@ -164,7 +168,15 @@ def _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, ba
             )
     _check_finite_or_neg_inf("log_transitions", A)
     A = A.expand(B, *A.shape[-2:])
-    return _Chain(emissions.transpose(0, 1), initial, final, A, lengths, mask, banded)
+    # Shift every frame by its max over states: the recursions then work on values near 0, which keeps
+    # float32 accurate on long sequences; the shifts (constants) are added back to log p(O).
+    em = emissions.transpose(0, 1)
+    with torch.no_grad():
+        shift = em.amax(-1)  # (T, B)
+        shift = torch.where(torch.isfinite(shift), shift, shift.new_zeros(()))
+        offset = shift.to(torch.float64).sum(0).to(dtype)
+    em = em - shift[..., None]
+    return _Chain(em, initial, final, A, lengths, mask, banded, offset)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -196,38 +208,69 @@ def _logsumexp(x: Tensor) -> Tensor:
     return torch.logsumexp(x, -1)
 
 
-def _scan(emissions: Tensor, init: Tensor, weights: Tensor, mask: Optional[Tensor], pad: tuple, use_max: bool):
+def _scan(emissions: Tensor, init: Tensor, weights: Tensor, pad: Optional[tuple], use_max: bool):
     """One left-to-right pass of ``v_t(j) = e_t(j) + reduce_k(v_{t-1}(src(j, k)) + W(j, k))``.
 
     ``emissions (T, B, S)``; ``init (B, S)``; ``weights W (B, S, K)``; ``pad``: ``None`` for the dense
     layout (``src(j, k) = k``) or ``(left, right)``: ``src(j, k) = j - left + k`` (banded). ``reduce`` is
-    logsumexp, or max when ``use_max``. Frames where ``mask`` is False carry the previous value.
+    logsumexp, or max when ``use_max`` (ties go to the lowest ``k``). Frames beyond a sequence's length are
+    computed but never read (the caller reads frame ``L - 1`` and masks the rest).
 
-    Returns ``(post (T, B, S), pre (T, B, S), argmax (T, B, S) or None)`` with ``pre_t = reduce(...)``
+    Returns ``(post (T, B, S), pre (T, B, S), argmax (T-1, B, S) or None)`` with ``pre_t = reduce(...)``
     (``pre_0 = init``) and ``post_t = pre_t + e_t``.
     """
     T, B, S = emissions.shape
     K = weights.shape[-1]
-    post = init + emissions[0]
-    posts, pres, args = [post], [init], []
+    track = torch.is_grad_enabled() and (emissions.requires_grad or weights.requires_grad or init.requires_grad)
+    if track:  # differentiable: out-of-place steps, safe logsumexp gradient
+        post = init + emissions[0]
+        posts, pres, args = [post], [init], []
+        for t in range(1, T):
+            view = post.unsqueeze(1) if pad is None else F.pad(post, pad, value=_NEG_INF).unfold(1, K, 1)
+            cand = view + weights
+            if use_max:
+                pre, arg = cand.max(-1)
+                args.append(arg)
+            else:
+                pre = _logsumexp(cand)
+            post = pre + emissions[t]
+            posts.append(post)
+            pres.append(pre)
+        return torch.stack(posts), torch.stack(pres), (torch.stack(args) if use_max else None)
+
+    # in place: each step reads frame t-1 of a padded buffer (pad columns hold -inf) and writes frame t
+    left, right = (0, 0) if pad is None else pad
+    buf = emissions.new_full((T, B, S + left + right), _NEG_INF)
+    posts = buf[:, :, left : left + S]
+    pres = emissions.new_empty(T, B, S)
+    pres[0] = init
+    torch.add(init, emissions[0], out=posts[0])
+    args = torch.empty(max(T - 1, 0), B, S, dtype=torch.long, device=emissions.device) if use_max else None
+    w = [weights[:, :, k].contiguous() for k in range(K)] if pad is not None else None
     for t in range(1, T):
+        src = buf[t - 1]
+        pre = pres[t]
         if pad is None:
-            view = post.unsqueeze(1)  # (B, 1, S) -> src = k
+            cand = src.unsqueeze(1) + weights
+            if use_max:
+                torch.max(cand, -1, out=(pre, args[t - 1]))
+            else:
+                torch.logsumexp(cand, -1, out=pre)
+        elif use_max:
+            arg = args[t - 1]
+            torch.add(src[:, 0:S], w[0], out=pre)
+            arg.zero_()
+            for k in range(1, K):
+                c = src[:, k : k + S] + w[k]
+                better = c > pre
+                torch.where(better, c, pre, out=pre)
+                arg.masked_fill_(better, k)
         else:
-            view = F.pad(post, pad, value=_NEG_INF).unfold(1, K, 1)  # (B, S, K)
-        cand = view + weights
-        if use_max:
-            pre, arg = cand.max(-1)
-            args.append(arg)
-        else:
-            pre = _logsumexp(cand)
-        new = pre + emissions[t]
-        if mask is not None:
-            new = torch.where(mask[t], new, post)
-        post = new
-        posts.append(post)
-        pres.append(pre)
-    return torch.stack(posts), torch.stack(pres), (torch.stack(args) if use_max else None)
+            torch.add(src[:, 0:S], w[0], out=pre)
+            for k in range(1, K):
+                torch.logaddexp(pre, src[:, k : k + S] + w[k], out=pre)
+        torch.add(pre, emissions[t], out=posts[t])
+    return posts, pres, args
 
 
 def _forward_weights(chain: _Chain):
@@ -289,8 +332,8 @@ def log_partition(
     """
     chain = _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
     W, pad = _forward_weights(chain)
-    alpha, _, _ = _scan(chain.emissions, chain.initial, W, chain.mask, pad, use_max=False)
-    return _logsumexp(_last(alpha, chain.lengths) + chain.final)
+    alpha, _, _ = _scan(chain.emissions, chain.initial, W, pad, use_max=False)
+    return _logsumexp(_last(alpha, chain.lengths) + chain.final) + chain.offset
 
 
 def forward_backward(
@@ -335,14 +378,14 @@ def forward_backward(
     chain = _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
     T, B, S = chain.emissions.shape
     W, pad = _forward_weights(chain)
-    alpha, _, _ = _scan(chain.emissions, chain.initial, W, chain.mask, pad, use_max=False)
-    log_likelihood = _logsumexp(_last(alpha, chain.lengths) + chain.final)
+    alpha, _, _ = _scan(chain.emissions, chain.initial, W, pad, use_max=False)
+    log_likelihood = _logsumexp(_last(alpha, chain.lengths) + chain.final) + chain.offset
     with torch.no_grad():
         alpha = alpha.detach()
         flip = None if chain.mask is None else _flip_index(chain.lengths, T)
         rev_em = chain.emissions.flip(0) if flip is None else _time_gather(chain.emissions, flip)
         Wr, padr = _reverse_weights(chain)
-        rpost, rpre, _ = _scan(rev_em, chain.final, Wr.detach(), chain.mask, padr, use_max=False)
+        rpost, rpre, _ = _scan(rev_em, chain.final, Wr.detach(), padr, use_max=False)
         unflip = (lambda x: x.flip(0)) if flip is None else (lambda x: _time_gather(x, flip))
         beta = unflip(rpre)  # beta_t(i)
         ab = alpha + beta
@@ -425,8 +468,9 @@ def viterbi(
     T, B, S = chain.emissions.shape
     W, pad = _forward_weights(chain)
     with torch.no_grad():
-        delta, _, arg = _scan(chain.emissions, chain.initial, W.detach(), chain.mask, pad, use_max=True)
+        delta, _, arg = _scan(chain.emissions, chain.initial, W.detach(), pad, use_max=True)
         best, cur = (_last(delta, chain.lengths) + chain.final).max(-1)  # (B,)
+        best = best + chain.offset
         if pad is not None:  # banded: src(j, k) = j - left + k
             src = arg + (torch.arange(S, device=arg.device) - pad[0])[None, None, :]
         else:
@@ -468,7 +512,7 @@ def diag_gmm_log_likelihood(
     Shapes: ``observations (..., D)``, ``means (S, M, D)``, ``log_variances (S, M, D)``, ``log_weights (S, M)``
     (normalised here with ``log_softmax`` over ``M``; ``-inf`` marks an unused component).
     Returns ``(..., S)``, and with ``return_components`` also the per-component terms
-    ``log c_jm + log N_jm(o)`` of shape ``(..., S, M)``.
+    ``log c_jm + log N_jm(o)`` of shape ``(..., S, M)`` (a transposed view of ``(..., M, S)`` storage).
     """
     S, M, D = means.shape
     if observations.shape[-1] != D:
@@ -477,16 +521,25 @@ def diag_gmm_log_likelihood(
     x = observations.reshape(-1, D)
     centre = means.detach().reshape(-1, D).mean(0)
     x = x - centre
-    mu = means - centre
-    prec = torch.exp(-log_variances)
+    # component-major layout (N, M, S): the reduction over M then runs on contiguous (N, S) slices
+    mu = (means - centre).transpose(0, 1)  # (M, S, D)
+    lv = log_variances.transpose(0, 1)
+    prec = torch.exp(-lv)
     quad = (
-        (x * x) @ prec.reshape(S * M, D).t()
-        - 2.0 * (x @ (mu * prec).reshape(S * M, D).t())
-        + (mu * mu * prec).sum(-1).reshape(1, S * M)
+        (x * x) @ prec.reshape(M * S, D).t()
+        - 2.0 * (x @ (mu * prec).reshape(M * S, D).t())
+        + (mu * mu * prec).sum(-1).reshape(1, M * S)
     )
-    log_norm = -0.5 * (D * _LOG_2PI + log_variances.sum(-1).reshape(1, S * M) + quad)
-    comp = (log_norm.reshape(-1, S, M) + torch.log_softmax(log_weights, -1)).reshape(*lead, S, M)
-    out = torch.logsumexp(comp, -1)
+    log_norm = -0.5 * (D * _LOG_2PI + lv.sum(-1).reshape(1, M * S) + quad)
+    comp = log_norm.reshape(-1, M, S) + torch.log_softmax(log_weights, -1).t()  # (N, M, S)
+    if M <= 4:
+        out = comp[:, 0]
+        for m in range(1, M):
+            out = torch.logaddexp(out, comp[:, m])
+    else:
+        out = torch.logsumexp(comp, 1)
+    out = out.reshape(*lead, S)
+    comp = comp.reshape(*lead, M, S).transpose(-1, -2)  # (..., S, M) view of the (..., M, S) storage
     return (out, comp) if return_components else out
 
 

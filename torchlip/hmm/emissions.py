@@ -59,7 +59,7 @@ class GaussianMixturePool(nn.Module):
             raise ValueError(f"{name}: expected feature dimension {self.dim}, got {x.shape[-1]}")
         if not x.dtype.is_floating_point:
             raise ValueError(f"{name}: expected a floating dtype, got {x.dtype}")
-        if not torch.isfinite(x).all():
+        if not bool(torch.isfinite(x.sum())) and not bool(torch.isfinite(x).all()):
             raise ValueError(f"{name}: contains NaN or inf")
         return x
 

@@ -138,20 +138,20 @@ def _collect(model, features, comp, graph, lengths, gamma, xi, log_likelihood, o
         P, M, D = pool.means.shape
         idx = model.state_to_pool(n)[comp.states]  # (B, S)
         gp = gamma.new_zeros(B, T, P).scatter_add_(2, idx[:, None, :].expand(B, T, S), gamma)  # (B, T, P)
-        resp = torch.softmax(comp_terms, -1)  # (B, T, P, M)
+        comp_ms = comp_terms.transpose(-1, -2)  # (B, T, M, P)
+        resp = torch.exp(comp_ms - ll[..., None, :]).nan_to_num_(0.0)  # p(m | o, j)
         st = stats.streams[n]
         if pool.kind == "msd":
             voiced = ~torch.isnan(x).all(-1)  # (B, T)
             v = voiced[..., None].to(gp.dtype)
             st.space[:, 0] = (gp * v).sum((0, 1)).to(acc_dtype)
             st.space[:, 1] = (gp * (1 - v)).sum((0, 1)).to(acc_dtype)
-            resp = torch.where(voiced[..., None, None], resp, resp.new_zeros(()))
             x = torch.where(voiced[..., None], x, x.new_zeros(()))
-        occ = (gp[..., None] * resp).reshape(B * T, P * M)  # L_jm(t)
+        occ = (gp[..., None, :] * resp).reshape(B * T, M * P)  # L_jm(t), component-major
         xf = x.reshape(B * T, D)
-        st.occupancy += occ.sum(0).reshape(P, M).to(acc_dtype)
-        st.first += (occ.t() @ xf).reshape(P, M, D).to(acc_dtype)
-        st.second += (occ.t() @ (xf * xf)).reshape(P, M, D).to(acc_dtype)
+        st.occupancy += occ.sum(0).reshape(M, P).t().to(acc_dtype)
+        st.first += (occ.t() @ xf).reshape(M, P, D).transpose(0, 1).to(acc_dtype)
+        st.second += (occ.t() @ (xf * xf)).reshape(M, P, D).transpose(0, 1).to(acc_dtype)
     # transition counts: VJP of the composite's gather back to the shared (N, K) / (N,) parameters
     c, band, entry = graph
     with torch.enable_grad():
