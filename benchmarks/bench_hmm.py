@@ -2,7 +2,8 @@
 
 Case 1: a 5-state left-to-right GMM-HMM (2 components, 39-dim diagonal Gaussians), 64 sequences of 300 frames:
 one E-step = emissions + forward-backward + sufficient statistics (occupancies, first and second moments per
-component, transition counts). hmmlearn: ``GMMHMM._do_estep`` (its C++ log-space forward-backward).
+component, transition counts). hmmlearn: ``GMMHMM._do_estep`` (its C++ log-space forward-backward);
+pomegranate (if installed): ``DenseHMM.summarize``.
 torchlip: :func:`torchlip.hmm.accumulate` (HERest accumulators).
 
 Case 2: composite sentence HMMs (64 sentences of 40 units x 5 states = 200 states, 1000 frames): forward-backward
@@ -77,9 +78,27 @@ def case_gmm_hmm(repeats):
         print("  hmmlearn: not installed")
 
     try:
-        import pomegranate  # noqa: F401
+        import pomegranate
+        from pomegranate.distributions import Normal
+        from pomegranate.gmm import GeneralMixtureModel
+        from pomegranate.hmm import DenseHMM
 
-        print(f"  pomegranate {pomegranate.__version__}: installed but not benchmarked by this script")
+        f32 = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
+        dists = [
+            GeneralMixtureModel(
+                [Normal(f32(means[s, m]), f32(covars[s, m]), covariance_type="diag") for m in range(M)],
+                priors=f32(weights[s]),
+            )
+            for s in range(S)
+        ]
+        pm = DenseHMM(dists, edges=f32(trans), starts=f32(start), ends=f32(np.ones(S)))
+        Xt = f32(X)
+        best, med = timeit(lambda: pm.summarize(Xt), repeats)
+        line(f"pomegranate {pomegranate.__version__} DenseHMM.summarize (float32)", best, med, work, ref_time)
+        if ref_time is not None:
+            pll = float(pm.summarize(Xt).double().sum())
+            print(f"    log-likelihood pomegranate {pll:.6f}  hmmlearn {ref_logprob:.6f}  "
+                  f"rel.diff {abs(pll - ref_logprob) / abs(ref_logprob):.1e}")
     except ImportError:
         print("  pomegranate: not installed")
 

@@ -87,7 +87,7 @@ def test_m_step_single_state_is_sample_mean_and_variance():
     torch.testing.assert_close(pool.means[0, 0].detach(), frames.mean(0))
     var = frames.var(0, unbiased=False)
     torch.testing.assert_close(pool.log_variances[0, 0].detach().exp(), torch.clamp(var, min=0.01))
-    assert float(pool.log_variances[0, 0, 2].exp()) == pytest.approx(0.01)  # floored
+    assert float(pool.log_variances.detach()[0, 0, 2].exp()) == pytest.approx(0.01)  # floored
     # self-loop probability = (frames - 1) / frames per sequence, pooled: exit count 2 of 81 occupancy
     p = hs.log_transitions.detach().exp()[0]
     torch.testing.assert_close(p, torch.tensor([79 / 81, 2 / 81], dtype=D64))
