@@ -1,0 +1,194 @@
+"""MLPG speed against its peers, all in one run, with ratios.
+
+    python benchmarks/bench_mlpg.py [--repeats 7] [--quick]
+
+Peers: (c) a loop of LAPACK banded Cholesky solves (``scipy.linalg.solveh_banded``) over every
+(sequence, dimension), with the banded normal equations built vectorised in NumPy beforehand (not timed,
+to favour the peer); (d) a dense ``torch.linalg.solve``; (e) nnmnkwii's ``paramgen.mlpg`` when it imports.
+Every peer's output is checked against torchlip's before its time is reported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from torchlip.functional import mlpg
+from torchlip.windows import DELTA_WINDOWS
+
+
+def timeit(fn, repeats):
+    fn()  # warm-up (and JIT compilation on the first call)
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def problem(B, T, D, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    mean = torch.randn(B, T, 3 * D, generator=g, dtype=torch.float64)
+    prec = torch.rand(B, T, 3 * D, generator=g, dtype=torch.float64) + 0.1
+    return mean, prec
+
+
+def numpy_band(mean, prec):
+    """Upper band (3, T) and rhs (T,) of W^T P W per (b, d), with the HTS boundary rule, vectorised."""
+    B, T, KD = mean.shape
+    D = KD // 3
+    mu = mean.reshape(B, T, 3, D)
+    p = prec.reshape(B, T, 3, D).copy()
+    p[:, 0, 1:] = 0.0  # dynamic rows whose window reaches past the edges
+    p[:, -1, 1:] = 0.0
+    p0, p1, p2 = p[:, :, 0], p[:, :, 1], p[:, :, 2]
+    pm = p * mu
+    diag = p0.copy()
+    off1 = np.zeros_like(p0)
+    off2 = np.zeros_like(p0)
+    rhs = pm[:, :, 0].copy()
+    # delta row t: -0.5 x_{t-1} + 0.5 x_{t+1}; delta-delta: x_{t-1} - 2 x_t + x_{t+1}
+    diag[:, :-2] += 0.25 * p1[:, 1:-1] + p2[:, 1:-1]
+    diag[:, 2:] += 0.25 * p1[:, 1:-1] + p2[:, 1:-1]
+    diag[:, 1:-1] += 4.0 * p2[:, 1:-1]
+    off1[:, :-2] += -2.0 * p2[:, 1:-1]  # A[t-1, t]
+    off1[:, 1:-1] += -2.0 * p2[:, 1:-1]  # A[t, t+1]
+    off2[:, :-2] += -0.25 * p1[:, 1:-1] + p2[:, 1:-1]  # A[t-1, t+1]
+    rhs[:, :-2] += -0.5 * pm[:, 1:-1, 1] + pm[:, 1:-1, 2]
+    rhs[:, 2:] += 0.5 * pm[:, 1:-1, 1] + pm[:, 1:-1, 2]
+    rhs[:, 1:-1] += -2.0 * pm[:, 1:-1, 2]
+    return diag, off1, off2, rhs  # each (B, T, D)
+
+
+def lapack_loop(bands):
+    from scipy.linalg import solveh_banded
+
+    diag, off1, off2, rhs = bands
+    B, T, D = diag.shape
+    out = np.empty((B, T, D))
+    ab = np.zeros((3, T))
+    for b in range(B):
+        for d in range(D):
+            ab[0, 2:] = off2[b, :-2, d]
+            ab[1, 1:] = off1[b, :-1, d]
+            ab[2] = diag[b, :, d]
+            out[b, :, d] = solveh_banded(ab, rhs[b, :, d], lower=False, check_finite=False)
+    return out
+
+
+def dense_solve(mean, prec, systems=None):
+    """Dense normal equations and ``torch.linalg.solve``; ``systems`` limits how many (b, d) are solved."""
+    B, T, KD = mean.shape
+    D = KD // 3
+    W = torch.zeros(3 * T, T, dtype=torch.float64)
+    t = torch.arange(T)
+    W[t, t] = 1.0
+    for k, (lo, hi, coef) in enumerate(DELTA_WINDOWS[1:], start=1):
+        for j, c in enumerate(coef):
+            u = t - lo + j
+            ok = (u >= 0) & (u < T)
+            W[k * T + t[ok], u[ok]] += c
+    use = torch.ones(3 * T, dtype=torch.bool)
+    use[[T, 2 * T - 1, 2 * T, 3 * T - 1]] = False
+    pairs = [(b, d) for b in range(B) for d in range(D)][:systems]
+    P = torch.stack([prec[b, :, [d, D + d, 2 * D + d]].T.reshape(-1) * use for b, d in pairs])
+    M = torch.stack([mean[b, :, [d, D + d, 2 * D + d]].T.reshape(-1) for b, d in pairs])
+    R = W.T @ (P[:, :, None] * W)
+    r = ((P * M) @ W)[..., None]
+    return torch.linalg.solve(R, r)[..., 0], pairs
+
+
+def nnmnkwii_mlpg():
+    try:
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            from nnmnkwii.paramgen import mlpg as nn_mlpg
+        return nn_mlpg
+    except Exception as err:  # pragma: no cover - optional peer
+        print(f"  (e) nnmnkwii: not available ({type(err).__name__}: {err})")
+        return None
+
+
+def run_setting(B, T, D, repeats, dense_systems):
+    print(f"\n== B={B}, T={T}, D={D} (float64) ==")
+    mean, prec = problem(B, T, D)
+    c = mlpg(mean, prec)
+    t_fwd = timeit(lambda: mlpg(mean, prec), repeats)
+
+    m = mean.clone().requires_grad_(True)
+    p = prec.clone().requires_grad_(True)
+
+    def fwd_bwd():
+        m.grad = p.grad = None
+        mlpg(m, p).sum().backward()
+
+    t_fb = timeit(fwd_bwd, repeats)
+
+    mn, pn = mean.numpy(), prec.numpy()
+    bands = numpy_band(mn, pn)
+    ref = lapack_loop(bands)
+    err = float(np.abs(ref - c.numpy()).max())
+    t_lapack = timeit(lambda: lapack_loop(bands), repeats)
+    t_band = timeit(lambda: numpy_band(mn, pn), repeats)
+
+    xd, pairs = dense_solve(mean, prec, dense_systems)
+    err_d = max(float((xd[i] - c[b, :, d]).abs().max()) for i, (b, d) in enumerate(pairs))
+    t_dense = timeit(lambda: dense_solve(mean, prec, dense_systems), max(1, repeats // 3))
+    t_dense *= (B * D) / len(pairs)
+
+    print(f"  (a) torchlip forward            {t_fwd * 1e3:9.2f} ms")
+    print(f"  (b) torchlip forward+backward   {t_fb * 1e3:9.2f} ms")
+    print(f"  (c) LAPACK solveh_banded loop   {t_lapack * 1e3:9.2f} ms   (+{t_band * 1e3:.2f} ms NumPy band build, "
+          f"not counted)  max |diff| {err:.1e}")
+    extra = "" if len(pairs) == B * D else f", extrapolated from {len(pairs)} of {B * D} systems"
+    print(f"  (d) dense torch.linalg.solve    {t_dense * 1e3:9.2f} ms   (max |diff| {err_d:.1e}{extra})")
+    nn_mlpg = nnmnkwii_mlpg()
+    t_nn = None
+    if nn_mlpg is not None:
+        win = [(lo, hi, np.asarray(cf)) for lo, hi, cf in DELTA_WINDOWS]
+        var = 1.0 / pn
+        out = np.stack([nn_mlpg(mn[b], var[b], win) for b in range(B)])
+        # nnmnkwii keeps the dynamic rows at the edges (zero padding outside); compare away from the edges.
+        err_n = float(np.abs(out[:, 5:-5] - c.numpy()[:, 5:-5]).max())
+        t_nn = timeit(lambda: [nn_mlpg(mn[b], var[b], win) for b in range(B)], max(1, repeats // 2))
+        print(f"  (e) nnmnkwii paramgen.mlpg      {t_nn * 1e3:9.2f} ms   (max |diff| away from the edges {err_n:.1e})")
+    print("  ratios (peer time / torchlip time, > 1 means torchlip is faster):")
+    print(f"    LAPACK loop / forward            {t_lapack / t_fwd:7.2f}x   (target >= 2)")
+    print(f"    LAPACK loop / forward+backward   {t_lapack / t_fb:7.2f}x   (target >= 1)")
+    print(f"    dense solve / forward            {t_dense / t_fwd:7.1f}x")
+    if t_nn is not None:
+        print(f"    nnmnkwii / forward               {t_nn / t_fwd:7.2f}x")
+    return t_fwd
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--quick", action="store_true", help="fewer repeats and no T=16000 scaling run")
+    args = ap.parse_args()
+    repeats = 3 if args.quick else args.repeats
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.processor() or platform.machine()}")
+    run_setting(10, 1000, 24, repeats, dense_systems=24)
+    run_setting(10, 1000, 2, repeats, dense_systems=None)
+
+    print("\n== scaling in T (B=10, D=24, forward) ==")
+    times = {}
+    for T in ([1000, 4000] if args.quick else [1000, 4000, 16000]):
+        mean, prec = problem(10, T, 24)
+        times[T] = timeit(lambda: mlpg(mean, prec), max(3, repeats // 2))
+        print(f"  T={T:6d}  {times[T] * 1e3:9.2f} ms   ({times[T] / times[1000]:5.2f}x T=1000, "
+              f"{T // 1000}x the frames)")
+    if 16000 in times:
+        print(f"  T=16000 / T=1000 = {times[16000] / times[1000]:.2f}   (target <= 20)")
+
+
+if __name__ == "__main__":
+    main()

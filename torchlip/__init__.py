@@ -1,0 +1,18 @@
+"""torchlip: speech-driven lip motion with multi-stream trajectory HMMs in PyTorch.
+
+Layout: :mod:`torchlip.functional` holds pure tensor functions (MLPG, HMM recursions, ...);
+the modules here hold parameters and configuration and call them.
+"""
+
+from torchlip import functional
+from torchlip.windows import DELTA_WINDOWS, Window
+from torchlip.mlpg import MLPG, MLPGWithGV
+
+__version__ = "0.1.0"
+
+__all__ = ["functional", "DELTA_WINDOWS", "Window", "MLPG", "MLPGWithGV", "__version__"]
+
+from torchlip import hmm
+from torchlip.hmm import GaussianMixturePool, HMMSet, MSDPool, MultiStreamHMM
+
+__all__ += ["hmm", "GaussianMixturePool", "HMMSet", "MSDPool", "MultiStreamHMM"]

@@ -1,0 +1,46 @@
+"""Pure tensor functions: the maths of torchlip, with shapes and equations in each docstring.
+
+Modules in :mod:`torchlip` hold configuration and parameters and call these functions.
+"""
+
+from torchlip.windows import DELTA_WINDOWS, Window, apply_windows
+from torchlip.functional.mlpg import (
+    global_variance,
+    mlpg,
+    mlpg_em,
+    mlpg_gv,
+    mlpg_variance,
+    trajectory_log_likelihood,
+)
+
+__all__ = [
+    "DELTA_WINDOWS",
+    "Window",
+    "apply_windows",
+    "mlpg",
+    "mlpg_em",
+    "mlpg_gv",
+    "mlpg_variance",
+    "global_variance",
+    "trajectory_log_likelihood",
+]
+
+from torchlip.functional.hmm import (
+    ForwardBackward,
+    Viterbi,
+    diag_gmm_log_likelihood,
+    forward_backward,
+    log_partition,
+    msd_log_likelihood,
+    viterbi,
+)
+
+__all__ += [
+    "ForwardBackward",
+    "Viterbi",
+    "diag_gmm_log_likelihood",
+    "forward_backward",
+    "log_partition",
+    "msd_log_likelihood",
+    "viterbi",
+]

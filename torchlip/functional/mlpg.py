@@ -1,0 +1,701 @@
+r"""Maximum-likelihood parameter generation (MLPG; Tokuda et al. 2000), differentiable and batched.
+
+Given per-frame Gaussian statistics of static and dynamic features, ``o = W c`` with ``o_t = [c_t, Δc_t, Δ²c_t]``,
+the most likely static trajectory is (the seed paper's eq. 9-11)
+
+.. math::  c^* = \arg\max_c \mathcal N(Wc;\ \mu, P^{-1}) = (W^\top P W)^{-1} W^\top P \mu
+
+for every batch element and feature dimension independently (diagonal precisions ``P``). ``W^T P W`` is
+symmetric, positive definite and banded, with half-bandwidth ``p = max_k (left_k + right_k)`` (2 for the
+seed's windows), so it is factored once by :class:`~torchlip.functional.banded.BandedSPD` in ``O(T p^2)``.
+
+Layout conventions (HTS / nnmnkwii):
+
+* ``mean``, ``precision``: ``(B, T, K*D)`` (or unbatched ``(T, K*D)``), features ordered
+  ``[static D | Δ D | Δ² D]`` for ``K`` windows; ``precision`` may be anything that broadcasts to that
+  shape, e.g. a global ``(K*D,)`` vector. Precision ``0`` means "no information".
+* windows: ``(left, right, coefficients)`` triples (:mod:`torchlip.windows`); the default
+  :data:`~torchlip.windows.DELTA_WINDOWS` are the seed's ``[1]``, ``[-0.5, 0, 0.5]``, ``[1, -2, 1]``
+  (the paper prints ``+2 x_t`` in the last one: a typo).
+* ``lengths (B,)``: ragged batches; frames ``t >= lengths[b]`` have no influence and come out as zeros.
+* ``mask (B, T)`` or ``(B, T, D)``, boolean: frames that exist (e.g. voiced frames of an MSD stream).
+
+Boundary and MSD rule (as in HTS): a window row at frame ``t`` whose support ``t-left .. t+right`` reaches
+outside the sequence or touches an excluded frame gets zero precision. Excluded frames are therefore cut out
+completely, each voiced region is generated on its own, and excluded frames return ``0``. Values of ``mean``
+and ``precision`` in rows that are not used are ignored (they may be NaN).
+
+Everything is computed in float64 internally and returned in the input dtype.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+
+from torchlip.functional.banded import BandedSPD, SingularSystemError
+from torchlip.windows import DELTA_WINDOWS, as_windows
+
+__all__ = ["mlpg", "mlpg_variance", "trajectory_log_likelihood", "mlpg_em", "mlpg_gv", "global_variance"]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Input handling
+
+
+def _check_tensor(x, name: str) -> torch.Tensor:
+    if not isinstance(x, torch.Tensor):
+        x = torch.as_tensor(x)
+    if not (x.is_floating_point()):
+        raise ValueError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
+    return x
+
+
+class _Inputs:
+    """Validated, batched views: ``mean``/``precision`` ``(B, T, K, D)`` and ``valid (B, T, D)``."""
+
+    def __init__(self, mean, precision, windows, lengths, mask, mean_name="mean", precision_name="precision",
+                 engine: str | None = None):
+        if engine not in (None, "sweep", "cr"):
+            raise ValueError(f"engine: expected None, 'sweep' or 'cr', got {engine!r}")
+        self.engine = engine
+        mean = _check_tensor(mean, mean_name)
+        precision = _check_tensor(precision, precision_name)
+        self.windows = as_windows(windows)
+        K = len(self.windows)
+        if mean.dim() not in (2, 3):
+            raise ValueError(f"{mean_name}: expected (B, T, K*D) or (T, K*D), got shape {tuple(mean.shape)}")
+        self.unbatched = mean.dim() == 2
+        if self.unbatched:
+            mean = mean.unsqueeze(0)
+            if precision.dim() == 3:
+                raise ValueError(
+                    f"{precision_name}: shape {tuple(precision.shape)} has a batch dimension but {mean_name} "
+                    f"{tuple(mean.shape[1:])} has none"
+                )
+        B, T, KD = mean.shape
+        if KD % K:
+            raise ValueError(f"{mean_name}: last dimension {KD} is not a multiple of the {K} windows")
+        D = KD // K
+        if T == 0:
+            raise ValueError(f"{mean_name}: zero frames")
+        try:
+            precision = precision.expand(B, T, KD) if precision.dim() <= 3 else None
+        except RuntimeError:
+            precision = None
+        if precision is None:
+            raise ValueError(
+                f"{precision_name}: cannot broadcast to the shape of {mean_name} {(B, T, KD)}; use (B, T, K*D), "
+                f"(T, K*D) or a global (K*D,)"
+            )
+        dtype = torch.promote_types(mean.dtype, precision.dtype)
+        self.dtype = dtype
+        self.B, self.T, self.K, self.D = B, T, K, D
+        self.mean = mean.to(dtype).reshape(B, T, K, D)
+        self.precision = precision.to(dtype).reshape(B, T, K, D)
+
+        valid = torch.ones(B, T, D, dtype=torch.bool, device=mean.device)
+        if lengths is not None:
+            lengths = torch.as_tensor(lengths, device=mean.device)
+            if lengths.dim() != 1 or lengths.shape[0] != B:
+                raise ValueError(f"lengths: expected shape ({B},), got {tuple(lengths.shape)}")
+            if lengths.is_floating_point() or lengths.is_complex():
+                raise ValueError("lengths: expected integers")
+            if bool(((lengths < 0) | (lengths > T)).any()):
+                raise ValueError(f"lengths: values must lie in [0, {T}], got {lengths.tolist()}")
+            valid &= (torch.arange(T, device=mean.device)[None, :] < lengths[:, None])[..., None]
+        if mask is not None:
+            mask = torch.as_tensor(mask, device=mean.device)
+            if mask.dtype != torch.bool:
+                raise ValueError(f"mask: expected a boolean tensor, got dtype {mask.dtype}")
+            if self.unbatched:
+                mask = mask.unsqueeze(0)
+            if mask.dim() == 2:
+                mask = mask.unsqueeze(-1)
+            if mask.dim() != 3 or mask.shape[0] != B or mask.shape[1] != T or mask.shape[2] not in (1, D):
+                raise ValueError(f"mask: expected (B, T) or (B, T, D) = ({B}, {T}[, {D}]), got {tuple(mask.shape)}")
+            valid &= mask
+        self.valid = valid
+
+
+class _System:
+    """The normal equations ``R c = r``, ``R = W^T P W``, ``r = W^T P mu``, of ``B x D`` sequences.
+
+    Everything stays in the natural layout: ``(B, T, K, D)`` rows, ``(B, T, D)`` frames, and the band of
+    ``R`` as ``(B, T, p+1, D)``; float64, on the input's device. On CPU one compiled kernel assembles,
+    factors and solves; elsewhere the tensor expressions below assemble and cyclic reduction solves (the
+    same equations; the tests check the two engines against each other and against dense solves).
+    """
+
+    def __init__(self, inp: _Inputs, check_finite: bool = True, mean_name="mean", precision_name="precision",
+                 engine: str | None = None):
+        B, T, K, D = inp.B, inp.T, inp.K, inp.D
+        dev = inp.mean.device
+        f64 = torch.float64
+        self.inp = inp
+        self.B, self.T, self.K, self.D = B, T, K, D
+        windows = inp.windows
+        h = max(max(w.left, w.right) for w in windows)
+        self.h = h
+        J = 2 * h + 1
+        coef = torch.zeros(K, J, dtype=f64, device=dev)
+        for k, w in enumerate(windows):
+            coef[k, h - w.left : h + w.right + 1] = torch.tensor(w.coefficients, dtype=f64)
+        self.coef = coef  # coef[k, h + s] = w_k[s]
+        self.p = max(w.left + w.right for w in windows)
+        engine = engine if engine is not None else inp.engine
+        self.engine = engine if engine is not None else ("sweep" if dev.type == "cpu" else "cr")
+        if self.engine == "sweep" and dev.type != "cpu":
+            raise ValueError(f"engine: 'sweep' runs on CPU tensors only, got device {dev}")
+        self.valid = inp.valid  # (B, T, D)
+        self.mean = inp.mean.detach().to(f64).contiguous()  # (B, T, K, D)
+        self.precision = inp.precision.detach().to(f64).contiguous()
+        self._fac = self._c = self._pe = self._mu = None
+        w_ = self.p + 1
+
+        if self.engine == "sweep":
+            from torchlip.functional import _ldl_sweep
+
+            self.left = torch.tensor([w.left for w in windows], dtype=torch.int64)
+            self.right = torch.tensor([w.right for w in windows], dtype=torch.int64)
+            band = torch.empty(B, T, w_, D, dtype=f64)
+            lower = torch.empty(B, T, w_, D, dtype=f64)
+            rhs = torch.empty(B, T, D, dtype=f64)
+            diag = torch.empty(B, T, D, dtype=f64)
+            c = torch.empty(B, T, D, dtype=f64)
+            ok = torch.empty(B, T, K, D, dtype=torch.bool)
+            status = torch.zeros(B, dtype=torch.int64)
+            rel = torch.empty(B, D, dtype=f64)
+            _ldl_sweep.mlpg_forward(
+                self.mean.numpy(), self.precision.numpy(), self.valid.contiguous().numpy(), coef.numpy(),
+                self.left.numpy(), self.right.numpy(), band.numpy(), rhs.numpy(), ok.numpy(), status.numpy(),
+                lower.numpy(), diag.numpy(), rel.numpy(), c.numpy(),
+            )
+            self.ok, self.band, self.rhs = ok, band, rhs
+            flags = int(status.max()) if check_finite and B else 0
+            if flags & 1:
+                raise ValueError(f"{precision_name}: contains NaN or Inf")
+            if flags & 2:
+                raise ValueError(f"{precision_name}: must be non-negative")
+            if flags & 4:
+                raise ValueError(f"{mean_name}: contains NaN or Inf")
+            self._fac = BandedSPD.from_ldl(lower, diag, rel)
+            self._c = c
+            return
+
+        vp = torch.nn.functional.pad(self.valid, (0, 0, h, h)).unfold(1, J, 1)  # (B, T, D, J): valid[t+j-h]
+        self.ok = torch.stack([vp[..., h - w.left : h + w.right + 1].all(-1) for w in windows], dim=2)
+        if check_finite:
+            zero = torch.zeros((), dtype=f64, device=dev)
+            p_used = torch.where(self.ok, self.precision, zero)
+            if not bool(torch.isfinite(p_used).all()):
+                raise ValueError(f"{precision_name}: contains NaN or Inf")
+            if bool((p_used < 0).any()):
+                raise ValueError(f"{precision_name}: must be non-negative")
+            if not bool(torch.isfinite(torch.where(self.ok, self.mean, zero)).all()):
+                raise ValueError(f"{mean_name}: contains NaN or Inf")
+        # R[u, u+o] = sum_k sum_s w_k[s] w_k[s+o] pe_k[u-s]   (pair[k, j, o] with s = h - j)
+        pair = torch.zeros(K, J, w_, dtype=f64, device=dev)
+        for o in range(w_):
+            for j in range(J):
+                s = h - j
+                if h + s + o < J:
+                    pair[:, j, o] = coef[:, h + s] * coef[:, h + s + o]
+        unf = torch.nn.functional.pad(self.pe, (0, 0, 0, 0, h, h)).unfold(1, J, 1)  # (B, T, K, D, J)
+        band = torch.einsum("btkdj,kjo->btod", unf, pair)
+        # Frames that do not exist become identity rows: they decouple and solve to zero.
+        band[:, :, 0] += (~self.valid).to(f64)
+        self.band = band
+        self.rhs = self.WT(self.pe * self.mu)
+
+    @property
+    def pe(self) -> torch.Tensor:
+        """Effective precision ``(B, T, K, D)``: zero on rows cut by the boundary/MSD rule."""
+        if self._pe is None:
+            self._pe = torch.where(self.ok, self.precision, 0.0)
+        return self._pe
+
+    @property
+    def mu(self) -> torch.Tensor:
+        """Means ``(B, T, K, D)``, zero on unused rows."""
+        if self._mu is None:
+            self._mu = torch.where(self.ok, self.mean, 0.0)
+        return self._mu
+
+    def W(self, x: torch.Tensor) -> torch.Tensor:
+        """``(W x)_k[t] = sum_s w_k[s] x[t+s]``: ``(B, T, D) -> (B, T, K, D)``, zero outside the sequence."""
+        unf = torch.nn.functional.pad(x, (0, 0, self.h, self.h)).unfold(1, 2 * self.h + 1, 1)
+        return torch.einsum("btdj,kj->btkd", unf, self.coef)
+
+    def WT(self, y: torch.Tensor) -> torch.Tensor:
+        """``(W^T y)[u] = sum_k sum_s w_k[s] y_k[u-s]``: ``(B, T, K, D) -> (B, T, D)``."""
+        unf = torch.nn.functional.pad(y, (0, 0, 0, 0, self.h, self.h)).unfold(1, 2 * self.h + 1, 1)
+        return torch.einsum("btkdj,kj->btd", unf, self.coef.flip(-1))
+
+    def factor(self, name: str = "precision") -> BandedSPD:
+        """The checked factor of ``R`` (raises :class:`SingularSystemError` naming the sequence)."""
+        fac = self._fac if self._fac is not None else BandedSPD(self.band, engine=self.engine)
+        try:
+            fac.check(name=name)
+        except SingularSystemError as err:
+            b, d = (int(v) for v in err.systems[0])
+            raise SingularSystemError(
+                f"{name}: the system W^T P W is singular for batch element {b}, dimension {d} "
+                f"({err.systems.shape[0]} sequence(s) in all): some existing frame has no usable information "
+                f"(e.g. zero static precision, with the dynamic rows cut by the boundary rule)",
+                err.systems,
+            ) from None
+        self.fac = fac
+        self._fac = fac
+        return fac
+
+    def solution(self) -> torch.Tensor:
+        """``c̄ = R^{-1} r``, ``(B, T, D)`` float64."""
+        fac = self.factor()
+        if self._c is None:
+            self._c = fac.solve(self.rhs)
+        return self._c
+
+    def quad(self, c: torch.Tensor) -> torch.Tensor:
+        """``(W c - mu)^T P (W c - mu)`` per sequence, ``(B, D)``."""
+        e = self.W(c) - self.mu
+        return (self.pe * e * e).sum((1, 2))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# MLPG
+
+
+class _MLPGFunction(torch.autograd.Function):
+    """``c = R^{-1} r``; backward with one more banded solve on the stored factor:
+
+    with ``lam = R^{-1} dL/dc``:  ``dL/dmu_k[t] = p_k[t] (W_k lam)[t]``,
+    ``dL/dp_k[t] = (W_k lam)[t] (mu_k[t] - (W_k c)[t])`` (zero for rows cut by the boundary/MSD rule).
+    """
+
+    @staticmethod
+    def forward(ctx, mean, precision, inp):
+        sys_ = _System(inp)
+        ctx.sys = sys_
+        return sys_.solution().to(inp.dtype)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_c):
+        sys_ = ctx.sys
+        dt = grad_c.dtype
+        g = (grad_c.to(torch.float64) * sys_.valid).contiguous()
+        c = sys_.solution()
+        if sys_.engine == "sweep":
+            from torchlip.functional import _ldl_sweep
+
+            gm = torch.empty_like(sys_.mean)
+            gp = torch.empty_like(sys_.mean)
+            _ldl_sweep.mlpg_gradients(
+                sys_.mean.numpy(), sys_.ok.numpy(), sys_.precision.numpy(), sys_.coef.numpy(), sys_.left.numpy(),
+                sys_.right.numpy(), sys_.fac._lower.numpy(), sys_.fac._diag.numpy(), c.numpy(), g.numpy(),
+                gm.numpy(), gp.numpy(),
+            )
+            return gm.flatten(-2).to(dt), gp.flatten(-2).to(dt), None
+        wl = sys_.W(sys_.fac.solve(g))
+        grad_mean = (sys_.pe * wl).flatten(-2).to(dt) if ctx.needs_input_grad[0] else None
+        grad_prec = None
+        if ctx.needs_input_grad[1]:
+            grad_prec = (wl * (sys_.mu - sys_.W(c)) * sys_.ok).flatten(-2).to(dt)
+        return grad_mean, grad_prec, None
+
+
+def _finish(x: torch.Tensor, inp: _Inputs) -> torch.Tensor:
+    return x.squeeze(0) if inp.unbatched else x
+
+
+def mlpg(
+    mean: torch.Tensor,
+    precision: torch.Tensor,
+    windows: Sequence = DELTA_WINDOWS,
+    lengths: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
+    engine: str | None = None,
+) -> torch.Tensor:
+    r"""Maximum-likelihood trajectory ``c* = (W^T P W)^{-1} W^T P mu`` (see the module docstring).
+
+    Args:
+        mean: ``(B, T, K*D)`` or ``(T, K*D)``, ``[static | Δ | Δ² ...]`` means.
+        precision: inverse variances, broadcastable to ``mean`` (per frame ``(B, T, K*D)`` or global ``(K*D,)``).
+        windows: ``K`` windows ``(left, right, coefficients)``.
+        lengths: optional ``(B,)`` valid lengths.
+        mask: optional boolean ``(B, T)`` / ``(B, T, D)``: frames that exist (MSD voiced frames).
+        engine: banded solver, ``None`` (compiled sweep on CPU, cyclic reduction elsewhere), ``"sweep"``
+            or ``"cr"`` (see :class:`~torchlip.functional.banded.BandedSPD`).
+
+    Returns:
+        ``(B, T, D)`` (or ``(T, D)``) static trajectory, zero at frames that do not exist.
+        Differentiable with respect to ``mean`` and ``precision``.
+
+    Raises:
+        ValueError: bad shapes, NaN/Inf or negative precision in used rows, bad ``lengths``/``mask``, or a
+            singular system (:class:`~torchlip.functional.banded.SingularSystemError`).
+
+    Example:
+        >>> import torch
+        >>> mean = torch.zeros(5, 3); mean[:, 0] = torch.tensor([0., 1., 0., 1., 0.])
+        >>> c = mlpg(mean, torch.ones(3))            # smoothed by the Δ, Δ² = 0 constraints
+        >>> bool((c.squeeze(-1)[1] < 1.0) and (c.squeeze(-1)[1] > 0.0))
+        True
+    """
+    inp = _Inputs(mean, precision, windows, lengths, mask, engine=engine)
+    out = _MLPGFunction.apply(inp.mean.flatten(-2), inp.precision.flatten(-2), inp)
+    return _finish(out, inp)
+
+
+@torch.no_grad()
+def mlpg_variance(
+    precision: torch.Tensor,
+    windows: Sequence = DELTA_WINDOWS,
+    lengths: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
+    engine: str | None = None,
+) -> torch.Tensor:
+    r"""Posterior variance of the trajectory, ``diag((W^T P W)^{-1})``: ``(B, T, K*D) -> (B, T, D)``.
+
+    This is the per-frame uncertainty of the MLPG output under the trajectory model (zero at frames that do
+    not exist); ``precision`` must be a full-shape tensor (the mean is not needed).
+    """
+    precision = _check_tensor(precision, "precision")
+    inp = _Inputs(torch.zeros_like(precision), precision, windows, lengths, mask, engine=engine)
+    sys_ = _System(inp)
+    var = sys_.factor().inverse_band()[:, :, 0] * sys_.valid
+    return _finish(var.to(inp.dtype), inp)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Trajectory-HMM likelihood
+
+
+class _TrajectoryLLFunction(torch.autograd.Function):
+    r"""``log N(c; c̄, R^{-1})`` per batch element, with closed-form gradients (envelope theorem):
+
+    ``dLL/dc = -W^T P (W c - mu)``, ``dLL/dmu = P W (c - c̄)``,
+    ``dLL/dp_k[t] = -1/2 [(W_k c - mu_k)^2 - (W_k c̄ - mu_k)^2][t] + 1/2 (W_k R^{-1} W_k^T)[t, t]``;
+    the last term needs only the band of ``R^{-1}`` (selected inversion of the same factor).
+    """
+
+    @staticmethod
+    def forward(ctx, c, mean, precision, inp):
+        sys_ = _System(inp)
+        cbar = sys_.solution()
+        cn = c.detach().to(torch.float64) * sys_.valid
+        q = sys_.quad(cn) - sys_.quad(cbar)
+        n_valid = sys_.valid.sum(1).to(torch.float64)
+        ll = -0.5 * q + 0.5 * sys_.fac.logdet() - 0.5 * n_valid * _LOG_2PI  # (B, D)
+        ctx.sys, ctx.c, ctx.cbar = sys_, cn, cbar
+        return ll.sum(-1).to(inp.dtype)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_ll):
+        sys_, c, cbar = ctx.sys, ctx.c, ctx.cbar
+        g = grad_ll.to(torch.float64)[:, None, None, None]  # (B, 1, 1, 1)
+        dt = grad_ll.dtype
+        wc, wcb = sys_.W(c), sys_.W(cbar)
+        grad_c = grad_mean = grad_prec = None
+        if ctx.needs_input_grad[0]:
+            gc = -sys_.WT(sys_.pe * (wc - sys_.mu)) * sys_.valid
+            grad_c = (gc * g[..., 0]).to(dt)
+        if ctx.needs_input_grad[1]:
+            grad_mean = (sys_.pe * (wc - wcb) * g).flatten(-2).to(dt)
+        if ctx.needs_input_grad[2]:
+            wsw = _diag_w_s_wt(sys_, sys_.fac.inverse_band())
+            gp = (-0.5 * ((wc - sys_.mu) ** 2 - (wcb - sys_.mu) ** 2) + 0.5 * wsw) * sys_.ok
+            grad_prec = (gp * g).flatten(-2).to(dt)
+        return grad_c, grad_mean, grad_prec, None
+
+
+def _diag_w_s_wt(sys_: _System, s_band: torch.Tensor) -> torch.Tensor:
+    """``(W_k S W_k^T)[t, t] = sum_{s1, s2} w_k[s1] w_k[s2] S[t+s1, t+s2]`` from the band of ``S``.
+
+    ``s_band (B, T, p+1, D)`` with ``s_band[b, u, o, d] = S[u, u+o]`` -> ``(B, T, K, D)``.
+    """
+    h = sys_.h
+    J = 2 * h + 1
+    w_ = s_band.shape[2]
+    # S[t + s1, t + s1 + o] for every shift s1 = j - h and offset o, zero outside the sequence.
+    shifted = torch.nn.functional.pad(s_band, (0, 0, 0, 0, h, h)).unfold(1, J, 1)  # (B, T, w, D, J)
+    coef = sys_.coef
+    pair = torch.zeros(sys_.K, J, w_, dtype=torch.float64, device=coef.device)
+    for j in range(J):
+        for o in range(w_):
+            if j + o < J:
+                pair[:, j, o] = coef[:, j] * coef[:, j + o] * (1.0 if o == 0 else 2.0)
+    return torch.einsum("btodj,kjo->btkd", shifted, pair)
+
+
+def trajectory_log_likelihood(
+    c: torch.Tensor,
+    mean: torch.Tensor,
+    precision: torch.Tensor,
+    windows: Sequence = DELTA_WINDOWS,
+    lengths: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
+    engine: str | None = None,
+) -> torch.Tensor:
+    r"""Trajectory-HMM log-likelihood (Zen, Tokuda & Kitamura 2007) of static trajectories ``c``.
+
+    The static features are modelled as ``c ~ N(c̄, R^{-1})`` with ``R = W^T P W``, ``c̄ = R^{-1} W^T P mu``:
+
+    .. math:: \log p(c) = -\tfrac12 (c - \bar c)^\top R (c - \bar c) + \tfrac12 \log\det R - \tfrac{N}{2}\log 2\pi
+
+    i.e. ``log N(Wc; mu, P^{-1})`` renormalised over ``c`` (a proper density in ``c``). ``log det R`` comes from
+    the same banded factor as MLPG. Summed over the existing frames and dimensions of each sequence.
+
+    Args:
+        c: ``(B, T, D)`` (or ``(T, D)``) trajectories.
+        mean, precision, windows, lengths, mask, engine: as for :func:`mlpg`.
+
+    Returns:
+        ``(B,)`` (or scalar) log-likelihoods; differentiable w.r.t. ``c``, ``mean`` and ``precision``.
+    """
+    inp = _Inputs(mean, precision, windows, lengths, mask, engine=engine)
+    c = _check_tensor(c, "c")
+    if inp.unbatched:
+        c = c.unsqueeze(0)
+    if tuple(c.shape) != (inp.B, inp.T, inp.D):
+        raise ValueError(f"c: expected shape {(inp.B, inp.T, inp.D)}, got {tuple(c.shape)}")
+    if not bool(torch.isfinite(c[inp.valid]).all()):
+        raise ValueError("c: contains NaN or Inf")
+    out = _TrajectoryLLFunction.apply(c.to(inp.dtype), inp.mean.flatten(-2), inp.precision.flatten(-2), inp)
+    return out.squeeze(0) if inp.unbatched else out
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Mixtures: EM over component posteriors (Tokuda et al. 2000, case 3)
+
+
+def _mixture_frame_loglik(sys_o: torch.Tensor, means, precs, ok, log_w):
+    """``log w_m + log N(o_t; mu_m, P_m^{-1})`` over the used rows: ``(B, T, M)``.
+
+    ``sys_o``: ``(B, T, K, D)`` observation ``W c``; ``means``/``precs``: ``(B, T, M, K, D)``; ``ok``:
+    ``(B, T, K, D)`` rows used. Rows with zero precision contribute nothing.
+    """
+    use = ok.unsqueeze(2) & (precs > 0)
+    e = sys_o.unsqueeze(2) - means
+    safe_p = torch.where(use, precs, torch.ones_like(precs))
+    term = torch.where(use, safe_p.log() - _LOG_2PI - safe_p * e * e, torch.zeros_like(precs))
+    return log_w + 0.5 * term.sum((-1, -2))
+
+
+@torch.no_grad()
+def mlpg_em(
+    log_weights: torch.Tensor,
+    means: torch.Tensor,
+    precisions: torch.Tensor,
+    windows: Sequence = DELTA_WINDOWS,
+    lengths: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
+    max_iterations: int = 50,
+    tolerance: float = 1e-8,
+    init: str = "weights",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""MLPG for Gaussian-mixture outputs by EM (the seed's §5.2; Tokuda et al. 2000).
+
+    Maximises ``L(c) = sum_t log sum_m w_tm N((Wc)_t; mu_tm, P_tm^{-1})`` by alternating
+
+    * E-step: component posteriors ``gamma_tm ∝ w_tm N((Wc)_t; mu_tm, P_tm^{-1})``;
+    * M-step: one MLPG solve with the posterior-weighted statistics
+      ``P̄_t = sum_m gamma_tm P_tm`` and ``P̄_t mū_t = sum_m gamma_tm P_tm mu_tm``.
+
+    Each iteration cannot decrease ``L`` (EM), and it stops when the gain per frame falls below ``tolerance``.
+
+    Args:
+        log_weights: ``(B, T, M)`` log mixture weights per frame (need not be normalised).
+        means, precisions: ``(B, T, M, K*D)``; ``precisions`` may broadcast.
+        windows, lengths, mask: as for :func:`mlpg`.
+        init: ``"weights"`` (start from the prior weights) or ``"max"`` (start from the heaviest component).
+
+    Returns:
+        ``(c (B, T, D), history (I, B))``: the trajectory and ``L`` after every iteration (non-decreasing).
+    """
+    means = _check_tensor(means, "means")
+    log_weights = _check_tensor(log_weights, "log_weights")
+    if means.dim() != 4:
+        raise ValueError(f"means: expected (B, T, M, K*D), got shape {tuple(means.shape)}")
+    B, T, M, KD = means.shape
+    if tuple(log_weights.shape) != (B, T, M):
+        raise ValueError(f"log_weights: expected shape {(B, T, M)}, got {tuple(log_weights.shape)}")
+    if torch.isnan(log_weights).any():
+        raise ValueError("log_weights: contains NaN")
+    try:
+        precisions = _check_tensor(precisions, "precisions").expand(B, T, M, KD)
+    except RuntimeError:
+        raise ValueError(f"precisions: cannot broadcast to {(B, T, M, KD)}") from None
+    if init not in ("weights", "max"):
+        raise ValueError(f"init: expected 'weights' or 'max', got {init!r}")
+    dtype = means.dtype
+    windows = as_windows(windows)
+    K = len(windows)
+    if KD % K:
+        raise ValueError(f"means: last dimension {KD} is not a multiple of the {K} windows")
+    D = KD // K
+    f64 = torch.float64
+    mu = means.to(f64).reshape(B, T, M, K, D)
+    pr = precisions.to(f64).reshape(B, T, M, K, D)
+    lw = log_weights.to(f64)
+    if bool((pr < 0).any()) or not bool(torch.isfinite(pr).all()):
+        raise ValueError("precisions: must be finite and non-negative")
+    if not bool(torch.isfinite(mu).all()):
+        raise ValueError("means: contains NaN or Inf")
+    if init == "weights":
+        gamma = torch.softmax(lw, dim=-1)
+    else:
+        gamma = torch.nn.functional.one_hot(lw.argmax(-1), M).to(f64)
+
+    history = []
+    c = None
+    n_frames = None
+    prev = None
+    for _ in range(max_iterations):
+        g = gamma[..., None, None]
+        p_bar = (g * pr).sum(2)
+        pm = (g * pr * mu).sum(2)
+        mu_bar = torch.where(p_bar > 0, pm / torch.where(p_bar > 0, p_bar, torch.ones_like(p_bar)), 0.0)
+        inp = _Inputs(mu_bar.reshape(B, T, KD), p_bar.reshape(B, T, KD), windows, lengths, mask)
+        sys_ = _System(inp, check_finite=False)
+        cn = sys_.solution()
+        o = sys_.W(cn)
+        ll_tm = _mixture_frame_loglik(o, mu, pr, sys_.ok, lw - torch.logsumexp(lw, -1, keepdim=True))
+        frame_valid = inp.valid.any(-1)  # (B, T)
+        L = (torch.logsumexp(ll_tm, -1) * frame_valid).sum(-1)
+        if n_frames is None:
+            n_frames = frame_valid.sum(-1).clamp_min(1).to(f64)
+        if prev is not None and bool((L < prev).any()):
+            # An EM step never decreases L in exact arithmetic; keep the better trajectory on round-off.
+            cn = torch.where((L < prev)[:, None, None], c, cn)
+            L = torch.maximum(L, prev)
+        c = cn
+        history.append(L)
+        gamma = torch.softmax(ll_tm, dim=-1)
+        if prev is not None and bool((((L - prev) / n_frames) < tolerance).all()):
+            break
+        prev = L
+    return c.to(dtype), torch.stack(history).to(dtype)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Global variance (Toda & Tokuda 2007)
+
+
+def global_variance(c: torch.Tensor, lengths: torch.Tensor | None = None, mask: torch.Tensor | None = None):
+    """Per-sequence variance over time of each dimension, ``v_d = mean_t (c_td - mean_t c_td)^2``.
+
+    ``c (B, T, D) -> (B, D)`` over existing frames (``lengths``/``mask`` as for :func:`mlpg`).
+    """
+    if c.dim() != 3:
+        raise ValueError(f"c: expected (B, T, D), got shape {tuple(c.shape)}")
+    B, T, D = c.shape
+    valid = torch.ones(B, T, D, dtype=torch.bool, device=c.device)
+    if lengths is not None:
+        valid &= (torch.arange(T, device=c.device)[None, :] < torch.as_tensor(lengths)[:, None])[..., None]
+    if mask is not None:
+        valid &= mask if mask.dim() == 3 else mask[..., None]
+    w = valid.to(c.dtype)
+    n = w.sum(1).clamp_min(1)
+    m = (c * w).sum(1) / n
+    return (((c - m[:, None]) ** 2) * w).sum(1) / n
+
+
+@torch.no_grad()
+def mlpg_gv(
+    mean: torch.Tensor,
+    precision: torch.Tensor,
+    gv_mean: torch.Tensor,
+    gv_precision: torch.Tensor,
+    windows: Sequence = DELTA_WINDOWS,
+    lengths: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
+    gv_weight: float = 1.0,
+    iterations: int = 20,
+    step: float = 0.1,
+) -> torch.Tensor:
+    r"""Parameter generation considering global variance (Toda & Tokuda 2007), as in HTS Engine.
+
+    Maximises, per sequence and dimension,
+
+    .. math:: J(c) = \frac{1}{K T} \Big(-\tfrac12 c^\top R c + c^\top r\Big)
+                     - \frac{\omega}{2} \sigma_v^{-2} \big(v(c) - \mu_v\big)^2
+
+    (the first term is ``log N(Wc; mu, P^{-1})`` up to a constant, normalised by the number of rows as HTS
+    does; ``v(c)`` is the :func:`global_variance`), starting from the MLPG solution rescaled to the target
+    variance (``c <- sqrt(mu_v / v) (c - mean c) + mean c``) and taking Newton steps with HTS's diagonal
+    Hessian approximation and adaptive step size (x1.2 on improvement, x0.5 otherwise).
+
+    Args:
+        mean, precision, windows, lengths, mask: as for :func:`mlpg`.
+        gv_mean: ``(D,)`` or ``(B, D)`` target variances ``mu_v``; gv_precision: their precisions ``sigma_v^-2``.
+        gv_weight: ``omega``; ``0`` returns the plain MLPG trajectory.
+        iterations: Newton iterations (HTS Engine uses 5); step: the initial step size.
+
+    Returns:
+        ``(B, T, D)`` trajectory (zero at frames that do not exist). Not differentiable.
+    """
+    inp = _Inputs(mean, precision, windows, lengths, mask)
+    sys_ = _System(inp)
+    c = sys_.solution().clone()  # (B, T, D)
+    B, D = inp.B, inp.D
+    f64 = torch.float64
+    gv_m = _check_tensor(gv_mean, "gv_mean").to(f64)
+    gv_p = _check_tensor(gv_precision, "gv_precision").to(f64)
+    try:
+        gv_m = gv_m.expand(B, D)
+        gv_p = gv_p.expand(B, D)
+    except RuntimeError:
+        raise ValueError(f"gv_mean, gv_precision: expected (D,) or (B, D) with D = {D}") from None
+    if not bool((gv_m > 0).all() & (gv_p >= 0).all() & torch.isfinite(gv_m).all() & torch.isfinite(gv_p).all()):
+        raise ValueError("gv_mean must be positive and gv_precision non-negative, both finite")
+    if gv_weight == 0 or iterations <= 0:
+        return _finish(c.to(inp.dtype), inp)
+    valid = sys_.valid.to(f64)  # (B, T, D)
+    n = valid.sum(1).clamp_min(1.0)  # (B, D)
+    w = (1.0 / (inp.K * n))[:, None]
+    r_diag = sys_.band[:, :, 0]  # (B, T, D)
+    gm, gp = gv_m[:, None], gv_p[:, None]
+
+    def stats(x):
+        m = (x * valid).sum(1) / n
+        v = (((x - m[:, None]) ** 2) * valid).sum(1) / n
+        return m[:, None], v[:, None]  # (B, 1, D)
+
+    # Variance-rescaled start (HTS_PStream_conv_gv).
+    m, v = stats(c)
+    ratio = torch.where(v > 0, torch.sqrt(gm / v.clamp_min(1e-300)), torch.ones_like(v))
+    c = torch.where(sys_.valid, ratio * (c - m) + m, c)
+
+    def objective_and_direction(x):
+        m, v = stats(x)
+        rc = sys_.WT(sys_.pe * sys_.W(x))
+        hmm = (w * (sys_.rhs - 0.5 * rc) * x * valid).sum(1)
+        gv = (-0.5 * gv_weight * gp * (v - gm) ** 2)[:, 0]
+        dv = -2.0 * gp * (v - gm) / n[:, None]
+        grad = w * (sys_.rhs - rc) + gv_weight * dv * (x - m)
+        nn_ = n[:, None]
+        hess = -w * r_diag - gv_weight * 2.0 / (nn_ * nn_) * ((nn_ - 1) * gp * (v - gm) + 2.0 * gp * (x - m) ** 2)
+        # Newton direction -grad / hess where the diagonal Hessian is negative, plain gradient otherwise.
+        direction = torch.where(hess < 0, -grad / torch.where(hess < 0, hess, -torch.ones_like(hess)), grad)
+        return hmm + gv, direction * valid
+
+    obj, d = objective_and_direction(c)
+    steps = torch.full((B, 1, D), float(step), dtype=f64, device=c.device)
+    for _ in range(iterations):
+        cand = c + steps * d
+        obj_new, d_new = objective_and_direction(cand)
+        better = (obj_new >= obj)[:, None]
+        # Accept improving steps and grow the step; otherwise reject and halve it. (HTS Engine keeps a
+        # worsening step; rejecting it makes the objective monotone.)
+        c = torch.where(better, cand, c)
+        d = torch.where(better, d_new, d)
+        obj = torch.where(better[:, 0], obj_new, obj)
+        steps = torch.where(better, steps * 1.2, steps * 0.5)
+    return _finish((c * valid).to(inp.dtype), inp)
