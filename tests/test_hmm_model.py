@@ -289,3 +289,24 @@ def test_bad_features():
     assert ll[0] == NEG
     s = accumulate(model, {k: v[:, :1] for k, v in good.items()}, units)
     assert int(s.num_rejected) == 1 and all(torch.isfinite(t).all() for t in s.tensors())
+
+
+def test_save_load_round_trip(tmp_path):
+    hs = random_set([3, 2], max_skip=1, entry_width=2, seed=8)
+    speech = random_pool(4, 3, 2, 1)
+    f0 = random_pool(5, 2, 1, 2, cls=MSDPool)
+    model = MultiStreamHMM(hs, {"speech": speech, "f0": f0}, stream_weights={"f0": 0.5},
+                           state_to_pool={"speech": torch.tensor([0, 1, 2, 3, 3]), "f0": torch.arange(5)})
+    path = tmp_path / "model.safetensors"
+    model.save(path)
+    back = MultiStreamHMM.load(path)
+    x = {"speech": torch.randn(2, 9, 2, dtype=D64), "f0": torch.randn(2, 9, 1, dtype=D64)}
+    x["f0"][0, 3:5] = float("nan")
+    units = torch.tensor([[0, 1], [1, 0]])
+    torch.testing.assert_close(back(x, units), model(x, units), rtol=0, atol=0)
+    assert back.stream_weight("f0") == 0.5 and back.streams["f0"].kind == "msd"
+    with pytest.raises(ValueError, match="configuration"):
+        from safetensors.torch import save_file
+
+        save_file({"a": torch.zeros(1)}, str(tmp_path / "other.safetensors"))
+        MultiStreamHMM.load(tmp_path / "other.safetensors")

@@ -7,6 +7,7 @@ stream with weight 0 is not evaluated and its features may be absent.
 
 from __future__ import annotations
 
+import json
 from typing import Dict, Mapping, Optional
 
 import torch
@@ -14,6 +15,7 @@ from torch import Tensor, nn
 
 from torchlip.functional.hmm import ForwardBackward, Viterbi, check_lengths, forward_backward, log_partition, viterbi
 from torchlip.hmm.emissions import GaussianMixturePool
+from torchlip.hmm.msd import MSDPool
 from torchlip.hmm.topology import Composite, HMMSet
 
 __all__ = ["MultiStreamHMM"]
@@ -183,3 +185,55 @@ class MultiStreamHMM(nn.Module):
         v = viterbi(em, comp.log_transitions, comp.log_initial, lengths, log_final=comp.log_final, banded=True)
         ids = torch.where(v.paths >= 0, comp.states.gather(1, v.paths.clamp(min=0)), v.paths)
         return Viterbi(v.best_log_likelihood, ids)
+
+    # -- persistence ----------------------------------------------------------------------------
+
+    def config(self) -> dict:
+        """Everything besides the tensors needed to rebuild this model (JSON-serialisable)."""
+        hs = self.hmm_set
+        return {
+            "format": "torchlip.MultiStreamHMM/1",
+            "num_states": hs.unit_num_states.tolist(),
+            "max_skip": hs.band_width - 2,
+            "entry_width": hs.entry_width,
+            "names": hs.names,
+            "dtype": str(hs.log_transitions.dtype).replace("torch.", ""),
+            "streams": [
+                {"name": n, "kind": p.kind, "num_states": p.num_states, "num_mixtures": p.num_mixtures,
+                 "dim": p.dim, "dtype": str(p.means.dtype).replace("torch.", "")}
+                for n, p in self.streams.items()
+            ],
+        }
+
+    def save(self, path) -> None:
+        """Save as safetensors: the state dict (tensors only) plus :meth:`config` as JSON metadata."""
+        from safetensors.torch import save_file
+
+        tensors = {k: v.detach().contiguous().clone() for k, v in self.state_dict().items()}
+        save_file(tensors, str(path), metadata={"config": json.dumps(self.config())})
+
+    @classmethod
+    def load(cls, path, *, device=None) -> "MultiStreamHMM":
+        """Rebuild a model written by :meth:`save` (no pickle involved)."""
+        from safetensors import safe_open
+        from safetensors.torch import load_file
+
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        if "config" not in meta:
+            raise ValueError(f"path: {path} has no torchlip model configuration")
+        cfg = json.loads(meta["config"])
+        if cfg.get("format") != "torchlip.MultiStreamHMM/1":
+            raise ValueError(f"path: unsupported format {cfg.get('format')!r}")
+        tensors = load_file(str(path), device=str(device) if device is not None else "cpu")
+        hs = HMMSet(cfg["num_states"], max_skip=cfg["max_skip"], entry_width=cfg["entry_width"],
+                    names=cfg["names"], dtype=getattr(torch, cfg["dtype"]), device=device)
+        streams, tying = {}, {}
+        for sc in cfg["streams"]:
+            kind = {"gmm": GaussianMixturePool, "msd": MSDPool}[sc["kind"]]
+            streams[sc["name"]] = kind(sc["num_states"], sc["num_mixtures"], sc["dim"],
+                                       dtype=getattr(torch, sc["dtype"]), device=device)
+            tying[sc["name"]] = tensors[f"state_to_pool_{sc['name']}"]
+        model = cls(hs, streams, state_to_pool=tying)
+        model.load_state_dict(tensors, strict=True)
+        return model
