@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
 
 from torchlip.windows import as_windows
@@ -34,10 +32,10 @@ def dense_W(T: int, windows, valid: torch.Tensor | None = None) -> tuple[torch.T
     return W, use
 
 
-def dense_mlpg(mean: torch.Tensor, precision: torch.Tensor, windows, valid: torch.Tensor | None = None):
-    """One sequence, one dimension: ``mean, precision (T, K)`` -> ``c (T,)`` by a dense solve over the
-    existing frames (frames that do not exist are removed, and come out as 0)."""
-    windows = as_windows(windows)
+def dense_normal_equations(mean, precision, windows, valid=None):
+    """``R = W^T P W`` and ``r = W^T P mu`` over the existing frames, dense: ``mean, precision (T, K)``.
+
+    Returns ``(R, r, idx)`` with ``idx`` the indices of the existing frames (the unknowns)."""
     T, K = mean.shape
     if valid is None:
         valid = torch.ones(T, dtype=torch.bool)
@@ -46,26 +44,22 @@ def dense_mlpg(mean: torch.Tensor, precision: torch.Tensor, windows, valid: torc
     p = precision.T.reshape(-1).to(torch.float64) * use
     idx = valid.nonzero().flatten()
     Wv = W[:, idx]
-    R = Wv.T @ (p[:, None] * Wv)
-    r = Wv.T @ (p * mu)
-    c = torch.zeros(T, dtype=torch.float64)
+    return Wv.T @ (p[:, None] * Wv), Wv.T @ (p * mu), idx
+
+
+def dense_mlpg(mean: torch.Tensor, precision: torch.Tensor, windows, valid: torch.Tensor | None = None):
+    """One sequence, one dimension: ``mean, precision (T, K)`` -> ``c (T,)`` by a dense solve over the
+    existing frames (frames that do not exist are removed, and come out as 0)."""
+    R, r, idx = dense_normal_equations(mean, precision, windows, valid)
+    c = torch.zeros(mean.shape[0], dtype=torch.float64)
     c[idx] = torch.linalg.solve(R, r)
     return c
 
 
 def dense_trajectory_ll(c: torch.Tensor, mean, precision, windows, valid=None) -> torch.Tensor:
     """``log N(c_v; R^{-1} r, R^{-1})`` over the existing frames ``v``, by a dense multivariate normal."""
-    T, K = mean.shape
-    if valid is None:
-        valid = torch.ones(T, dtype=torch.bool)
-    W, use = dense_W(T, windows, valid)
-    mu = mean.T.reshape(-1).to(torch.float64)
-    p = precision.T.reshape(-1).to(torch.float64) * use
-    idx = valid.nonzero().flatten()
-    Wv = W[:, idx]
-    R = Wv.T @ (p[:, None] * Wv)
-    cbar = torch.linalg.solve(R, Wv.T @ (p * mu))
-    dist = torch.distributions.MultivariateNormal(cbar, precision_matrix=R)
+    R, r, idx = dense_normal_equations(mean, precision, windows, valid)
+    dist = torch.distributions.MultivariateNormal(torch.linalg.solve(R, r), precision_matrix=R)
     return dist.log_prob(c[idx].to(torch.float64))
 
 
@@ -89,5 +83,3 @@ def dense_per_sequence(mean, precision, windows, lengths=None, mask=None):
             out[b, :, d] = dense_mlpg(mean[b][:, cols], precision[b][:, cols], windows, valid)
     return out
 
-
-LOG_2PI = math.log(2 * math.pi)

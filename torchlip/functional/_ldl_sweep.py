@@ -28,37 +28,38 @@ __all__ = ["ldl_factor", "ldl_solve", "ldl_inverse_band", "mlpg_forward", "mlpg_
 
 
 @njit(cache=True)
-def _factor_group(band, lower, diag, worst):
-    """Band LDL^T of one group (``band`` untouched); ``worst[l] = min_t D[t] / A[t, t]``.
+def _factor_group(a, adiag, diag, worst):
+    """In-place band LDL^T of one group: ``a (T, w, L)`` holds the upper band of ``A`` on entry and the unit
+    lower factor by columns on exit (``a[j, o, l] = L[j+o, j]``); ``adiag (T, L)`` is ``A``'s diagonal (for the
+    relative pivots); writes ``diag`` (``D``) and ``worst[l] = min_t D[t] / A[t, t]``.
 
     Loops are ordered with the lanes innermost so that every step is a vector operation over the group.
     """
-    T, w, L = band.shape
-    work = band.copy()
+    T, w, L = a.shape
     inv = np.empty(L)
     for l in range(L):
         worst[l] = np.inf
     for j in range(T):
         kmax = min(w - 1, T - 1 - j)
         for l in range(L):
-            dj = work[j, 0, l]
-            a = band[j, 0, l]
-            r = dj / a if a > 0 else (dj if dj <= 0 else np.inf)
+            dj = a[j, 0, l]
+            d0 = adiag[j, l]
+            r = dj / d0 if d0 > 0 else (dj if dj <= 0 else np.inf)
             worst[l] = r if not (r >= worst[l]) else worst[l]  # NaN-propagating minimum
             diag[j, l] = dj
-            lower[j, 0, l] = 1.0
+            a[j, 0, l] = 1.0
             inv[l] = 1.0 / dj if dj > 0 else 0.0
         for o in range(1, kmax + 1):
             for l in range(L):
-                lower[j, o, l] = work[j, o, l] * inv[l]
+                a[j, o, l] *= inv[l]
         for o in range(kmax + 1, w):
             for l in range(L):
-                lower[j, o, l] = 0.0
+                a[j, o, l] = 0.0
         # Schur update of the trailing window: A[j+a, j+b] -= L[j+a, j] L[j+b, j] d_j.
         for a1 in range(1, kmax + 1):
             for b1 in range(a1, kmax + 1):
                 for l in range(L):
-                    work[j + a1, b1 - a1, l] -= lower[j, a1, l] * diag[j, l] * lower[j, b1, l]
+                    a[j + a1, b1 - a1, l] -= a[j, a1, l] * diag[j, l] * a[j, b1, l]
 
 
 @njit(cache=True)
@@ -148,9 +149,11 @@ def _assemble_group(mean, prec, valid, coef, left, right, band, rhs, ok):
 
 @njit(parallel=True, cache=True)
 def ldl_factor(band, lower, diag, rel_pivot):
-    """Factor every system; ``rel_pivot (G, L)`` = smallest ``D[t] / A[t, t]`` (``<= 0`` or tiny: singular)."""
+    """Factor every system (``band`` untouched); ``rel_pivot (G, L)`` = smallest ``D[t] / A[t, t]``
+    (``<= 0`` or tiny: singular)."""
     for g in prange(band.shape[0]):
-        _factor_group(band[g], lower[g], diag[g], rel_pivot[g])
+        lower[g] = band[g]
+        _factor_group(lower[g], band[g, :, 0, :], diag[g], rel_pivot[g])
 
 
 @njit(parallel=True, cache=True)
@@ -192,17 +195,19 @@ def ldl_inverse_band(lower, diag, out):
 
 
 @njit(parallel=True, cache=True)
-def mlpg_forward(mean, prec, valid, coef, left, right, band, rhs, ok, status, lower, diag, rel_pivot, c):
+def mlpg_forward(mean, prec, valid, coef, left, right, rdiag, rhs, ok, status, lower, diag, rel_pivot, c):
     """Assemble, factor and solve every group while it is hot in cache.
 
-    ``mean, prec (G, T, K, L)``, ``valid (G, T, L)``; writes ``band, lower (G, T, w, L)``, ``rhs, diag, c
-    (G, T, L)``, ``ok (G, T, K, L)``, ``status (G,)`` (input flags) and ``rel_pivot (G, L)``. A group with bad
-    inputs is left unsolved, and systems with a non-positive pivot get ``c = 0``: the caller raises.
+    ``mean, prec (G, T, K, L)``, ``valid (G, T, L)``; writes ``lower (G, T, w, L)`` (the band of ``R`` is
+    assembled there and factored in place), ``rdiag`` (``R``'s diagonal), ``rhs, diag, c (G, T, L)``,
+    ``ok (G, T, K, L)``, ``status (G,)`` (input flags) and ``rel_pivot (G, L)``. A group with bad inputs is
+    left unsolved, and systems with a non-positive pivot get ``c = 0``: the caller raises.
     """
     G, T, K, L = mean.shape
     for g in prange(G):
-        status[g] = _assemble_group(mean[g], prec[g], valid[g], coef, left, right, band[g], rhs[g], ok[g])
-        _factor_group(band[g], lower[g], diag[g], rel_pivot[g])
+        status[g] = _assemble_group(mean[g], prec[g], valid[g], coef, left, right, lower[g], rhs[g], ok[g])
+        rdiag[g] = lower[g, :, 0, :]
+        _factor_group(lower[g], rdiag[g], diag[g], rel_pivot[g])
         c[g] = rhs[g]
         if status[g] != 0:
             continue

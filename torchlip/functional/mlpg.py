@@ -152,8 +152,8 @@ class _System:
         if self.engine == "sweep" and dev.type != "cpu":
             raise ValueError(f"engine: 'sweep' runs on CPU tensors only, got device {dev}")
         self.valid = inp.valid  # (B, T, D)
-        self.mean = inp.mean.detach().to(f64).contiguous()  # (B, T, K, D)
-        self.precision = inp.precision.detach().to(f64).contiguous()
+        self.mean = inp.mean.detach().to(f64)  # (B, T, K, D), any strides (a global precision stays a view)
+        self.precision = inp.precision.detach().to(f64)
         self._fac = self._c = self._pe = self._mu = None
         w_ = self.p + 1
 
@@ -162,8 +162,8 @@ class _System:
 
             self.left = torch.tensor([w.left for w in windows], dtype=torch.int64)
             self.right = torch.tensor([w.right for w in windows], dtype=torch.int64)
-            band = torch.empty(B, T, w_, D, dtype=f64)
             lower = torch.empty(B, T, w_, D, dtype=f64)
+            rdiag = torch.empty(B, T, D, dtype=f64)
             rhs = torch.empty(B, T, D, dtype=f64)
             diag = torch.empty(B, T, D, dtype=f64)
             c = torch.empty(B, T, D, dtype=f64)
@@ -172,10 +172,10 @@ class _System:
             rel = torch.empty(B, D, dtype=f64)
             _ldl_sweep.mlpg_forward(
                 self.mean.numpy(), self.precision.numpy(), self.valid.contiguous().numpy(), coef.numpy(),
-                self.left.numpy(), self.right.numpy(), band.numpy(), rhs.numpy(), ok.numpy(), status.numpy(),
+                self.left.numpy(), self.right.numpy(), rdiag.numpy(), rhs.numpy(), ok.numpy(), status.numpy(),
                 lower.numpy(), diag.numpy(), rel.numpy(), c.numpy(),
             )
-            self.ok, self.band, self.rhs = ok, band, rhs
+            self.ok, self.rdiag, self.rhs = ok, rdiag, rhs
             flags = int(status.max()) if check_finite and B else 0
             if flags & 1:
                 raise ValueError(f"{precision_name}: contains NaN or Inf")
@@ -210,6 +210,7 @@ class _System:
         # Frames that do not exist become identity rows: they decouple and solve to zero.
         band[:, :, 0] += (~self.valid).to(f64)
         self.band = band
+        self.rdiag = band[:, :, 0]
         self.rhs = self.WT(self.pe * self.mu)
 
     @property
@@ -660,7 +661,7 @@ def mlpg_gv(
     valid = sys_.valid.to(f64)  # (B, T, D)
     n = valid.sum(1).clamp_min(1.0)  # (B, D)
     w = (1.0 / (inp.K * n))[:, None]
-    r_diag = sys_.band[:, :, 0]  # (B, T, D)
+    r_diag = sys_.rdiag  # (B, T, D)
     gm, gp = gv_m[:, None], gv_p[:, None]
 
     def stats(x):
