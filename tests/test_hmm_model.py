@@ -310,3 +310,20 @@ def test_save_load_round_trip(tmp_path):
 
         save_file({"a": torch.zeros(1)}, str(tmp_path / "other.safetensors"))
         MultiStreamHMM.load(tmp_path / "other.safetensors")
+
+
+def test_component_posteriors_sum_to_one_and_match_statistics():
+    hs = random_set([2, 3], seed=9)
+    model = MultiStreamHMM(hs, {"speech": random_pool(5, 3, 2, 1), "f0": random_pool(5, 2, 1, 2, cls=MSDPool)})
+    x = {"speech": torch.randn(2, 11, 2, dtype=D64), "f0": torch.randn(2, 11, 1, dtype=D64)}
+    x["f0"][:, 4:6] = float("nan")
+    units = torch.tensor([[0, 1], [1, 0]])
+    lengths = torch.tensor([11, 8])
+    fb, post = model.component_posteriors(x, units, lengths)
+    inside = torch.arange(11)[None, :] < lengths[:, None]
+    torch.testing.assert_close(post["speech"].sum((-1, -2)), inside.to(D64))
+    voiced = inside & ~torch.isnan(x["f0"][..., 0])
+    torch.testing.assert_close(post["f0"].sum((-1, -2)), voiced.to(D64))
+    st = accumulate(model, x, units, lengths)
+    torch.testing.assert_close(st.streams["speech"].occupancy, post["speech"].sum((0, 1)))
+    torch.testing.assert_close(st.streams["f0"].occupancy, post["f0"].sum((0, 1)))

@@ -17,6 +17,7 @@ from torchlip.hmm import (
     global_statistics,
     herest,
     hinit,
+    hrest,
     split_mixtures,
     uniform_segmentation,
     update,
@@ -164,6 +165,10 @@ def test_uniform_segmentation_and_hinit():
     flat_start(model, segs)
     history = hinit(model, segs, iterations=3)
     assert all(b >= a - 1e-9 for a, b in zip(history, history[1:]))
+    torch.testing.assert_close(model.streams["speech"].means[:, 0].detach(), true, atol=0.2, rtol=0)
+    h2 = hrest(model, segs, iterations=3)
+    assert h2[0] >= history[-1] - 1e-9  # Baum-Welch likelihood >= best-path likelihood
+    assert all(b >= a - 1e-9 for a, b in zip(h2, h2[1:]))
     torch.testing.assert_close(model.streams["speech"].means[:, 0].detach(), true, atol=0.2, rtol=0)
 
 

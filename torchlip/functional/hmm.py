@@ -416,16 +416,18 @@ def _transition_posteriors(chain: _Chain, alpha: Tensor, ebeta: Tensor, log_z: T
     valid = ~dead[:-1]  # (T-1, B, 1)
     if chain.mask is not None:
         valid = valid & chain.mask[1:]
+    if chain.banded:
+        # log a_{i,i+k} does not depend on t: sum over t in log space first, then add it
+        base = torch.where(valid, alpha[:-1] - log_z[:-1], alpha.new_full((), _NEG_INF))  # (T-1, B, S)
+        nxt = ebeta[1:]
+        for k in range(K):
+            shifted = nxt if k == 0 else F.pad(nxt[:, :, k:], (0, k), value=_NEG_INF)
+            out[:, :, k] = torch.exp(torch.logsumexp(base + shifted, 0) + A[:, :, k])
+        return out
     step = max(1, _CHUNK_ELEMENTS // max(1, B * S * K))
     for t0 in range(0, T - 1, step):
         t1 = min(T - 1, t0 + step)
-        a = alpha[t0:t1, :, :, None]  # (c, B, S, 1)
-        nxt = ebeta[t0 + 1 : t1 + 1]  # (c, B, S)
-        if chain.banded:
-            nxt = F.pad(nxt, (0, K - 1), value=_NEG_INF).unfold(2, K, 1)  # (c, B, S, K): [i, k] -> i + k
-        else:
-            nxt = nxt[:, :, None, :]
-        lx = a + A + nxt - log_z[t0:t1, :, :, None]
+        lx = alpha[t0:t1, :, :, None] + A + ebeta[t0 + 1 : t1 + 1, :, None, :] - log_z[t0:t1, :, :, None]
         lx = torch.where(valid[t0:t1, :, :, None], lx, lx.new_full((), _NEG_INF))
         out = out + torch.exp(lx).sum(0)
     return out

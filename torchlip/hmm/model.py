@@ -179,6 +179,29 @@ class MultiStreamHMM(nn.Module):
             em, comp.log_transitions, comp.log_initial, lengths, log_final=comp.log_final, banded=True
         )
 
+    @torch.no_grad()
+    def component_posteriors(self, features, units, lengths=None, unit_lengths=None):
+        """Occupation probabilities per stream, pool state and component (HTK's ``L_jsm(t)``).
+
+        Returns ``(forward_backward result, {name: (B, T, S_pool, M)})``; for every active stream each
+        frame's values sum to 1 (MSD streams: to 1 on voiced frames, 0 on unvoiced ones).
+        """
+        features, lengths = self.check_features(features, lengths)
+        comp = self.composite(units, unit_lengths)
+        pool_ll = self.pool_log_likelihoods(features, return_components=True)
+        em = self.state_log_emissions(pool_ll, comp.states)
+        fb = forward_backward(em, comp.log_transitions, comp.log_initial, lengths, log_final=comp.log_final, banded=True)
+        out = {}
+        gamma = fb.state_posteriors
+        B, T, S = gamma.shape
+        for n in self.active_streams():
+            ll, c = pool_ll[n]
+            P = ll.shape[-1]
+            idx = self.state_to_pool(n)[comp.states]
+            gp = gamma.new_zeros(B, T, P).scatter_add_(2, idx[:, None, :].expand(B, T, S), gamma)
+            out[n] = gp[..., None] * torch.exp(c - ll[..., None]).nan_to_num_(0.0)
+        return fb, out
+
     def align(self, features, units, lengths=None, unit_lengths=None):
         """Viterbi (forced) alignment: ``(best_log_likelihood (B,), state ids (B, T))`` (global ids, -1 on padding)."""
         em, comp, lengths = self._emissions(features, lengths, units, unit_lengths)

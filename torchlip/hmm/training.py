@@ -23,6 +23,7 @@ __all__ = [
     "split_mixtures",
     "uniform_segmentation",
     "hinit",
+    "hrest",
 ]
 
 
@@ -271,3 +272,16 @@ def hinit(
         update(model, stats, **update_options)
         history.append(stats.average_log_likelihood)
     return history
+
+
+def hrest(model: MultiStreamHMM, segments: Sequence[Mapping], iterations: int = 5, **update_options) -> List[float]:
+    """HRest: Baum-Welch re-estimation on isolated labelled segments (one unit per segment, ``units (B, 1)``).
+
+    The same E-step and M-step as :func:`herest`, run on segments instead of whole sentences; usually
+    after :func:`hinit`. Returns the average log-likelihood per frame of each iteration.
+    """
+    for i, batch in enumerate(segments):
+        _, units, _, ul = _batch_args(batch)
+        if torch.as_tensor(units).dim() != 2:
+            raise ValueError(f"segments[{i}]: units must have shape (B, L)")
+    return herest(model, segments, iterations, **update_options)
