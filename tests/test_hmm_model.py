@@ -327,3 +327,21 @@ def test_component_posteriors_sum_to_one_and_match_statistics():
     st = accumulate(model, x, units, lengths)
     torch.testing.assert_close(st.streams["speech"].occupancy, post["speech"].sum((0, 1)))
     torch.testing.assert_close(st.streams["f0"].occupancy, post["f0"].sum((0, 1)))
+
+
+def test_align_is_the_best_path():
+    hs = random_set([2, 2], max_skip=1, seed=10)
+    model = MultiStreamHMM(hs, {"speech": random_pool(4, 2, 2, 3)})
+    x = torch.randn(1, 5, 2, dtype=D64)
+    units = torch.tensor([[1, 0]])
+    best, ids = model.align({"speech": x}, units)
+    states, A, init, final = reference_composite(hs, [1, 0])
+    em = model.streams["speech"](x).detach()[0][:, states]  # (T, 4)
+    scores = {}
+    for q in itertools.product(range(4), repeat=5):
+        s = init[q[0]] + final[q[-1]] + sum(em[t, q[t]] for t in range(5)) + sum(A[q[t], q[t + 1]] for t in range(4))
+        scores[q] = s
+    q_best = max(scores, key=lambda q: float(scores[q]))
+    torch.testing.assert_close(best[0].detach(), scores[q_best].detach())
+    assert ids[0].tolist() == [int(states[j]) for j in q_best]
+    assert float(best[0]) <= float(model({"speech": x}, units)[0])

@@ -178,8 +178,8 @@ def flat_start(model: MultiStreamHMM, batches: Iterable[Mapping], *, floor_fract
                 x = b["features"][name]
                 B, T, _ = x.shape
                 L = b.get("lengths")
-                L = torch.full((B,), T) if L is None else torch.as_tensor(L)
-                inside = torch.arange(T)[None, :] < L[:, None]
+                L = torch.full((B,), T, device=x.device) if L is None else torch.as_tensor(L, device=x.device)
+                inside = torch.arange(T, device=x.device)[None, :] < L[:, None]
                 voiced += int((inside & ~torch.isnan(x).all(-1)).sum())
                 total += int(inside.sum())
             kw["voiced_fraction"] = min(max(voiced / max(total, 1), 1e-3), 1 - 1e-3)
@@ -250,7 +250,8 @@ def hinit(
         feats, units, lengths, ul = _batch_args(batch)
         comp = model.hmm_set.composite(units, ul)
         T = next(iter(feats.values())).shape[1]
-        L = torch.full((comp.states.shape[0],), T) if lengths is None else torch.as_tensor(lengths)
+        dev = comp.states.device
+        L = torch.full((comp.states.shape[0],), T, device=dev) if lengths is None else torch.as_tensor(lengths, device=dev)
         paths = uniform_segmentation(comp.num_states, L, T)
         s = accumulate_alignment(model, feats, units, paths, lengths, ul)
         stats = s if stats is None else stats + s
