@@ -344,4 +344,4 @@ def test_align_is_the_best_path():
     q_best = max(scores, key=lambda q: float(scores[q]))
     torch.testing.assert_close(best[0].detach(), scores[q_best].detach())
     assert ids[0].tolist() == [int(states[j]) for j in q_best]
-    assert float(best[0]) <= float(model({"speech": x}, units)[0])
+    assert float(best[0]) <= float(model({"speech": x}, units).detach()[0])
