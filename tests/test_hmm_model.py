@@ -345,3 +345,35 @@ def test_align_is_the_best_path():
     torch.testing.assert_close(best[0].detach(), scores[q_best].detach())
     assert ids[0].tolist() == [int(states[j]) for j in q_best]
     assert float(best[0]) <= float(model({"speech": x}, units).detach()[0])
+
+
+def test_htk_transition_matrices_round_trip():
+    hs = random_set([3, 1, 4], max_skip=1, entry_width=2, seed=11)
+    mats = [htk_matrix(hs, u) for u in range(3)]
+    for u in range(3):
+        torch.testing.assert_close(hs.to_htk(u), mats[u])
+    back = HMMSet.from_htk(mats, dtype=D64)
+    assert back.band_width == hs.band_width and back.entry_width == hs.entry_width
+    for u in range(3):
+        torch.testing.assert_close(back.to_htk(u), mats[u])
+    units = torch.tensor([[0, 2, 1]])
+    torch.testing.assert_close(back.composite(units).log_transitions, hs.composite(units).log_transitions)
+    # a standard 5-state HTK prototype (3 emitting states, no skips)
+    proto = torch.tensor([
+        [0, 1, 0, 0, 0],
+        [0, 0.6, 0.4, 0, 0],
+        [0, 0, 0.6, 0.4, 0],
+        [0, 0, 0, 0.7, 0.3],
+        [0, 0, 0, 0, 0],
+    ], dtype=D64)
+    p = HMMSet.from_htk([proto], dtype=D64)
+    assert p.band_width == 2 and p.entry_width == 1
+    torch.testing.assert_close(p.to_htk(0), proto)
+    bad = proto.clone()
+    bad[2, 1] = 0.1
+    with pytest.raises(ValueError, match="left-to-right"):
+        HMMSet.from_htk([bad])
+    tee = proto.clone()
+    tee[0, 1], tee[0, 4] = 0.5, 0.5
+    with pytest.raises(ValueError, match="tee"):
+        HMMSet.from_htk([tee])

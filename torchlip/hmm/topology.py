@@ -210,3 +210,66 @@ class HMMSet(nn.Module):
             if e.shape != self.log_entry.shape or (e < 0).any() or ((e > 0) & ~self.entry_mask).any():
                 raise ValueError("entry: wrong shape, negative, or non-zero outside entry_width")
             self.log_entry.copy_(torch.log(e).to(self.log_entry.dtype))
+
+    # -- HTK transition matrices ----------------------------------------------------------------
+
+    @classmethod
+    def from_htk(cls, matrices: Sequence[Tensor], *, names: Optional[Sequence[str]] = None, dtype=None, device=None,
+                 atol: float = 1e-6) -> "HMMSet":
+        """Build from HTK ``<TransP>`` matrices, one ``(E+2, E+2)`` per unit (row 0: entry, last row: exit).
+
+        Each must be left-to-right (no backward transitions), without an entry->exit (tee) transition, and
+        rows ``0..E`` must sum to 1. The band width and entry width are the largest used by any unit.
+        """
+        if len(matrices) == 0:
+            raise ValueError("matrices: expected at least one transition matrix")
+        mats = []
+        for u, m in enumerate(matrices):
+            m = torch.as_tensor(m, dtype=torch.float64)
+            if m.dim() != 2 or m.shape[0] != m.shape[1] or m.shape[0] < 3:
+                raise ValueError(f"matrices[{u}]: expected a square (E+2, E+2) matrix with E >= 1, got {tuple(m.shape)}")
+            if not torch.isfinite(m).all() or (m < 0).any():
+                raise ValueError(f"matrices[{u}]: probabilities must be finite and >= 0")
+            if m[0, -1] != 0:
+                raise ValueError(f"matrices[{u}]: entry->exit (tee) transitions are not supported")
+            if (torch.tril(m, -1) != 0).any() or m[0, 0] != 0:
+                raise ValueError(f"matrices[{u}]: not left-to-right (non-zero below the diagonal or entry self-loop)")
+            if (m[-1] != 0).any():
+                raise ValueError(f"matrices[{u}]: the exit row must be zero")
+            if ((m[:-1].sum(-1) - 1).abs() > atol).any():
+                raise ValueError(f"matrices[{u}]: rows 0..E must sum to 1")
+            mats.append(m)
+        E = [m.shape[0] - 2 for m in mats]
+        skip, width = 0, 1
+        for m in mats:
+            nz = torch.nonzero(m[1:-1] > 0)  # (row i, column j) in emitting-row coordinates: i -> j - 1
+            if nz.numel():
+                skip = max(skip, int((nz[:, 1] - 1 - nz[:, 0]).max()) - 1)
+            width = max(width, int(torch.nonzero(m[0] > 0).max()))
+        hs = cls(E, max_skip=skip, entry_width=width, names=names, dtype=dtype, device=device)
+        K = hs.band_width
+        P = torch.zeros(hs.num_states, K, dtype=torch.float64)
+        e = torch.zeros(hs.num_states, dtype=torch.float64)
+        for u, m in enumerate(mats):
+            off, n = int(hs.unit_offset[u]), E[u]
+            e[off : off + n] = m[0, 1 : n + 1]
+            for k in range(K):
+                i = torch.arange(max(0, n + 1 - k))
+                i = i[i < n]
+                P[off + i, k] = m[i + 1, i + 1 + k]
+        hs.set_transitions(P.to(hs.log_transitions.device), e.to(hs.log_entry.device))
+        return hs
+
+    def to_htk(self, unit: int) -> Tensor:
+        """The ``(E+2, E+2)`` HTK ``<TransP>`` matrix of ``unit`` (float64 probabilities)."""
+        if not 0 <= unit < self.num_units:
+            raise ValueError(f"unit: must be in [0, {self.num_units}), got {unit}")
+        n, off = int(self.unit_num_states[unit]), int(self.unit_offset[unit])
+        m = torch.zeros(n + 2, n + 2, dtype=torch.float64)
+        P = self.log_transitions.detach().double().exp().cpu()
+        m[0, 1 : n + 1] = self.log_entry.detach().double().exp().cpu()[off : off + n]
+        for k in range(self.band_width):
+            i = torch.arange(n)
+            ok = i + k <= n
+            m[i[ok] + 1, i[ok] + 1 + k] = P[off + i[ok], k]
+        return m
