@@ -26,8 +26,9 @@ from torchlip.functional.hmm import forward_backward
 from torchlip.hmm import GaussianMixturePool, HMMSet, MultiStreamHMM, accumulate
 
 
-def timeit(fn, repeats):
-    fn()  # warm-up
+def timeit(fn, repeats, warmup=True):
+    if warmup:
+        fn()
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -162,13 +163,18 @@ def case_composite(repeats):
     init, final = comp.log_initial.detach(), comp.log_final.detach()
     work = B * T * S
     fast = lambda: forward_backward(em, W, init, log_final=final, banded=True)  # noqa: E731
+    fast_ag = lambda: forward_backward(em, W, init, log_final=final, banded=True, method="autograd")  # noqa: E731
     slow = lambda: forward_backward(em, dense, init, log_final=final)  # noqa: E731
     bf, mf = timeit(fast, repeats)
     line("forward_backward banded (left-to-right fast path)", bf, mf, work)
-    bd, md = timeit(slow, max(1, repeats // 3))
+    ba, ma = timeit(fast_ag, repeats)
+    line("forward_backward banded, posteriors by autograd", ba, ma, work)
+    bd, md = timeit(slow, max(1, repeats // 3), warmup=False)
     line("forward_backward dense", bd, md, work)
-    print(f"    fast path speed-up x{bd / bf:.1f}; max |posterior difference| "
-          f"{float((fast().state_posteriors - slow().state_posteriors).abs().max()):.1e}")
+    p_fast = fast().state_posteriors
+    print(f"    fast path speed-up x{bd / bf:.1f}; max |posterior difference| banded vs dense "
+          f"{float((p_fast - slow().state_posteriors).abs().max()):.1e}, float32 vs float64 "
+          f"{float((p_fast.double() - forward_backward(em.double(), W.double(), init.double(), log_final=final.double(), banded=True).state_posteriors).abs().max()):.1e}")
     be, me = timeit(lambda: accumulate(model, feats, units), max(1, repeats // 2))
     line("accumulate (full E-step incl. emissions, banded)", be, me, work)
 

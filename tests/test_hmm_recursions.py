@@ -223,3 +223,23 @@ def test_bad_input():
         forward_backward(torch.full((2, 4, S), float("inf")), A, init)
     with pytest.raises(ValueError, match="method"):
         forward_backward(em, A, init, method="magic")
+
+
+def test_float32_long_sequences_match_float64():
+    # a long left-to-right chain with emissions of realistic magnitude (39-dim Gaussians: ~-100 per frame)
+    g = torch.Generator().manual_seed(0)
+    B, T, S = 4, 1000, 120
+    em = -80.0 - 30.0 * torch.rand(B, T, S, generator=g, dtype=torch.float64)
+    W = torch.log_softmax(torch.randn(B, S, 3, generator=g, dtype=torch.float64), -1)
+    init = torch.full((S,), NEG, dtype=torch.float64)
+    init[0] = 0.0
+    final = torch.full((S,), NEG, dtype=torch.float64)
+    final[-1] = 0.0
+    lengths = torch.tensor([1000, 900, 700, 400])
+    r64 = forward_backward(em, W, init, lengths, log_final=final, banded=True)
+    r32 = forward_backward(em.float(), W.float(), init.float(), lengths, log_final=final.float(), banded=True)
+    torch.testing.assert_close(r32.log_likelihood.double(), r64.log_likelihood, rtol=1e-6, atol=0)
+    torch.testing.assert_close(r32.state_posteriors.double(), r64.state_posteriors, rtol=0, atol=1e-3)
+    v64 = viterbi(em, W, init, lengths, log_final=final, banded=True)
+    v32 = viterbi(em.float(), W.float(), init.float(), lengths, log_final=final.float(), banded=True)
+    torch.testing.assert_close(v32.best_log_likelihood.double(), v64.best_log_likelihood, rtol=1e-6, atol=0)

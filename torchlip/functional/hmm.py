@@ -208,6 +208,15 @@ def _logsumexp(x: Tensor) -> Tensor:
     return torch.logsumexp(x, -1)
 
 
+_RENORM = 4
+
+
+def _finite_max(x: Tensor) -> Tensor:
+    """``max`` over the last dim, 0 where it is not finite."""
+    m = x.amax(-1)
+    return torch.where(torch.isfinite(m), m, m.new_zeros(()))
+
+
 def _scan(emissions: Tensor, init: Tensor, weights: Tensor, pad: Optional[tuple], use_max: bool):
     """One left-to-right pass of ``v_t(j) = e_t(j) + reduce_k(v_{t-1}(src(j, k)) + W(j, k))``.
 
@@ -216,12 +225,18 @@ def _scan(emissions: Tensor, init: Tensor, weights: Tensor, pad: Optional[tuple]
     logsumexp, or max when ``use_max`` (ties go to the lowest ``k``). Frames beyond a sequence's length are
     computed but never read (the caller reads frame ``L - 1`` and masks the rest).
 
-    Returns ``(post (T, B, S), pre (T, B, S), argmax (T-1, B, S) or None)`` with ``pre_t = reduce(...)``
-    (``pre_0 = init``) and ``post_t = pre_t + e_t``.
+    Every ``_RENORM`` frames ``post_t`` is shifted by its max over states (so that values stay near 0 and
+    float32 keeps its precision over long sequences); ``pre`` is stored before that shift, so ``pre_{t+1}``
+    and ``post_t`` always carry the same shift.
+
+    Returns ``(post (T, B, S), pre (T, B, S), argmax (T-1, B, S) or None, shift (T, B))`` with
+    ``pre_t = reduce(...)`` (``pre_0 = init``), ``post_t = pre_t + e_t - (shift_t - shift_{t-1})`` and
+    ``shift_t`` the total (detached) amount subtracted up to frame ``t``.
     """
     T, B, S = emissions.shape
     K = weights.shape[-1]
     track = torch.is_grad_enabled() and (emissions.requires_grad or weights.requires_grad or init.requires_grad)
+    step_shift = emissions.new_zeros(T, B)
     if track:  # differentiable: out-of-place steps, safe logsumexp gradient
         post = init + emissions[0]
         posts, pres, args = [post], [init], []
@@ -234,9 +249,13 @@ def _scan(emissions: Tensor, init: Tensor, weights: Tensor, pad: Optional[tuple]
             else:
                 pre = _logsumexp(cand)
             post = pre + emissions[t]
+            if t % _RENORM == 0:
+                m = _finite_max(post.detach())
+                step_shift[t] = m
+                post = post - m[:, None]
             posts.append(post)
             pres.append(pre)
-        return torch.stack(posts), torch.stack(pres), (torch.stack(args) if use_max else None)
+        return torch.stack(posts), torch.stack(pres), (torch.stack(args) if use_max else None), step_shift.cumsum(0)
 
     # in place: each step reads frame t-1 of a padded buffer (pad columns hold -inf) and writes frame t
     left, right = (0, 0) if pad is None else pad
@@ -269,8 +288,13 @@ def _scan(emissions: Tensor, init: Tensor, weights: Tensor, pad: Optional[tuple]
             torch.add(src[:, 0:S], w[0], out=pre)
             for k in range(1, K):
                 torch.logaddexp(pre, src[:, k : k + S] + w[k], out=pre)
-        torch.add(pre, emissions[t], out=posts[t])
-    return posts, pres, args
+        post = posts[t]
+        torch.add(pre, emissions[t], out=post)
+        if t % _RENORM == 0:
+            m = _finite_max(post)
+            step_shift[t] = m
+            post.sub_(m[:, None])
+    return posts, pres, args, step_shift.cumsum(0)
 
 
 def _forward_weights(chain: _Chain):
@@ -311,8 +335,9 @@ def _time_gather(x: Tensor, index: Tensor) -> Tensor:
 
 
 def _last(x: Tensor, lengths: Tensor) -> Tensor:
-    """``x (T, B, S) -> (B, S)`` at frame ``lengths - 1`` of each sequence."""
-    return x.gather(0, (lengths - 1)[None, :, None].expand(1, *x.shape[1:]))[0]
+    """``x (T, B, ...) -> (B, ...)`` at frame ``lengths - 1`` of each sequence."""
+    idx = (lengths - 1).reshape(1, -1, *([1] * (x.dim() - 2)))
+    return x.gather(0, idx.expand(1, *x.shape[1:]))[0]
 
 
 def log_partition(
@@ -332,8 +357,8 @@ def log_partition(
     """
     chain = _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
     W, pad = _forward_weights(chain)
-    alpha, _, _ = _scan(chain.emissions, chain.initial, W, pad, use_max=False)
-    return _logsumexp(_last(alpha, chain.lengths) + chain.final) + chain.offset
+    alpha, _, _, shift = _scan(chain.emissions, chain.initial, W, pad, use_max=False)
+    return _logsumexp(_last(alpha, chain.lengths) + chain.final) + _last(shift, chain.lengths) + chain.offset
 
 
 def forward_backward(
@@ -378,14 +403,14 @@ def forward_backward(
     chain = _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
     T, B, S = chain.emissions.shape
     W, pad = _forward_weights(chain)
-    alpha, _, _ = _scan(chain.emissions, chain.initial, W, pad, use_max=False)
-    log_likelihood = _logsumexp(_last(alpha, chain.lengths) + chain.final) + chain.offset
+    alpha, _, _, shift = _scan(chain.emissions, chain.initial, W, pad, use_max=False)
+    log_likelihood = _logsumexp(_last(alpha, chain.lengths) + chain.final) + _last(shift, chain.lengths) + chain.offset
     with torch.no_grad():
         alpha = alpha.detach()
         flip = None if chain.mask is None else _flip_index(chain.lengths, T)
         rev_em = chain.emissions.flip(0) if flip is None else _time_gather(chain.emissions, flip)
         Wr, padr = _reverse_weights(chain)
-        rpost, rpre, _ = _scan(rev_em, chain.final, Wr.detach(), padr, use_max=False)
+        rpost, rpre, _, _ = _scan(rev_em, chain.final, Wr.detach(), padr, use_max=False)
         unflip = (lambda x: x.flip(0)) if flip is None else (lambda x: _time_gather(x, flip))
         beta = unflip(rpre)  # beta_t(i)
         ab = alpha + beta
@@ -470,8 +495,9 @@ def viterbi(
     T, B, S = chain.emissions.shape
     W, pad = _forward_weights(chain)
     with torch.no_grad():
-        delta, _, arg = _scan(chain.emissions, chain.initial, W.detach(), pad, use_max=True)
+        delta, _, arg, shift = _scan(chain.emissions, chain.initial, W.detach(), pad, use_max=True)
         best, cur = (_last(delta, chain.lengths) + chain.final).max(-1)  # (B,)
+        best = best + _last(shift, chain.lengths)
         best = best + chain.offset
         if pad is not None:  # banded: src(j, k) = j - left + k
             src = arg + (torch.arange(S, device=arg.device) - pad[0])[None, None, :]
