@@ -44,3 +44,21 @@ __all__ += [
     "msd_log_likelihood",
     "viterbi",
 ]
+
+from torchlip.functional.skinning import (
+    control_point_weights,
+    falloff,
+    skin,
+    skin_loop,
+    top_k_weights,
+    translations_to_transforms,
+)
+
+__all__ += [
+    "control_point_weights",
+    "falloff",
+    "skin",
+    "skin_loop",
+    "top_k_weights",
+    "translations_to_transforms",
+]
