@@ -22,13 +22,16 @@ from torchlip.functional import mlpg
 from torchlip.windows import DELTA_WINDOWS
 
 
+CLOCK = time.perf_counter
+
+
 def timeit(fn, repeats):
     fn()  # warm-up (and JIT compilation on the first call)
     ts = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         fn()
-        ts.append(time.perf_counter() - t0)
+        ts.append(CLOCK() - t0)
     return statistics.median(ts)
 
 
@@ -173,11 +176,22 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--quick", action="store_true", help="fewer repeats and no T=16000 scaling run")
+    ap.add_argument("--threads", type=int, default=None, help="threads for torch and the compiled kernels")
+    ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                    help="wall time (default) or this process's CPU time (robust on a busy machine with --threads 1)")
     args = ap.parse_args()
     repeats = 3 if args.quick else args.repeats
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.processor() or platform.machine()}")
-    run_setting(10, 1000, 24, repeats, dense_systems=24)
-    run_setting(10, 1000, 2, repeats, dense_systems=None)
+    if args.threads:
+        import numba
+
+        torch.set_num_threads(args.threads)
+        numba.set_num_threads(args.threads)
+    global CLOCK
+    CLOCK = time.perf_counter if args.clock == "wall" else time.process_time
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.processor() or platform.machine()}, "
+          f"{args.clock} clock")
+    run_setting(10, 1000, 24, repeats, dense_systems=4)
+    run_setting(10, 1000, 2, repeats, dense_systems=4)
 
     print("\n== scaling in T (B=10, D=24, forward) ==")
     times = {}

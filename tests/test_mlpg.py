@@ -412,3 +412,27 @@ def test_random_problems_match_the_dense_oracle(T, D, seed, window, cut):
     c = mlpg(mean, prec, windows, lengths=lengths)
     ref = dense_per_sequence(mean, prec, windows, lengths)
     torch.testing.assert_close(c, ref, atol=1e-9, rtol=1e-9)
+
+
+def test_many_short_sequences_regrouped_into_lanes_match_both_references():
+    # B * D = 27 sequences of D = 3 are regrouped into lanes of 16 (with padding lanes) on CPU.
+    mean, prec = random_problem(9, 21, 3, 3, seed=12)
+    lengths = torch.tensor([21, 20, 3, 1, 21, 7, 15, 2, 9])
+    mask = torch.rand(9, 21, generator=torch.Generator().manual_seed(1)) > 0.1
+    ref = dense_per_sequence(mean, prec, DELTA_WINDOWS, lengths, mask)
+    m1, p1 = mean.clone().requires_grad_(), prec.clone().requires_grad_()
+    m2, p2 = mean.clone().requires_grad_(), prec.clone().requires_grad_()
+    c1 = mlpg(m1, p1, lengths=lengths, mask=mask, engine="sweep")
+    c2 = mlpg(m2, p2, lengths=lengths, mask=mask, engine="cr")
+    torch.testing.assert_close(c1, ref, atol=1e-11, rtol=1e-11)
+    torch.testing.assert_close(c2, ref, atol=1e-11, rtol=1e-11)
+    w = torch.randn(c1.shape, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    (c1 * w).sum().backward()
+    (c2 * w).sum().backward()
+    torch.testing.assert_close(m1.grad, m2.grad, atol=1e-10, rtol=1e-10)
+    torch.testing.assert_close(p1.grad, p2.grad, atol=1e-10, rtol=1e-10)
+    ll1 = trajectory_log_likelihood(c1.detach(), mean, prec, lengths=lengths, mask=mask, engine="sweep")
+    ll2 = trajectory_log_likelihood(c1.detach(), mean, prec, lengths=lengths, mask=mask, engine="cr")
+    torch.testing.assert_close(ll1, ll2, atol=1e-9, rtol=1e-11)
+    torch.testing.assert_close(mlpg_variance(prec, lengths=lengths, mask=mask, engine="sweep"),
+                               mlpg_variance(prec, lengths=lengths, mask=mask, engine="cr"), atol=1e-12, rtol=1e-12)

@@ -318,11 +318,11 @@ def inverse_band(fac: BandedFactor) -> tuple[torch.Tensor, torch.Tensor]:
 class BandedSPD:
     """Factorisation of a batch of independent symmetric positive-definite banded systems.
 
-    Systems are indexed ``(b, l)`` in the natural layout of feature tensors ``(B, T, L)`` (time second,
-    features last), so MLPG's ``B x D`` sequences need no transposes.
+    Systems are indexed ``(b, l)`` as in feature tensors ``(B, T, L)`` (time second, features last), so
+    MLPG's ``B x D`` sequences need no transposes.
 
     Args:
-        band: ``(B, T, p+1, L)`` upper band storage, ``band[b, t, o, l] = A_{b,l}[t, t+o]`` (entries that
+        band: ``(B, p+1, T, L)`` upper band by diagonals, ``band[b, o, t, l] = A_{b,l}[t, t+o]`` (entries that
             reach past ``T`` are ignored); computed in float64.
         engine: ``"sweep"`` (compiled LDL^T, CPU), ``"cr"`` (cyclic reduction, any device) or ``None``
             (sweep on CPU, cyclic reduction elsewhere).
@@ -334,7 +334,7 @@ class BandedSPD:
 
     def __init__(self, band: torch.Tensor, engine: str | None = None):
         if band.dim() != 4:
-            raise ValueError(f"band: expected (B, T, p+1, L), got shape {tuple(band.shape)}")
+            raise ValueError(f"band: expected (B, p+1, T, L), got shape {tuple(band.shape)}")
         if engine is None:
             engine = "sweep" if band.device.type == "cpu" else "cr"
         if engine not in ("sweep", "cr"):
@@ -342,8 +342,8 @@ class BandedSPD:
         self.engine = engine
         self.device = band.device
         band = band.detach().to(torch.float64)
-        B, T, w, L = band.shape
-        self.shape = (B, T, w, L)
+        B, w, T, L = band.shape
+        self.shape = (B, w, T, L)
         if engine == "sweep":
             from torchlip.functional import _ldl_sweep
 
@@ -357,7 +357,7 @@ class BandedSPD:
         else:
             q = max(w - 1, 1)
             self._q = q
-            flat = band.permute(0, 3, 1, 2).reshape(B * L, T, w)
+            flat = band.permute(0, 3, 2, 1).reshape(B * L, T, w)
             D, E = band_to_blocks(flat, q)
             self._factor = factor(D, E)
             scale = flat[..., 0].amax(-1).clamp_min(torch.finfo(torch.float64).tiny)
@@ -380,7 +380,7 @@ class BandedSPD:
         The default tolerance, ``max(1e-13, 16 T eps)``, sits well above the round-off left in the pivot of an
         exactly singular system and far below any system that carries information at every frame.
         """
-        B, T, _, L = self.shape
+        B, _, T, L = self.shape
         if tolerance is None:
             tolerance = max(1e-13, 16 * T * torch.finfo(torch.float64).eps)
         bad = ~(self.relative_pivot > tolerance)
@@ -395,7 +395,7 @@ class BandedSPD:
 
     def solve(self, rhs: torch.Tensor) -> torch.Tensor:
         """``A^{-1} rhs`` for ``rhs (B, T, L)`` (float64, same device)."""
-        B, T, w, L = self.shape
+        B, w, T, L = self.shape
         rhs = rhs.detach().to(torch.float64)
         if self.engine == "sweep":
             r = rhs.cpu().contiguous()
@@ -416,16 +416,16 @@ class BandedSPD:
 
     def logdet(self) -> torch.Tensor:
         """``log det A`` per system, ``(B, L)``."""
-        B, T, w, L = self.shape
+        B, w, T, L = self.shape
         if self.engine == "sweep":
             return self._diag.log().sum(1).to(self.device)
         return logdet(self._factor).reshape(B, L)
 
     def inverse_band(self) -> torch.Tensor:
-        """Band of ``A^{-1}`` in the input's storage, ``(B, T, p+1, L)``: ``out[b, t, o, l] = S[t, t+o]``."""
-        B, T, w, L = self.shape
+        """Band of ``A^{-1}`` in the input's storage, ``(B, p+1, T, L)``: ``out[b, o, t, l] = S[t, t+o]``."""
+        B, w, T, L = self.shape
         if self.engine == "sweep":
-            out = torch.empty(B, T, w, L, dtype=torch.float64)
+            out = torch.empty(B, w, T, L, dtype=torch.float64)
             if out.numel():
                 from torchlip.functional import _ldl_sweep
 
@@ -449,4 +449,4 @@ class BandedSPD:
         if bool(nxt.any()):
             cc = r[:, None] - (rr // q - 1) * q  # column of r inside row rr's window
             out = torch.where(nxt, rows[:, rr.clamp(max=n * q - 1), cc.clamp(0, 2 * q - 1)], out)
-        return out[:, :T].reshape(B, L, T, w).permute(0, 2, 3, 1)
+        return out[:, :T].reshape(B, L, T, w).permute(0, 3, 2, 1)

@@ -122,11 +122,50 @@ class _Inputs:
         self.valid = valid
 
 
+class _Lanes:
+    """How the ``B x D`` sequences are laid out for the compiled kernels: ``G`` groups of ``L`` lanes.
+
+    The kernels advance the lanes of a group together (vectorised) and run groups on parallel threads.
+    With ``D >= 8`` the natural layout is used as it is (``G = B``, ``L = D``, no copies); with fewer
+    dimensions (lip features: ``D = 2``) ``Bg`` consecutive batch elements share a group (``L = Bg D``, up to
+    16 lanes), so that short lane loops do not dominate. Padding lanes are complete, well-posed dummies.
+    """
+
+    WIDTH = 16
+
+    def __init__(self, B: int, D: int, natural: bool = False):
+        self.B, self.D = B, D
+        self.natural = natural or D >= 8
+        self.Bg = 1 if self.natural else max(1, min(B, self.WIDTH // max(D, 1)))
+        self.G = -(-B // self.Bg)
+        self.L = self.Bg * D
+
+    def pack(self, x: torch.Tensor, fill: float = 0.0) -> torch.Tensor:
+        """``(B, *mid, D) -> (G, *mid, L)``."""
+        if self.natural:
+            return x
+        mid = x.shape[1:-1]
+        out = x.new_full((self.G, *mid, self.Bg, self.D), fill)
+        for g in range(self.G):
+            b0 = g * self.Bg
+            nb = min(self.Bg, self.B - b0)
+            out[g, ..., :nb, :] = x[b0 : b0 + nb].movedim(0, -2)
+        return out.view(self.G, *mid, self.L)
+
+    def unpack(self, y: torch.Tensor) -> torch.Tensor:
+        """``(G, *mid, L) -> (B, *mid, D)``."""
+        if self.natural:
+            return y
+        mid = y.shape[1:-1]
+        x = y.view(self.G, *mid, self.Bg, self.D).movedim(-2, 1)
+        return x.reshape(self.G * self.Bg, *mid, self.D)[: self.B]
+
+
 class _System:
     """The normal equations ``R c = r``, ``R = W^T P W``, ``r = W^T P mu``, of ``B x D`` sequences.
 
     Everything stays in the natural layout: ``(B, T, K, D)`` rows, ``(B, T, D)`` frames, and the band of
-    ``R`` as ``(B, T, p+1, D)``; float64, on the input's device. On CPU one compiled kernel assembles,
+    ``R`` by diagonals as ``(B, p+1, T, D)``; float64, on the input's device. On CPU one compiled kernel assembles,
     factors and solves; elsewhere the tensor expressions below assemble and cyclic reduction solves (the
     same equations; the tests check the two engines against each other and against dense solves).
     """
@@ -162,42 +201,37 @@ class _System:
 
             self.left = torch.tensor([w.left for w in windows], dtype=torch.int64)
             self.right = torch.tensor([w.right for w in windows], dtype=torch.int64)
-            lower = torch.empty(B, T, w_, D, dtype=f64)
-            rdiag = torch.empty(B, T, D, dtype=f64)
-            rhs = torch.empty(B, T, D, dtype=f64)
-            diag = torch.empty(B, T, D, dtype=f64)
-            c = torch.empty(B, T, D, dtype=f64)
-            ok = torch.empty(B, T, K, D, dtype=torch.bool)
-            status = torch.zeros(B, dtype=torch.int64)
-            rel = torch.empty(B, D, dtype=f64)
+            lanes = self.lanes = _Lanes(B, D)
+            G, L = lanes.G, lanes.L
+            mean_l = lanes.pack(self.mean)
+            prec_l = lanes.pack(self.precision, fill=1.0)
+            valid_l = lanes.pack(self.valid, fill=True).contiguous()
+            G, L = lanes.G, lanes.L
+            lower = torch.empty(G, w_, T, L, dtype=f64)
+            rdiag = torch.empty(G, T, L, dtype=f64)
+            rhs = torch.empty(G, T, L, dtype=f64)
+            diag = torch.empty(G, T, L, dtype=f64)
+            c = torch.empty(G, T, L, dtype=f64)
+            ok = torch.empty(G, T, K, L, dtype=torch.bool)
+            rel = torch.empty(G, L, dtype=f64)
             _ldl_sweep.mlpg_forward(
-                self.mean.numpy(), self.precision.numpy(), self.valid.contiguous().numpy(), coef.numpy(),
-                self.left.numpy(), self.right.numpy(), rdiag.numpy(), rhs.numpy(), ok.numpy(), status.numpy(),
-                lower.numpy(), diag.numpy(), rel.numpy(), c.numpy(),
+                mean_l.numpy(), prec_l.numpy(), valid_l.numpy(), coef.numpy(), self.left.numpy(),
+                self.right.numpy(), rdiag.numpy(), rhs.numpy(), ok.numpy(), lower.numpy(), diag.numpy(),
+                rel.numpy(), c.numpy(),
             )
-            self.ok, self.rdiag, self.rhs = ok, rdiag, rhs
-            flags = int(status.max()) if check_finite and B else 0
-            if flags & 1:
-                raise ValueError(f"{precision_name}: contains NaN or Inf")
-            if flags & 2:
-                raise ValueError(f"{precision_name}: must be non-negative")
-            if flags & 4:
-                raise ValueError(f"{mean_name}: contains NaN or Inf")
+            self.kernel_args = (mean_l, ok, prec_l, c)  # lane layout, for the backward kernel
+            self.ok, self.rdiag, self.rhs = lanes.unpack(ok), lanes.unpack(rdiag), lanes.unpack(rhs)
+            if check_finite:
+                self._check(mean_name, precision_name)
             self._fac = BandedSPD.from_ldl(lower, diag, rel)
-            self._c = c
+            self._c = lanes.unpack(c)
             return
 
+        self.lanes = _Lanes(B, D, natural=True)  # the cyclic-reduction engine works in the natural layout
         vp = torch.nn.functional.pad(self.valid, (0, 0, h, h)).unfold(1, J, 1)  # (B, T, D, J): valid[t+j-h]
         self.ok = torch.stack([vp[..., h - w.left : h + w.right + 1].all(-1) for w in windows], dim=2)
         if check_finite:
-            zero = torch.zeros((), dtype=f64, device=dev)
-            p_used = torch.where(self.ok, self.precision, zero)
-            if not bool(torch.isfinite(p_used).all()):
-                raise ValueError(f"{precision_name}: contains NaN or Inf")
-            if bool((p_used < 0).any()):
-                raise ValueError(f"{precision_name}: must be non-negative")
-            if not bool(torch.isfinite(torch.where(self.ok, self.mean, zero)).all()):
-                raise ValueError(f"{mean_name}: contains NaN or Inf")
+            self._check(mean_name, precision_name)
         # R[u, u+o] = sum_k sum_s w_k[s] w_k[s+o] pe_k[u-s]   (pair[k, j, o] with s = h - j)
         pair = torch.zeros(K, J, w_, dtype=f64, device=dev)
         for o in range(w_):
@@ -206,12 +240,24 @@ class _System:
                 if h + s + o < J:
                     pair[:, j, o] = coef[:, h + s] * coef[:, h + s + o]
         unf = torch.nn.functional.pad(self.pe, (0, 0, 0, 0, h, h)).unfold(1, J, 1)  # (B, T, K, D, J)
-        band = torch.einsum("btkdj,kjo->btod", unf, pair)
+        band = torch.einsum("btkdj,kjo->botd", unf, pair)
         # Frames that do not exist become identity rows: they decouple and solve to zero.
-        band[:, :, 0] += (~self.valid).to(f64)
+        band[:, 0] += (~self.valid).to(f64)
         self.band = band
-        self.rdiag = band[:, :, 0]
+        self.rdiag = band[:, 0]
         self.rhs = self.WT(self.pe * self.mu)
+
+    def _check(self, mean_name: str, precision_name: str) -> None:
+        """NaN/Inf or negative values in the rows that are used are errors; unused rows may hold anything.
+
+        A sum is finite only if every term is, so one pass over each input settles the common case; only
+        when that fails are the used rows looked at one by one.
+        """
+        for x, name in ((self.precision, precision_name), (self.mean, mean_name)):
+            if not bool(torch.isfinite(x.sum())) and not bool(torch.isfinite(torch.where(self.ok, x, 0.0)).all()):
+                raise ValueError(f"{name}: contains NaN or Inf")
+        if bool(self.precision.min() < 0) and bool((torch.where(self.ok, self.precision, 0.0) < 0).any()):
+            raise ValueError(f"{precision_name}: must be non-negative")
 
     @property
     def pe(self) -> torch.Tensor:
@@ -242,13 +288,15 @@ class _System:
         fac = self._fac if self._fac is not None else BandedSPD(self.band, engine=self.engine)
         try:
             fac.check(name=name)
-        except SingularSystemError as err:
-            b, d = (int(v) for v in err.systems[0])
+        except SingularSystemError:
+            tol = max(1e-13, 16 * self.T * torch.finfo(torch.float64).eps)
+            bad = (~(self.lanes.unpack(fac.relative_pivot) > tol)).nonzero()
+            b, d = (int(v) for v in bad[0])
             raise SingularSystemError(
                 f"{name}: the system W^T P W is singular for batch element {b}, dimension {d} "
-                f"({err.systems.shape[0]} sequence(s) in all): some existing frame has no usable information "
+                f"({bad.shape[0]} sequence(s) in all): some existing frame has no usable information "
                 f"(e.g. zero static precision, with the dynamic rows cut by the boundary rule)",
-                err.systems,
+                bad,
             ) from None
         self.fac = fac
         self._fac = fac
@@ -256,10 +304,22 @@ class _System:
 
     def solution(self) -> torch.Tensor:
         """``c̄ = R^{-1} r``, ``(B, T, D)`` float64."""
-        fac = self.factor()
+        self.factor()
         if self._c is None:
-            self._c = fac.solve(self.rhs)
+            self._c = self.solve(self.rhs)
         return self._c
+
+    def solve(self, rhs: torch.Tensor) -> torch.Tensor:
+        """``R^{-1} rhs`` with the stored factor, ``(B, T, D) -> (B, T, D)``."""
+        return self.lanes.unpack(self.fac.solve(self.lanes.pack(rhs)))
+
+    def logdet(self) -> torch.Tensor:
+        """``log det R`` per sequence, ``(B, D)``."""
+        return self.lanes.unpack(self.fac.logdet())
+
+    def inverse_band(self) -> torch.Tensor:
+        """Band of ``R^{-1}`` by diagonals, ``(B, p+1, T, D)``."""
+        return self.lanes.unpack(self.fac.inverse_band())
 
     def quad(self, c: torch.Tensor) -> torch.Tensor:
         """``(W c - mu)^T P (W c - mu)`` per sequence, ``(B, D)``."""
@@ -294,15 +354,18 @@ class _MLPGFunction(torch.autograd.Function):
         if sys_.engine == "sweep":
             from torchlip.functional import _ldl_sweep
 
-            gm = torch.empty_like(sys_.mean)
-            gp = torch.empty_like(sys_.mean)
+            mean_l, ok_l, prec_l, c_l = sys_.kernel_args
+            g_l = sys_.lanes.pack(g).contiguous()
+            gm = torch.empty(mean_l.shape, dtype=torch.float64)
+            gp = torch.empty(mean_l.shape, dtype=torch.float64)
             _ldl_sweep.mlpg_gradients(
-                sys_.mean.numpy(), sys_.ok.numpy(), sys_.precision.numpy(), sys_.coef.numpy(), sys_.left.numpy(),
-                sys_.right.numpy(), sys_.fac._lower.numpy(), sys_.fac._diag.numpy(), c.numpy(), g.numpy(),
+                mean_l.numpy(), ok_l.numpy(), prec_l.numpy(), sys_.coef.numpy(), sys_.left.numpy(),
+                sys_.right.numpy(), sys_.fac._lower.numpy(), sys_.fac._diag.numpy(), c_l.numpy(), g_l.numpy(),
                 gm.numpy(), gp.numpy(),
             )
-            return gm.flatten(-2).to(dt), gp.flatten(-2).to(dt), None
-        wl = sys_.W(sys_.fac.solve(g))
+            unpack = sys_.lanes.unpack
+            return unpack(gm).flatten(-2).to(dt), unpack(gp).flatten(-2).to(dt), None
+        wl = sys_.W(sys_.solve(g))
         grad_mean = (sys_.pe * wl).flatten(-2).to(dt) if ctx.needs_input_grad[0] else None
         grad_prec = None
         if ctx.needs_input_grad[1]:
@@ -369,7 +432,8 @@ def mlpg_variance(
     precision = _check_tensor(precision, "precision")
     inp = _Inputs(torch.zeros_like(precision), precision, windows, lengths, mask, engine=engine)
     sys_ = _System(inp)
-    var = sys_.factor().inverse_band()[:, :, 0] * sys_.valid
+    sys_.factor()
+    var = sys_.inverse_band()[:, 0] * sys_.valid
     return _finish(var.to(inp.dtype), inp)
 
 
@@ -392,7 +456,7 @@ class _TrajectoryLLFunction(torch.autograd.Function):
         cn = c.detach().to(torch.float64) * sys_.valid
         q = sys_.quad(cn) - sys_.quad(cbar)
         n_valid = sys_.valid.sum(1).to(torch.float64)
-        ll = -0.5 * q + 0.5 * sys_.fac.logdet() - 0.5 * n_valid * _LOG_2PI  # (B, D)
+        ll = -0.5 * q + 0.5 * sys_.logdet() - 0.5 * n_valid * _LOG_2PI  # (B, D)
         ctx.sys, ctx.c, ctx.cbar = sys_, cn, cbar
         return ll.sum(-1).to(inp.dtype)
 
@@ -410,7 +474,7 @@ class _TrajectoryLLFunction(torch.autograd.Function):
         if ctx.needs_input_grad[1]:
             grad_mean = (sys_.pe * (wc - wcb) * g).flatten(-2).to(dt)
         if ctx.needs_input_grad[2]:
-            wsw = _diag_w_s_wt(sys_, sys_.fac.inverse_band())
+            wsw = _diag_w_s_wt(sys_, sys_.inverse_band())
             gp = (-0.5 * ((wc - sys_.mu) ** 2 - (wcb - sys_.mu) ** 2) + 0.5 * wsw) * sys_.ok
             grad_prec = (gp * g).flatten(-2).to(dt)
         return grad_c, grad_mean, grad_prec, None
@@ -419,13 +483,13 @@ class _TrajectoryLLFunction(torch.autograd.Function):
 def _diag_w_s_wt(sys_: _System, s_band: torch.Tensor) -> torch.Tensor:
     """``(W_k S W_k^T)[t, t] = sum_{s1, s2} w_k[s1] w_k[s2] S[t+s1, t+s2]`` from the band of ``S``.
 
-    ``s_band (B, T, p+1, D)`` with ``s_band[b, u, o, d] = S[u, u+o]`` -> ``(B, T, K, D)``.
+    ``s_band (B, p+1, T, D)`` with ``s_band[b, o, u, d] = S[u, u+o]`` -> ``(B, T, K, D)``.
     """
     h = sys_.h
     J = 2 * h + 1
-    w_ = s_band.shape[2]
+    w_ = s_band.shape[1]
     # S[t + s1, t + s1 + o] for every shift s1 = j - h and offset o, zero outside the sequence.
-    shifted = torch.nn.functional.pad(s_band, (0, 0, 0, 0, h, h)).unfold(1, J, 1)  # (B, T, w, D, J)
+    shifted = torch.nn.functional.pad(s_band.transpose(1, 2), (0, 0, 0, 0, h, h)).unfold(1, J, 1)  # (B,T,w,D,J)
     coef = sys_.coef
     pair = torch.zeros(sys_.K, J, w_, dtype=torch.float64, device=coef.device)
     for j in range(J):
