@@ -1,0 +1,248 @@
+"""F0 tracking (YIN candidates + Viterbi path) and the three MSD log-F0 streams.
+
+torchaudio's :func:`~torchaudio.functional.detect_pitch_frequency` picks one normalised-cross-correlation
+peak per frame with no path constraint and reports sub-harmonics (220 Hz for a 440 Hz sine), and it makes
+no voicing decision, so the tracker is written here, in torch, batched over leading dims:
+
+1. **YIN** (de Cheveigné & Kawahara 2002) per frame ``t`` (centred at ``t * hop``), integration window
+   ``W = ceil(sr / f_min)``, lags ``tau in [sr / f_max, sr / f_min]``:
+   ``d_t(tau) = sum_{j<W} (x_j - x_{j+tau})^2 = E_0 + E_tau - 2 r(tau)`` (``r`` by FFT) and the cumulative
+   mean normalised difference ``d'_t(tau) = d_t(tau) tau / sum_{k=1}^{tau} d_t(k)``.
+2. **Candidates**: the ``K`` local minima of ``d'_t`` with the lowest ``d' + octave_cost * log2(tau)``
+   (parabolic interpolation of lag and value).
+3. **Path** (as pYIN / Praat's path finder): a Viterbi search over ``K`` voiced states + one unvoiced state
+   per frame. Local costs: voiced ``d'(tau) + octave_cost * log2(tau / tau_ref)`` with ``tau_ref`` the
+   shortest candidate lag of the frame whose ``d'`` is below ``voicing_threshold`` (prefers the shortest
+   period among equally good dips, YIN's "first dip" rule), plus ``silence_cost`` where the frame RMS is
+   below ``silence_threshold`` of the utterance's loudest frame; unvoiced ``voicing_threshold``.
+   Transition costs: ``jump_cost * |log2(f_t / f_{t-1})|`` between voiced frames, ``switch_cost`` for a
+   voiced/unvoiced change.
+
+:func:`f0_msd_streams` turns ``(log F0, voiced)`` into the three multi-space streams (static, delta,
+delta-delta) with the windows of :mod:`torchlip.windows`; a dynamic stream is voiced only where every
+frame its window touches is voiced.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Optional, Sequence
+
+import torch
+import torchaudio
+
+from torchlip.windows import DELTA_WINDOWS, as_windows, window_halfwidth, apply_windows
+
+from torchlip.features.audio import MODEL_SAMPLE_RATE, resample
+
+__all__ = ["Pitch", "yin_difference", "track_pitch", "PitchTracker", "f0_msd_streams", "MSDStreams",
+           "gross_pitch_error", "voicing_decision_error"]
+
+
+class Pitch(NamedTuple):
+    f0: torch.Tensor  # (..., T) Hz, 0 where unvoiced
+    voiced: torch.Tensor  # (..., T) bool
+    aperiodicity: torch.Tensor  # (..., T) d' at the chosen lag (1 where unvoiced)
+
+
+def yin_difference(
+    waveform: torch.Tensor, sample_rate: int, frame_shift: float = 0.01, f_min: float = 60.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """YIN cumulative mean normalised difference of centred frames.
+
+    Args:
+        waveform: ``(..., samples)``.
+    Returns:
+        ``(cmnd (..., T, tau_max + 1), rms (..., T))`` with ``T = 1 + samples // hop``,
+        ``tau_max = ceil(sample_rate / f_min)``, ``cmnd[..., 0] = 1`` and ``rms`` the frame RMS over ``W``.
+    """
+    hop = int(round(frame_shift * sample_rate))
+    tau_max = int(math.ceil(sample_rate / f_min))
+    W = tau_max
+    N = waveform.shape[-1]
+    T = 1 + N // hop
+    lead = waveform.shape[:-1]
+    x = waveform.reshape(-1, N)
+    L = W + tau_max
+    x = torch.nn.functional.pad(x, (W // 2, L + hop))
+    frames = x.unfold(-1, L, hop)[:, :T]  # (B, T, L)
+    n = 1 << (L - 1).bit_length()
+    A = torch.fft.rfft(frames[..., :W], n=n)
+    Bf = torch.fft.rfft(frames, n=n)
+    r = torch.fft.irfft(A.conj() * Bf, n=n)[..., : tau_max + 1]
+    sq = frames.pow(2)
+    cs = torch.nn.functional.pad(sq.cumsum(-1), (1, 0))
+    taus = torch.arange(tau_max + 1, device=x.device)
+    e_tau = cs[..., taus + W] - cs[..., taus]
+    e0 = e_tau[..., :1]
+    d = (e0 + e_tau - 2 * r).clamp_min(0)
+    d[..., 0] = 0
+    cum = d[..., 1:].cumsum(-1)
+    cmnd = torch.ones_like(d)
+    ok = cum > 1e-12 * (e0 + 1e-30)
+    cmnd[..., 1:] = torch.where(ok, d[..., 1:] * taus[1:].to(d.dtype) / cum.clamp_min(1e-30), torch.ones_like(cum))
+    rms = (e0[..., 0] / W).sqrt()
+    return cmnd.reshape(*lead, T, tau_max + 1), rms.reshape(*lead, T)
+
+
+def track_pitch(
+    waveform: torch.Tensor,
+    sample_rate: int = MODEL_SAMPLE_RATE,
+    *,
+    frame_shift: float = 0.01,
+    f_min: float = 60.0,
+    f_max: float = 600.0,
+    n_candidates: int = 5,
+    voicing_threshold: float = 0.35,
+    octave_cost: float = 0.1,
+    jump_cost: float = 0.5,
+    switch_cost: float = 0.15,
+    silence_threshold: float = 0.03,
+    silence_cost: float = 1.0,
+    highpass: Optional[float] = 50.0,
+) -> Pitch:
+    """Track F0 of ``waveform`` ``(..., samples)``; see the module docstring for the algorithm.
+
+    Returns:
+        :class:`Pitch` with ``f0 (..., T)`` in Hz (0 where unvoiced), ``voiced (..., T)`` and
+        ``aperiodicity (..., T)``; ``T = 1 + samples // hop``, frame ``t`` at ``t * frame_shift`` s.
+    """
+    if waveform.shape[-1] == 0:
+        raise ValueError("track_pitch: empty waveform")
+    if not (0 < f_min < f_max < sample_rate / 2):
+        raise ValueError(f"track_pitch: need 0 < f_min < f_max < sample_rate / 2, got {f_min}, {f_max}, {sample_rate}")
+    lead = waveform.shape[:-1]
+    x = waveform.reshape(-1, waveform.shape[-1]).to(torch.float64)
+    if highpass:
+        x = torchaudio.functional.highpass_biquad(x, sample_rate, highpass)
+    cmnd, rms = yin_difference(x, sample_rate, frame_shift, f_min)  # (B, T, L), (B, T)
+    B, T, L = cmnd.shape
+    tau_min = max(2, int(math.floor(sample_rate / f_max)))
+    # local minima in [tau_min, tau_max - 1]
+    c = cmnd
+    left, mid, right = c[..., :-2], c[..., 1:-1], c[..., 2:]
+    is_min = (mid < left) & (mid <= right)
+    lag = torch.arange(1, L - 1, device=c.device)
+    is_min &= (lag >= tau_min)[None, None]
+    den = left - 2 * mid + right
+    shift = torch.where(den.abs() > 1e-12, 0.5 * (left - right) / den, torch.zeros_like(den)).clamp(-1, 1)
+    val = (mid - 0.25 * (left - right) * shift).clamp_min(0)
+    score = torch.where(is_min, val, torch.full_like(val, math.inf))
+    K = min(n_candidates, score.shape[-1])
+    # rank the dips with the octave preference so that the true period stays among the candidates even
+    # when its multiples are deeper (a pure tone has dips at every multiple of the period)
+    rank = score + octave_cost * torch.log2(lag.to(score.dtype))[None, None]
+    _, cidx = rank.topk(K, dim=-1, largest=False)  # (B, T, K)
+    cval = score.gather(-1, cidx)
+    ctau = (cidx + 1).to(x.dtype) + shift.gather(-1, cidx)
+    cf0 = sample_rate / ctau
+    finite = torch.isfinite(cval)
+    # local costs: K voiced states + unvoiced
+    loud = rms >= silence_threshold * rms.amax(-1, keepdim=True).clamp_min(1e-30)
+    good = finite & (cval < voicing_threshold)
+    tau_ref = torch.where(good, ctau, torch.full_like(ctau, math.inf)).amin(-1, keepdim=True)
+    tau_ref = torch.where(torch.isfinite(tau_ref), tau_ref, ctau)
+    octave = torch.log2(ctau / tau_ref).clamp_min(0)
+    vcost = cval + octave_cost * octave + torch.where(loud, 0.0, silence_cost)[..., None]
+    vcost = torch.where(finite, vcost, torch.full_like(vcost, math.inf))
+    local = torch.cat([vcost, torch.full_like(vcost[..., :1], voicing_threshold)], dim=-1)  # (B, T, K+1)
+    logf = torch.where(finite, torch.log2(cf0.clamp_min(1e-6)), torch.zeros_like(cf0))
+    # Viterbi
+    acc = local[:, 0]
+    back = torch.zeros(B, T, K + 1, dtype=torch.long, device=c.device)
+    for t in range(1, T):
+        jump = jump_cost * (logf[:, t - 1, :, None] - logf[:, t, None, :]).abs()  # (B, K, K)
+        trans = torch.empty(B, K + 1, K + 1, dtype=x.dtype, device=c.device)
+        trans[:, :K, :K] = jump
+        trans[:, :K, K] = switch_cost
+        trans[:, K, :K] = switch_cost
+        trans[:, K, K] = 0.0
+        tot = acc[:, :, None] + trans
+        best, arg = tot.min(1)
+        back[:, t] = arg
+        acc = best + local[:, t]
+    state = torch.empty(B, T, dtype=torch.long, device=c.device)
+    cur = acc.argmin(-1)
+    for t in range(T - 1, -1, -1):
+        state[:, t] = cur
+        cur = back[:, t].gather(1, cur[:, None])[:, 0]
+    voiced = state < K
+    pick = state.clamp_max(K - 1)[..., None]
+    f0 = torch.where(voiced, cf0.gather(-1, pick)[..., 0], torch.zeros(()).to(x))
+    ap = torch.where(voiced, cval.gather(-1, pick)[..., 0], torch.ones(()).to(x))
+    dt = waveform.dtype if waveform.dtype.is_floating_point else torch.float32
+    return Pitch(f0.to(dt).reshape(*lead, T), voiced.reshape(*lead, T), ap.to(dt).reshape(*lead, T))
+
+
+class PitchTracker(torch.nn.Module):
+    """Module form of :func:`track_pitch`; resamples ``input_rate`` -> ``model_rate`` first.
+
+    ``forward(waveform (..., samples)) -> Pitch`` with ``(..., T)`` tensors.
+    """
+
+    def __init__(self, input_rate: int = MODEL_SAMPLE_RATE, model_rate: int = MODEL_SAMPLE_RATE, **kwargs):
+        super().__init__()
+        self.input_rate, self.model_rate = int(input_rate), int(model_rate)
+        self.kwargs = kwargs
+
+    def config(self) -> dict:
+        return dict(self.kwargs, input_rate=self.input_rate, model_rate=self.model_rate)
+
+    def forward(self, waveform: torch.Tensor) -> Pitch:
+        return track_pitch(resample(waveform, self.input_rate, self.model_rate), self.model_rate, **self.kwargs)
+
+
+class MSDStreams(NamedTuple):
+    values: torch.Tensor  # (..., T, K): static, delta, delta-delta of log F0 (0 where unvoiced)
+    voiced: torch.Tensor  # (..., T, K) bool: the voiced (continuous) space of each stream
+
+
+def f0_msd_streams(f0: torch.Tensor, voiced: torch.Tensor, windows: Sequence = DELTA_WINDOWS) -> MSDStreams:
+    """Multi-space log-F0 streams.
+
+    Args:
+        f0: ``(..., T)`` F0 in Hz (any value where unvoiced).
+        voiced: ``(..., T)`` bool.
+        windows: the regression windows (default static, delta, delta-delta).
+
+    Returns:
+        :class:`MSDStreams` ``(values (..., T, K), voiced (..., T, K))``: ``values[..., k]`` is window ``k``
+        applied to ``log F0``; stream ``k`` is voiced at ``t`` iff every frame ``t + j`` with a non-zero
+        coefficient of window ``k`` is voiced (edge frames replicated, as :func:`apply_windows`).
+        Unvoiced entries are exactly 0; no NaN for any input.
+    """
+    windows = as_windows(windows)
+    voiced = voiced.bool()
+    lf0 = torch.where(voiced, torch.log(torch.where(voiced, f0, torch.ones_like(f0)).clamp_min(1e-6)), torch.zeros_like(f0))
+    vals = apply_windows(lf0[..., None], windows, dim=-2)  # (..., T, K)
+    T = f0.shape[-1]
+    h = window_halfwidth(windows)
+    idx = torch.arange(-h, T + h, device=f0.device).clamp_(0, max(T - 1, 0))
+    vp = voiced.index_select(-1, idx)
+    masks = []
+    for w in windows:
+        m = torch.ones_like(voiced)
+        for j, cf in enumerate(w.coefficients):
+            if cf != 0.0:
+                s = h - w.left + j
+                m = m & vp[..., s : s + T]
+        masks.append(m)
+    mask = torch.stack(masks, -1)
+    vals = torch.where(mask, vals, torch.zeros_like(vals))
+    return MSDStreams(vals, mask)
+
+
+def gross_pitch_error(f0: torch.Tensor, voiced: torch.Tensor, ref_f0: torch.Tensor, ref_voiced: torch.Tensor,
+                      tolerance: float = 0.2) -> float:
+    """Fraction of frames voiced in both tracks where ``|f0 - ref| > tolerance * ref``."""
+    both = voiced.bool() & ref_voiced.bool()
+    n = int(both.sum())
+    if n == 0:
+        return float("nan")
+    err = ((f0 - ref_f0).abs() > tolerance * ref_f0) & both
+    return float(err.sum()) / n
+
+
+def voicing_decision_error(voiced: torch.Tensor, ref_voiced: torch.Tensor) -> float:
+    """Fraction of frames whose voiced/unvoiced decision differs from the reference."""
+    return float((voiced.bool() != ref_voiced.bool()).float().mean())
