@@ -19,8 +19,8 @@ __all__ = [
     "top_k_weights",
 ]
 
-# Frames per matmul when skinning: keeps the per-chunk working set near ``chunk * V * 3`` numbers.
-DEFAULT_CHUNK = 256
+# Frames per matrix product when skinning.
+DEFAULT_CHUNK = 1024
 
 
 def _check_skin_args(vertices: Tensor, weights: Tensor, transforms: Tensor) -> int:
@@ -38,7 +38,13 @@ def _check_skin_args(vertices: Tensor, weights: Tensor, transforms: Tensor) -> i
     return n
 
 
-def skin(vertices: Tensor, weights: Tensor, transforms: Tensor, chunk: int | None = DEFAULT_CHUNK) -> Tensor:
+def skin(
+    vertices: Tensor,
+    weights: Tensor,
+    transforms: Tensor,
+    chunk: int | None = DEFAULT_CHUNK,
+    out: Tensor | None = None,
+) -> Tensor:
     r"""Linear blend skinning, batched over frames (the seed's eq. 12).
 
     .. math::  v'_{f,v} = \sum_i w_{v,i}\, M_{f,i} \begin{bmatrix} v \\ 1 \end{bmatrix}
@@ -49,12 +55,15 @@ def skin(vertices: Tensor, weights: Tensor, transforms: Tensor, chunk: int | Non
         transforms: ``(..., n, 4, 4)`` or ``(..., n, 3, 4)`` per-frame bone transforms ``M_{f,i}``
             (any leading dims: frames, sequences). Only the top three rows are used.
         chunk: frames per matrix product; bounds the working memory for long sequences. ``None``: one product.
+        out: optional preallocated ``(..., V, 3)`` result (only without autograd).
 
     Returns:
-        ``(..., V, 3)`` skinned positions, in the dtype of ``transforms``.
+        ``(..., V, 3)`` skinned positions, in the promoted dtype of ``vertices`` and ``transforms``.
 
-    The weighted rest positions ``X_{v,(i,j)} = w_{v,i} \bar v_j`` (``(V, 4n)``, ``\bar v = [v; 1]``) are
-    formed once; each chunk of frames is then one matrix product ``M X^T`` with ``M`` laid out ``(3F, 4n)``.
+    With ``\bar v = [v; 1]``, the weighted rest positions ``X_{v,(i,j)} = w_{v,i} \bar v_j`` (``(V, 4n)``)
+    are formed once, then ``K = X^T \otimes I_3`` (``(12n, 3V)``), so that each chunk of frames is a single
+    matrix product ``M_{(f),(i,j,c)} K`` that writes the ``(F, V·3)`` result in place; the working memory
+    besides the result is ``K`` (``36 n V`` numbers), whatever the number of frames.
     Differentiable in ``transforms``, ``weights`` and ``vertices``.
     """
     n = _check_skin_args(vertices, weights, transforms)
@@ -62,25 +71,26 @@ def skin(vertices: Tensor, weights: Tensor, transforms: Tensor, chunk: int | Non
     dtype = torch.promote_types(transforms.dtype, vertices.dtype)
     V = vertices.shape[0]
     vh = torch.cat([vertices, vertices.new_ones(V, 1)], dim=1).to(dtype)  # (V, 4)
-    X = (weights.to(dtype)[:, :, None] * vh[:, None, :]).reshape(V, 4 * n)  # (V, 4n)
-    M = transforms[..., :3, :].reshape(-1, n, 3, 4).to(dtype)  # (F, n, 3, 4)
-    # (F, n, 3, 4) -> (F, 3, 4n): row c, column (i, j) holds M_{f,i}[c, j]; one GEMM per chunk of frames.
-    Mr = M.permute(0, 2, 1, 3).reshape(M.shape[0], 3, 4 * n)
-    F = Mr.shape[0]
-    Xt = X.t()  # (4n, V)
-
-    def frames(s: int, e: int) -> Tensor:  # (e - s, 3, V)
-        return (Mr[s:e].reshape(-1, 4 * n) @ Xt).view(e - s, 3, V)
-
-    step = F if chunk is None else max(1, int(chunk))
-    if torch.is_grad_enabled() and (Mr.requires_grad or X.requires_grad):
-        out = torch.cat([frames(s, min(F, s + step)).transpose(1, 2) for s in range(0, F, step)])
-    else:
-        out = Mr.new_empty(F, V, 3)
-        for s in range(0, F, step):
-            e = min(F, s + step)
-            out[s:e] = frames(s, e).transpose(1, 2)
-    return out.reshape(*lead, V, 3)
+    X = weights.to(dtype)[:, :, None] * vh[:, None, :]  # (V, n, 4)
+    eye3 = torch.eye(3, dtype=dtype, device=X.device)
+    K = torch.einsum("vij,cd->ijcvd", X, eye3).reshape(12 * n, 3 * V)
+    # (..., n, 3, 4) -> (F, 12n), columns ordered (i, j, c): M_{f,i}[c, j].
+    M = transforms[..., :3, :].to(dtype).reshape(-1, n, 3, 4).permute(0, 1, 3, 2).reshape(-1, 12 * n)
+    F = M.shape[0]
+    step = max(F, 1) if chunk is None else max(1, int(chunk))
+    if torch.is_grad_enabled() and (M.requires_grad or K.requires_grad):
+        if out is not None:
+            raise ValueError("skin: out= cannot be used when gradients are required")
+        res = torch.cat([M[s : s + step] @ K for s in range(0, F, step)]) if F > step else M @ K
+        return res.reshape(*lead, V, 3)
+    if out is None:
+        out = M.new_empty(*lead, V, 3)
+    elif out.shape != (*lead, V, 3) or out.dtype != dtype or not out.is_contiguous():
+        raise ValueError(f"skin: out must be a contiguous {dtype} tensor of shape {(*lead, V, 3)}")
+    flat = out.view(F, 3 * V)
+    for s in range(0, F, step):
+        torch.mm(M[s : s + step], K, out=flat[s : s + step])
+    return out
 
 
 def skin_loop(vertices: Tensor, weights: Tensor, transforms: Tensor) -> Tensor:
