@@ -15,8 +15,9 @@ Dropouts: a frame is missing where any coordinate is NaN (or equals a corpus sen
 readers). :func:`fill_gaps` interpolates gaps up to ``max_gap`` seconds linearly and marks longer ones
 invalid (they are filled too, so nothing downstream sees NaN; the mask gives them zero precision).
 
-Resampling: :func:`resample_motion` uses :func:`torchaudio.functional.resample` (windowed-sinc, low-pass at
-``0.99 * min(f_in, f_out) / 2``, i.e. anti-aliased).  Capture rates that are not integers (XRMB's
+Resampling: :func:`resample_motion` uses :func:`torchaudio.functional.resample` with the options of
+:data:`torchlip.features.audio.RESAMPLE_OPTIONS` (Kaiser-windowed sinc, low-pass at
+``0.95 * min(f_in, f_out) / 2``, i.e. anti-aliased).  Capture rates that are not integers (XRMB's
 ``1e6 / 6866`` Hz, C3D rates such as 119.88 Hz) are replaced by the nearest small rational ratio whose time
 drift over the sequence is below 1 % of an output frame.  Sequences are edge-padded before filtering so the
 ends do not dip towards zero.
@@ -32,6 +33,8 @@ import torch
 import torchaudio
 
 from torchlip.windows import DELTA_WINDOWS, as_windows, apply_windows, window_halfwidth
+
+from torchlip.features.audio import RESAMPLE_OPTIONS
 
 __all__ = [
     "LengthMismatchError",
@@ -163,16 +166,21 @@ def resample_motion(
         return x, valid
     f = _ratio(orig_rate, new_rate, n_out)
     a, b = f.numerator, f.denominator  # a input samples per b output samples
-    width = int(math.ceil(6 * a / min(a, b) / 0.99)) + 2
+    zc = RESAMPLE_OPTIONS["lowpass_filter_width"]
+    width = int(math.ceil(zc * a / min(a, b) / RESAMPLE_OPTIONS["rolloff"])) + 2
     k = max(1, math.ceil(2 * width / a))
     pad = k * a
     y = x.movedim(-2, -1)  # (..., D, T)
     lead = y.shape[:-1]
     y = y.reshape(-1, 1, T)
-    y = torch.nn.functional.pad(y, (pad, pad), mode="replicate")[:, 0]
     dt = y.dtype
-    z = torchaudio.functional.resample(y.to(torch.float64 if dt == torch.float64 else torch.float32), a, b).to(dt)
-    z = z[:, k * b : k * b + n_out]
+    y = y.to(torch.float64 if dt == torch.float64 else torch.float32)
+    # the truncated sinc kernel's DC gain is 1 only to ~1e-4: take the mean out so that large offsets
+    # (positions in mm or 1/100 mm) are reproduced exactly
+    mu = y.mean(-1, keepdim=True)
+    y = torch.nn.functional.pad(y - mu, (pad, pad), mode="replicate")[:, 0]
+    z = torchaudio.functional.resample(y, a, b, **RESAMPLE_OPTIONS) + mu[:, 0]
+    z = z.to(dt)[:, k * b : k * b + n_out]
     if z.shape[-1] < n_out:
         z = torch.nn.functional.pad(z[:, None], (0, n_out - z.shape[-1]), mode="replicate")[:, 0]
     out = z.reshape(*lead, n_out).movedim(-1, -2)
