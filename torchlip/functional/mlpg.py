@@ -30,6 +30,7 @@ Everything is computed in float64 internally and returned in the input dtype.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Sequence
 
@@ -122,6 +123,20 @@ class _Inputs:
         self.valid = valid
 
 
+@functools.lru_cache(maxsize=64)
+def _window_arrays(windows: tuple) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int, int]:
+    """``coef (K, 2h+1)`` with ``coef[k, h + s] = w_k[s]``, ``left, right (K,)``, ``h`` and the half-bandwidth
+    ``p = max(left + right)`` of a (validated, hashable) window set; CPU tensors, shared: do not modify."""
+    K = len(windows)
+    h = max(max(w.left, w.right) for w in windows)
+    coef = torch.zeros(K, 2 * h + 1, dtype=torch.float64)
+    for k, w in enumerate(windows):
+        coef[k, h - w.left : h + w.right + 1] = torch.tensor(w.coefficients, dtype=torch.float64)
+    left = torch.tensor([w.left for w in windows], dtype=torch.int64)
+    right = torch.tensor([w.right for w in windows], dtype=torch.int64)
+    return coef, left, right, h, max(w.left + w.right for w in windows)
+
+
 class _Lanes:
     """How the ``B x D`` sequences are laid out for the compiled kernels: ``G`` groups of ``L`` lanes.
 
@@ -178,14 +193,11 @@ class _System:
         self.inp = inp
         self.B, self.T, self.K, self.D = B, T, K, D
         windows = inp.windows
-        h = max(max(w.left, w.right) for w in windows)
+        coef, self.left, self.right, h, self.p = _window_arrays(windows)
         self.h = h
         J = 2 * h + 1
-        coef = torch.zeros(K, J, dtype=f64, device=dev)
-        for k, w in enumerate(windows):
-            coef[k, h - w.left : h + w.right + 1] = torch.tensor(w.coefficients, dtype=f64)
+        coef = coef.to(dev)
         self.coef = coef  # coef[k, h + s] = w_k[s]
-        self.p = max(w.left + w.right for w in windows)
         engine = engine if engine is not None else inp.engine
         self.engine = engine if engine is not None else ("sweep" if dev.type == "cpu" else "cr")
         if self.engine == "sweep" and dev.type != "cpu":
@@ -199,8 +211,6 @@ class _System:
         if self.engine == "sweep":
             from torchlip.functional import _ldl_sweep
 
-            self.left = torch.tensor([w.left for w in windows], dtype=torch.int64)
-            self.right = torch.tensor([w.right for w in windows], dtype=torch.int64)
             lanes = self.lanes = _Lanes(B, D)
             G, L = lanes.G, lanes.L
             mean_l = lanes.pack(self.mean)
