@@ -436,3 +436,14 @@ def test_many_short_sequences_regrouped_into_lanes_match_both_references():
     torch.testing.assert_close(ll1, ll2, atol=1e-9, rtol=1e-11)
     torch.testing.assert_close(mlpg_variance(prec, lengths=lengths, mask=mask, engine="sweep"),
                                mlpg_variance(prec, lengths=lengths, mask=mask, engine="cr"), atol=1e-12, rtol=1e-12)
+
+
+def test_concurrent_calls_from_python_threads_are_safe():
+    from concurrent.futures import ThreadPoolExecutor
+
+    problems = [random_problem(3, 200, 3, 4, seed=s) for s in range(6)]
+    expected = [mlpg(m, p) for m, p in problems]
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        results = list(pool.map(lambda mp: mlpg(*mp), problems))
+    for got, exp in zip(results, expected):
+        torch.testing.assert_close(got, exp, atol=0, rtol=0)

@@ -16,14 +16,8 @@ equations is a handful of shifted ``axpy`` passes over whole ``(T, L)`` planes.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 from numba import njit, prange
-
-# numba's OpenMP layer would be a second OpenMP runtime beside PyTorch's; its idle threads spin and starve
-# torch's own threads on small machines. The work-queue layer does not spin.
-if numba.config.THREADING_LAYER == "default":
-    numba.config.THREADING_LAYER = "workqueue"
 
 __all__ = ["ldl_factor", "ldl_solve", "ldl_inverse_band", "mlpg_forward", "mlpg_gradients"]
 
