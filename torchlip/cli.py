@@ -1,0 +1,236 @@
+"""The ``torchlip`` command: ``torchlip animate`` (trajectories → animation files) and ``torchlip view``.
+
+    torchlip animate --audio speech.wav --out talk.glb                 # with a trained model (models/default)
+    torchlip animate --trajectory traj.csv --out talk.glb [--mesh face.obj --rig rig.json] [--fps 30]
+    torchlip animate --trajectory traj.csv --audio speech.wav --out talk.mp4
+    torchlip animate --units speech.lab --audio speech.wav --out talk.json --format rhubarb-json
+    torchlip view talk.glb --audio speech.wav [--out talk.html]
+
+Output formats (by extension, or ``--format``): ``.glb``/``.gltf`` (skinned, animated glTF 2.0), a folder
+of ``.obj`` frames (``--format obj`` or a name ending in ``/`` or ``.obj``), ``.npz``/``.csv`` (trajectory and
+control-point tracks), ``.mp4``/``.gif`` (rendered preview), and Rhubarb Lip Sync's ``rhubarb-tsv``,
+``rhubarb-json``, ``rhubarb-xml``, ``moho-dat``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+DEFAULT_MODEL = Path("models/default")
+FORMATS = ("glb", "gltf", "obj", "npz", "csv", "mp4", "gif", "rhubarb-tsv", "rhubarb-json", "rhubarb-xml", "moho-dat")
+_RHUBARB_EXT = {".tsv": "rhubarb-tsv", ".json": "rhubarb-json", ".xml": "rhubarb-xml", ".dat": "moho-dat"}
+
+
+class CLIError(Exception):
+    """A user-facing error: printed as ``torchlip: message``, exit status 2."""
+
+
+def _format_of(out: str, fmt: str | None) -> str:
+    if fmt:
+        return fmt
+    p = Path(out)
+    ext = p.suffix.lower()
+    if out.endswith(("/", "\\")) or ext == ".obj":
+        return "obj"
+    if ext and ext[1:] in FORMATS:
+        return ext[1:]
+    if ext in _RHUBARB_EXT:
+        return _RHUBARB_EXT[ext]
+    raise CLIError(f"cannot tell the output format from {out!r}; pass --format ({', '.join(FORMATS)})")
+
+
+def _audio_duration(path: str | None) -> float | None:
+    if path is None:
+        return None
+    if not Path(path).is_file():
+        raise CLIError(f"{path}: audio file not found")
+    import soundfile
+
+    try:
+        info = soundfile.info(path)
+    except Exception as e:
+        raise CLIError(f"{path}: cannot read audio ({e})") from None
+    return info.frames / info.samplerate
+
+
+def _model_trajectory(model_dir: Path, audio: str | None):
+    """Trajectory from a trained model: ``LipSynthesizer.load(dir)`` on the audio (issue 5's interface)."""
+    if not model_dir.is_dir():
+        raise CLIError(
+            f"no trained model at {model_dir}; run python train.py (or pass --trajectory FILE.csv|npz, "
+            "or --units FILE for the Rhubarb formats)"
+        )
+    try:
+        from torchlip import LipSynthesizer  # lands with the end-to-end system
+    except ImportError:
+        raise CLIError(
+            f"found {model_dir}, but this version of torchlip has no LipSynthesizer to run it; "
+            "pass --trajectory FILE.csv|npz"
+        ) from None
+    if audio is None:
+        raise CLIError("--audio is required to animate with a model")
+    from torchlip.animation.export import Trajectory
+
+    synth = LipSynthesizer.load(model_dir)
+    result = synth.synthesize(audio)
+    return Trajectory(result.trajectory.detach().cpu().numpy(), tuple(result.feature_names), float(result.frame_rate))
+
+
+def _face(args):
+    from torchlip.animation import default_face, load_face
+
+    if (args.mesh is None) != (args.rig is None):
+        raise CLIError("--mesh and --rig go together (a mesh needs its control points)")
+    try:
+        return default_face() if args.mesh is None else load_face(args.mesh, args.rig)
+    except (FileNotFoundError, ValueError) as e:
+        raise CLIError(str(e)) from None
+
+
+def animate(args) -> int:
+    fmt = _format_of(args.out, args.format)
+    if fmt.startswith(("rhubarb", "moho")):
+        return _animate_rhubarb(args, fmt)
+
+    import numpy as np
+    import torch
+
+    from torchlip.animation import LipRig
+    from torchlip.animation.export import align_features, read_trajectory, write_obj_sequence, write_trajectory
+    from torchlip.animation.rig import resample
+
+    if args.trajectory is not None:
+        try:
+            traj = read_trajectory(args.trajectory, fps=args.trajectory_fps, columns=args.columns)
+        except (FileNotFoundError, ValueError) as e:
+            raise CLIError(str(e)) from None
+    else:
+        traj = _model_trajectory(Path(args.model), args.audio)
+    mesh, spec = _face(args)
+    rig = LipRig(mesh.vertices, mesh.faces, spec)
+    neutral = spec.calibrated_neutral()
+    values = align_features(traj, spec.features, neutral)
+    feats = resample(torch.as_tensor(values), traj.fps, args.fps)  # (T, D) at the output rate
+    tracks = rig.control_point_tracks(feats).double().numpy()
+    feats_np = feats.numpy()
+    out = args.out
+    extras = {"torchlip": {"fps": args.fps, "features": list(spec.features), "neutral_mm": [neutral[n] for n in spec.features], "units_per_mm": spec.units_per_mm}}
+    if fmt in ("glb", "gltf"):
+        from torchlip.animation.gltf import write_gltf
+
+        write_gltf(out, mesh, rig.weights.double().numpy(), spec.control_points, tracks, args.fps, extras=extras)
+    elif fmt in ("npz", "csv"):
+        write_trajectory(out, feats_np, spec.features, args.fps, tracks, spec.units_per_mm)
+    elif fmt == "obj":
+        with torch.no_grad():
+            frames = rig(feats).double().numpy()
+        write_obj_sequence(out.rstrip("/\\"), mesh, frames, args.fps)
+    elif fmt in ("mp4", "gif"):
+        from torchlip.animation.video import write_preview
+
+        with torch.no_grad():
+            frames = rig(feats).double().numpy()
+        audio = args.audio if fmt == "mp4" else None
+        if audio is not None:
+            _audio_duration(audio)
+        write_preview(out, mesh, frames, args.fps, trajectory=feats_np, names=spec.features, audio=audio)
+    else:  # pragma: no cover - _format_of only returns known formats
+        raise CLIError(f"unknown format {fmt}")
+    print(f"wrote {out} ({fmt}, {len(feats_np)} frames at {args.fps:g} fps, {np.round(len(feats_np) / args.fps, 2)} s)")
+    return 0
+
+
+def _animate_rhubarb(args, fmt: str) -> int:
+    from torchlip.animation.rhubarb import RHUBARB_FORMATS, read_units, units_to_cues, write_rhubarb
+
+    if args.units is None:
+        if not Path(args.model).is_dir():
+            raise CLIError(
+                f"no trained model at {args.model}; run python train.py (or pass --units FILE with timed lip units)"
+            )
+        raise CLIError("recognising units with a model is not available in this version of torchlip; pass --units FILE")
+    mapping = None
+    if args.shape_map is not None:
+        try:
+            mapping = json.loads(Path(args.shape_map).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise CLIError(f"{args.shape_map}: cannot read the shape map ({e})") from None
+        bad = {k: v for k, v in mapping.items() if v not in "ABCDEFGHX" or len(v) != 1}
+        if bad:
+            raise CLIError(f"{args.shape_map}: shapes must be one of A-H or X, got {bad}")
+    try:
+        units, file_duration = read_units(args.units)
+        duration = _audio_duration(args.audio) or file_duration
+        cues, dur = units_to_cues(units, duration, mapping, args.extended_shapes, where=str(args.units))
+    except (FileNotFoundError, ValueError) as e:
+        raise CLIError(str(e)) from None
+    sound = str(Path(args.audio).resolve()) if args.audio else ""
+    write_rhubarb(
+        args.out, cues, dur, RHUBARB_FORMATS[fmt], sound_file=sound, extended_shapes=args.extended_shapes,
+        dat_fps=args.dat_frame_rate, preston_blair=args.dat_use_preston_blair,
+    )
+    print(f"wrote {args.out} ({fmt}, {len(cues)} mouth cues, {dur / 100:.2f} s)")
+    return 0
+
+
+def view(args) -> int:
+    from torchlip.animation.viewer import write_viewer
+
+    glb = Path(args.animation)
+    out = Path(args.out) if args.out else glb.with_suffix(".html")
+    try:
+        if args.audio is not None:
+            _audio_duration(args.audio)
+        write_viewer(out, glb, audio=args.audio)
+    except (FileNotFoundError, ValueError) as e:
+        raise CLIError(str(e)) from None
+    print(f"wrote {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="torchlip", description="torchlip: speech-driven lip animation")
+    sub = p.add_subparsers(dest="command", required=True)
+    a = sub.add_parser("animate", help="speech or a lip trajectory → animation files", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    a.add_argument("--model", default=str(DEFAULT_MODEL), help="trained model folder (default: %(default)s, made by python train.py)")
+    a.add_argument("--audio", help="speech .wav (model input; muxed into .mp4; Rhubarb soundFile/duration)")
+    a.add_argument("--trajectory", help="lip trajectory .csv/.npz (mm) to animate instead of running a model")
+    a.add_argument("--trajectory-fps", type=float, default=None, help="frame rate of a trajectory file without times (default 100)")
+    a.add_argument("--columns", type=lambda s: s.split(","), help="trajectory columns to use as features, e.g. mlpg_gv or opening,width")
+    a.add_argument("--units", help="timed lip units (start end label) for the Rhubarb formats")
+    a.add_argument("--out", required=True, help="output file (format from the extension) or folder for --format obj")
+    a.add_argument("--format", choices=FORMATS)
+    a.add_argument("--mesh", help="face mesh (.obj/.ply/.glb); with --rig")
+    a.add_argument("--rig", help="rig JSON: control points of --mesh (see torchlip.animation.rig)")
+    a.add_argument("--fps", type=float, default=30.0, help="output frame rate (default %(default)s)")
+    a.add_argument("--shape-map", help="JSON object label → Rhubarb shape (A-H, X)")
+    a.add_argument("--extended-shapes", default="GHX", help="Rhubarb extended shapes to use (default %(default)s; '' for A-F)")
+    a.add_argument("--dat-frame-rate", type=int, default=24, help="Moho .dat frame rate (default %(default)s)")
+    a.add_argument("--dat-use-preston-blair", action="store_true", help="Moho .dat with Preston Blair shape names")
+    a.set_defaults(func=animate)
+    v = sub.add_parser("view", help="write a self-contained HTML viewer for a .glb animation")
+    v.add_argument("animation", help="a .glb written by torchlip animate")
+    v.add_argument("--audio", help="speech .wav to play in sync")
+    v.add_argument("--out", help="HTML file (default: the .glb's name with .html)")
+    v.set_defaults(func=view)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if getattr(args, "fps", 1.0) <= 0:
+        print("torchlip: --fps must be > 0", file=sys.stderr)
+        return 2
+    try:
+        return args.func(args)
+    except CLIError as e:
+        print(f"torchlip: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
