@@ -115,11 +115,11 @@ def read_units(path: str | os.PathLike) -> tuple[list[tuple[float, float, str]],
             raise ValueError(f"{path}: bad time ({e})") from None
         return [(times[i], times[i + 1], rows[i][2]) for i in range(len(rows) - 1)], times[-1]
     htk = all(re.fullmatch(r"-?\d+", r[0]) and re.fullmatch(r"-?\d+", r[1]) for r in rows)
-    scale = 1e-7 if htk else 1.0
+    scale = 1e7 if htk else 1.0  # HTK: 100 ns units
     units = []
     for s, e, label, n in rows:
         try:
-            start, end = float(s) * scale, float(e) * scale
+            start, end = float(s) / scale, float(e) / scale
         except ValueError:
             raise ValueError(f"{path}:{n}: times must be numbers, got {s!r} {e!r}") from None
         if end < start or start < 0:
