@@ -1,0 +1,225 @@
+"""Back-off bigram language model over lip units, estimated from training labels, in ARPA format.
+
+Sequences are padded with ``<s>`` and ``</s>``. With counts ``c(u, v)`` of bigrams and ``c(v)`` of unigrams
+(``<s>`` is never predicted), absolute discounting (Ney, Essen & Kneser 1994) gives
+
+    P(v | u) = max(c(u, v) - d, 0) / c(u)  +  alpha(u) P(v)          for seen histories u,
+    alpha(u) = d * N1+(u .) / c(u)                                     (the mass taken from seen bigrams),
+    P(v)     = max(c(v) - d1, 0) / N  +  d1 * N1+(.) / N * 1 / |V|      (unigrams, discounted toward uniform),
+
+with ``d = n1 / (n1 + 2 n2)`` from the counts-of-counts of bigrams (``d1`` likewise for unigrams) and
+``V`` the unit inventory (units that never occur in training still get a share of the unigram mass). Every
+conditional distribution sums to one over the vocabulary. For the ARPA file (log10 probabilities and
+back-off weights), the interpolated model is written in back-off form: a seen bigram's probability is
+written as is, and the back-off weight of ``u`` is ``(1 - sum_{v seen} P(v|u)) / (1 - sum_{v seen} P(v))``,
+so a reader computing ``P(v|u) = bow(u) P(v)`` for unseen pairs recovers the same distribution.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from collections import Counter
+from typing import Iterable, Sequence
+
+__all__ = ["BigramLM", "BOS", "EOS"]
+
+BOS, EOS = "<s>", "</s>"
+
+
+class BigramLM:
+    """A back-off bigram model: ``unigram[v]`` log10 probabilities, ``backoff[u]`` log10 weights, and
+    ``bigram[(u, v)]`` log10 probabilities of the explicitly stored pairs."""
+
+    def __init__(self, unigram: dict[str, float], backoff: dict[str, float], bigram: dict[tuple[str, str], float]):
+        self.unigram = dict(unigram)
+        self.backoff = dict(backoff)
+        self.bigram = dict(bigram)
+        if EOS not in self.unigram:
+            raise ValueError(f"unigram: the model has no {EOS}")
+
+    @property
+    def vocabulary(self) -> list[str]:
+        """Units that can be predicted (``</s>`` included, ``<s>`` excluded)."""
+        return sorted(v for v in self.unigram if v != BOS)
+
+    # -- estimation ------------------------------------------------------------------------------------------
+
+    @classmethod
+    def fit(cls, sequences: Iterable[Sequence[str]], discount: float | None = None,
+            vocabulary: Iterable[str] | None = None) -> "BigramLM":
+        """Estimate from unit sequences (absolute discounting; ``discount`` overrides ``d`` for bigrams).
+
+        ``vocabulary``: the full unit inventory; by default the units seen in ``sequences``.
+        """
+        uni: Counter = Counter()
+        bi: Counter = Counter()
+        n_seq = 0
+        for seq in sequences:
+            seq = list(seq)
+            for u in seq:
+                if u in (BOS, EOS):
+                    raise ValueError(f"sequences: {u!r} is reserved for sequence boundaries")
+            padded = [BOS] + seq + [EOS]
+            uni.update(padded[1:])
+            bi.update(zip(padded[:-1], padded[1:]))
+            n_seq += 1
+        if n_seq == 0:
+            raise ValueError("sequences: no training sequences")
+        vocab = set(uni)
+        if vocabulary is not None:
+            extra = set(vocabulary) - {BOS, EOS}
+            unknown = vocab - extra - {EOS}
+            if unknown:
+                raise ValueError(f"sequences: units {sorted(unknown)} are not in the vocabulary")
+            vocab |= extra
+        vocab = sorted(vocab)
+        d2 = cls._discount(bi) if discount is None else float(discount)
+        if not 0 <= d2 < 1:
+            raise ValueError(f"discount: must lie in [0, 1), got {d2}")
+        d1 = cls._discount(uni)
+        N = sum(uni.values())
+        V = len(vocab)
+        if len(uni) == V:  # every unit seen: nothing to redistribute
+            d1 = 0.0
+        p_uni = {v: max(uni[v] - d1, 0.0) / N + d1 * len(uni) / N / V for v in vocab}
+        hist_count: Counter = Counter()
+        followers: dict[str, list[str]] = {}
+        for (u, v), c in bi.items():
+            hist_count[u] += c
+            followers.setdefault(u, []).append(v)
+        p_bi: dict[tuple[str, str], float] = {}
+        bow: dict[str, float] = {}
+        for u, vs in followers.items():
+            cu = hist_count[u]
+            alpha = d2 * len(vs) / cu
+            seen = 0.0
+            seen_uni = 0.0
+            for v in vs:
+                p = max(bi[(u, v)] - d2, 0.0) / cu + alpha * p_uni[v]
+                p_bi[(u, v)] = p
+                seen += p
+                seen_uni += p_uni[v]
+            rest, rest_uni = 1.0 - seen, 1.0 - seen_uni
+            bow[u] = rest / rest_uni if rest_uni > 1e-12 else 1.0
+        unigram = {v: math.log10(p) for v, p in p_uni.items()}
+        unigram[BOS] = -99.0  # never predicted; carries the back-off weight of the start history
+        backoff = {u: math.log10(b) if b > 0 else -99.0 for u, b in bow.items()}
+        bigram = {k: math.log10(p) for k, p in p_bi.items()}
+        return cls(unigram, backoff, bigram)
+
+    @staticmethod
+    def _discount(counts: Counter) -> float:
+        n1 = sum(1 for c in counts.values() if c == 1)
+        n2 = sum(1 for c in counts.values() if c == 2)
+        return n1 / (n1 + 2 * n2) if n1 + n2 else 0.5
+
+    # -- scoring ---------------------------------------------------------------------------------------------
+
+    def log10_prob(self, previous: str, unit: str) -> float:
+        """``log10 P(unit | previous)``."""
+        if unit not in self.unigram or unit == BOS:
+            raise ValueError(f"unit: {unit!r} is not in the model's vocabulary")
+        if previous not in self.unigram:
+            raise ValueError(f"previous: {previous!r} is not in the model's vocabulary")
+        if (previous, unit) in self.bigram:
+            return self.bigram[(previous, unit)]
+        return self.backoff.get(previous, 0.0) + self.unigram[unit]
+
+    def log_prob(self, previous: str, unit: str) -> float:
+        """Natural-log ``P(unit | previous)``, the form the decoder adds to acoustic scores."""
+        return self.log10_prob(previous, unit) * math.log(10.0)
+
+    def score(self, sequence: Sequence[str]) -> float:
+        """Natural-log probability of a whole sequence, boundaries included."""
+        padded = [BOS] + list(sequence) + [EOS]
+        return sum(self.log_prob(u, v) for u, v in zip(padded[:-1], padded[1:]))
+
+    # -- ARPA ------------------------------------------------------------------------------------------------
+
+    def to_arpa(self, path: str | os.PathLike) -> None:
+        """Write the model as an ARPA back-off file (atomically: a temporary file, then a rename)."""
+        path = os.fspath(path)
+        lines = ["", "\\data\\", f"ngram 1={len(self.unigram)}", f"ngram 2={len(self.bigram)}", "", "\\1-grams:"]
+        for v in sorted(self.unigram):
+            entry = f"{self.unigram[v]:.6f}\t{v}"
+            if v in self.backoff:
+                entry += f"\t{self.backoff[v]:.6f}"
+            lines.append(entry)
+        lines += ["", "\\2-grams:"]
+        for (u, v) in sorted(self.bigram):
+            lines.append(f"{self.bigram[(u, v)]:.6f}\t{u} {v}")
+        lines += ["", "\\end\\", ""]
+        folder = os.path.dirname(os.path.abspath(path))
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".arpa")
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write("\n".join(lines))
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+    @classmethod
+    def from_arpa(cls, path: str | os.PathLike) -> "BigramLM":
+        """Read an ARPA file with unigrams and bigrams; errors name the file and the line."""
+        path = os.fspath(path)
+        try:
+            with open(path, encoding="utf-8") as f:
+                text = f.read().splitlines()
+        except OSError as err:
+            raise ValueError(f"{path}: cannot read ARPA file ({err})") from None
+        declared: dict[int, int] = {}
+        unigram: dict[str, float] = {}
+        backoff: dict[str, float] = {}
+        bigram: dict[tuple[str, str], float] = {}
+        section = None
+        seen_end = False
+        for no, raw in enumerate(text, start=1):
+            line = raw.strip()
+            if not line:
+                continue
+            if line == "\\data\\":
+                section = "data"
+                continue
+            if line == "\\end\\":
+                seen_end = True
+                break
+            if line.startswith("\\") and line.endswith("-grams:"):
+                try:
+                    section = int(line[1:-7])
+                except ValueError:
+                    raise ValueError(f"{path}:{no}: bad section header {line!r}") from None
+                if section not in (1, 2):
+                    raise ValueError(f"{path}:{no}: only unigrams and bigrams are supported, found {line!r}")
+                continue
+            if section == "data":
+                if not line.startswith("ngram "):
+                    raise ValueError(f"{path}:{no}: expected 'ngram N=count', got {line!r}")
+                k, _, v = line[6:].partition("=")
+                declared[int(k)] = int(v)
+                continue
+            fields = line.split()
+            try:
+                logp = float(fields[0])
+            except (ValueError, IndexError):
+                raise ValueError(f"{path}:{no}: expected a log10 probability, got {line!r}") from None
+            if section == 1 and len(fields) in (2, 3):
+                unigram[fields[1]] = logp
+                if len(fields) == 3:
+                    backoff[fields[1]] = float(fields[2])
+            elif section == 2 and len(fields) in (3, 4):
+                bigram[(fields[1], fields[2])] = logp
+            else:
+                raise ValueError(f"{path}:{no}: malformed {section}-gram entry {line!r}")
+        if not seen_end:
+            raise ValueError(f"{path}: missing \\end\\ (truncated file?)")
+        if declared.get(1) != len(unigram) or declared.get(2, 0) != len(bigram):
+            raise ValueError(f"{path}: header declares {declared} n-grams but the file holds "
+                             f"{len(unigram)} unigrams and {len(bigram)} bigrams")
+        for (u, v) in bigram:
+            if u not in unigram or v not in unigram:
+                raise ValueError(f"{path}: bigram '{u} {v}' uses a unit with no unigram")
+        return cls(unigram, backoff, bigram)
