@@ -28,6 +28,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple, Optional, Sequence
 
+import numba
+import numpy as np
 import torch
 import torchaudio
 
@@ -147,31 +149,56 @@ def track_pitch(
     vcost = torch.where(finite, vcost, torch.full_like(vcost, math.inf))
     local = torch.cat([vcost, torch.full_like(vcost[..., :1], voicing_threshold)], dim=-1)  # (B, T, K+1)
     logf = torch.where(finite, torch.log2(cf0.clamp_min(1e-6)), torch.zeros_like(cf0))
-    # Viterbi
-    acc = local[:, 0]
-    back = torch.zeros(B, T, K + 1, dtype=torch.long, device=c.device)
-    for t in range(1, T):
-        jump = jump_cost * (logf[:, t - 1, :, None] - logf[:, t, None, :]).abs()  # (B, K, K)
-        trans = torch.empty(B, K + 1, K + 1, dtype=x.dtype, device=c.device)
-        trans[:, :K, :K] = jump
-        trans[:, :K, K] = switch_cost
-        trans[:, K, :K] = switch_cost
-        trans[:, K, K] = 0.0
-        tot = acc[:, :, None] + trans
-        best, arg = tot.min(1)
-        back[:, t] = arg
-        acc = best + local[:, t]
-    state = torch.empty(B, T, dtype=torch.long, device=c.device)
-    cur = acc.argmin(-1)
-    for t in range(T - 1, -1, -1):
-        state[:, t] = cur
-        cur = back[:, t].gather(1, cur[:, None])[:, 0]
+    # Viterbi over K voiced candidates + unvoiced (sequential in t: numba on CPU, O(T K^2))
+    state = torch.from_numpy(
+        _pitch_path(local.detach().cpu().numpy(), logf.detach().cpu().numpy(), float(jump_cost), float(switch_cost))
+    ).to(c.device)
     voiced = state < K
     pick = state.clamp_max(K - 1)[..., None]
     f0 = torch.where(voiced, cf0.gather(-1, pick)[..., 0], torch.zeros(()).to(x))
     ap = torch.where(voiced, cval.gather(-1, pick)[..., 0], torch.ones(()).to(x))
     dt = waveform.dtype if waveform.dtype.is_floating_point else torch.float32
     return Pitch(f0.to(dt).reshape(*lead, T), voiced.reshape(*lead, T), ap.to(dt).reshape(*lead, T))
+
+
+@numba.njit(cache=True)
+def _pitch_path(local, logf, jump_cost, switch_cost):  # pragma: no cover - compiled
+    B, T, S = local.shape
+    K = S - 1
+    state = np.empty((B, T), dtype=np.int64)
+    back = np.empty((T, S), dtype=np.int64)
+    acc = np.empty(S)
+    new = np.empty(S)
+    for b in range(B):
+        for j in range(S):
+            acc[j] = local[b, 0, j]
+        for t in range(1, T):
+            for j in range(S):
+                best = np.inf
+                arg = 0
+                for i in range(S):
+                    if i < K and j < K:
+                        tr = jump_cost * abs(logf[b, t - 1, i] - logf[b, t, j])
+                    elif i == K and j == K:
+                        tr = 0.0
+                    else:
+                        tr = switch_cost
+                    v = acc[i] + tr
+                    if v < best:
+                        best = v
+                        arg = i
+                back[t, j] = arg
+                new[j] = best + local[b, t, j]
+            for j in range(S):
+                acc[j] = new[j]
+        cur = 0
+        for j in range(S):
+            if acc[j] < acc[cur]:
+                cur = j
+        for t in range(T - 1, -1, -1):
+            state[b, t] = cur
+            cur = back[t, cur]
+    return state
 
 
 class PitchTracker(torch.nn.Module):

@@ -1,0 +1,182 @@
+"""Training-ready features of an utterance, and a cache keyed by file content + feature configuration.
+
+:func:`extract_features` computes, on the speech frame grid (``frame_shift``, default 10 ms):
+
+* ``speech`` ``(T, 39)``: 12 mel-cepstra + log energy with delta and delta-delta,
+* ``lf0`` ``(T, 3)`` and ``lf0_voiced`` ``(T, 3)``: the MSD log-F0 streams,
+* ``lips`` ``(T, 6)`` and ``lips_valid`` ``(T,)`` (if the utterance has motion): ``[opening, width|protrusion]``
+  with deltas, aligned to the audio (a mismatch over ``tolerance`` s raises),
+* ``labels``: the utterance's segments (if any), kept as :class:`~torchlip.corpus.labels.Segment`.
+
+:class:`FeatureCache` stores them as ``<key>.safetensors`` (plain tensors; names and labels in the
+safetensors metadata as JSON), where ``key = sha256(config JSON, cache format version, SHA-256 of every
+input file's content)``. Changing a file or the configuration changes the key, so a stale entry is never
+served; writes go to a temp file and are moved into place with ``os.replace``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Union
+
+import torch
+
+from torchlip.corpus.base import Corpus, Utterance
+from torchlip.corpus.labels import Segment
+from torchlip.features.audio import MODEL_SAMPLE_RATE, resample
+from torchlip.features.f0 import f0_msd_streams, track_pitch
+from torchlip.features.lips import lip_features
+from torchlip.features.speech import mel_cepstrum
+from torchlip.windows import DELTA_WINDOWS, apply_windows
+
+__all__ = ["FeatureConfig", "UtteranceFeatures", "extract_features", "FeatureCache", "CACHE_VERSION"]
+
+CACHE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Everything the features depend on besides the files (part of the cache key)."""
+
+    model_rate: int = MODEL_SAMPLE_RATE
+    frame_shift: float = 0.01
+    frame_length: float = 0.025
+    n_ceps: int = 12
+    n_mels: int = 26
+    preemphasis: float = 0.97
+    lifter: float = 22.0
+    f_min: float = 60.0
+    f_max: float = 600.0
+    max_gap: float = 0.1
+    tolerance: float = 0.1
+    windows: tuple = tuple((w.left, w.right, tuple(w.coefficients)) for w in DELTA_WINDOWS)
+    pitch: dict = field(default_factory=dict)  # extra keyword arguments for track_pitch
+
+    def to_json(self) -> str:
+        d = dataclasses.asdict(self)
+        d["windows"] = [[l, r, list(c)] for l, r, c in self.windows]
+        return json.dumps(d, sort_keys=True)
+
+
+@dataclass
+class UtteranceFeatures:
+    id: str
+    speech: torch.Tensor  # (T, 39)
+    lf0: torch.Tensor  # (T, 3)
+    lf0_voiced: torch.Tensor  # (T, 3) bool
+    lips: Optional[torch.Tensor] = None  # (T, 6)
+    lips_valid: Optional[torch.Tensor] = None  # (T,) bool
+    lip_names: tuple = ()
+    labels: Optional[list] = None
+    frame_shift: float = 0.01
+
+    @property
+    def n_frames(self) -> int:
+        return self.speech.shape[0]
+
+    def tensors(self) -> dict:
+        out = {"speech": self.speech, "lf0": self.lf0, "lf0_voiced": self.lf0_voiced}
+        if self.lips is not None:
+            out.update(lips=self.lips, lips_valid=self.lips_valid)
+        return out
+
+
+def extract_features(utt: Utterance, config: FeatureConfig = FeatureConfig()) -> UtteranceFeatures:
+    """Compute :class:`UtteranceFeatures` for one utterance (see the module docstring)."""
+    audio = utt.load_audio()
+    x = resample(audio.waveform.mean(0), audio.sample_rate, config.model_rate)
+    ceps = mel_cepstrum(x, config.model_rate, n_ceps=config.n_ceps, n_mels=config.n_mels,
+                        frame_shift=config.frame_shift, frame_length=config.frame_length,
+                        preemphasis=config.preemphasis, lifter=config.lifter)
+    speech = apply_windows(ceps, config.windows)
+    T = speech.shape[0]
+    p = track_pitch(x, config.model_rate, frame_shift=config.frame_shift, f_min=config.f_min, f_max=config.f_max,
+                    **config.pitch)
+    msd = f0_msd_streams(p.f0, p.voiced, config.windows)
+    feats = UtteranceFeatures(utt.id, speech.float(), msd.values.float(), msd.voiced, frame_shift=config.frame_shift)
+    if utt.has_motion:
+        m = utt.load_motion()
+        lf = lip_features(**m.lip_markers(), capture_rate=m.rate, frame_rate=1.0 / config.frame_shift, n_frames=T,
+                          max_gap=config.max_gap, tolerance=config.tolerance, windows=config.windows,
+                          forward_axis=m.lips.forward_axis, forward_sign=m.lips.forward_sign, source=utt.id)
+        feats.lips, feats.lips_valid, feats.lip_names = lf.values.float(), lf.valid, lf.names
+    feats.labels = utt.load_labels()
+    return feats
+
+
+class FeatureCache:
+    """Content-keyed feature cache in ``root`` (see the module docstring).
+
+    ``cache.get(utt)`` returns cached features or computes and stores them; ``cache.key(utt)`` is the key.
+    """
+
+    def __init__(self, root: Union[str, os.PathLike], config: FeatureConfig = FeatureConfig()):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.config = config
+        self.hits = 0
+        self.misses = 0
+
+    def key(self, utt: Utterance) -> str:
+        h = hashlib.sha256()
+        h.update(f"torchlip-features-v{CACHE_VERSION}".encode())
+        h.update(self.config.to_json().encode())
+        h.update(utt.digest().encode())
+        return h.hexdigest()
+
+    def path(self, utt: Utterance) -> Path:
+        return self.root / f"{self.key(utt)}.safetensors"
+
+    def get(self, utt: Utterance) -> UtteranceFeatures:
+        from safetensors.torch import load_file, save_file
+        from safetensors import safe_open
+
+        path = self.path(utt)
+        if path.exists():
+            try:
+                tensors = load_file(str(path))
+                with safe_open(str(path), framework="pt") as f:
+                    meta = f.metadata() or {}
+                self.hits += 1
+                return self._unpack(utt.id, tensors, meta)
+            except Exception:
+                path.unlink(missing_ok=True)  # damaged entry: recompute
+        feats = extract_features(utt, self.config)
+        tensors = {k: v.contiguous() for k, v in feats.tensors().items()}
+        meta = {
+            "id": utt.id,
+            "lip_names": json.dumps(list(feats.lip_names)),
+            "labels": json.dumps(None if feats.labels is None else [list(s) for s in feats.labels]),
+            "frame_shift": repr(feats.frame_shift),
+            "config": self.config.to_json(),
+        }
+        fd, tmp = tempfile.mkstemp(dir=self.root, prefix=path.stem, suffix=".tmp")
+        os.close(fd)
+        try:
+            save_file(tensors, tmp, metadata=meta)
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        self.misses += 1
+        return feats
+
+    @staticmethod
+    def _unpack(uid: str, t: dict, meta: dict) -> UtteranceFeatures:
+        labels = json.loads(meta.get("labels", "null"))
+        return UtteranceFeatures(
+            uid, t["speech"], t["lf0"], t["lf0_voiced"], t.get("lips"), t.get("lips_valid"),
+            tuple(json.loads(meta.get("lip_names", "[]"))),
+            None if labels is None else [Segment(float(a), float(b), str(c)) for a, b, c in labels],
+            float(meta.get("frame_shift", "0.01")),
+        )
+
+    def features(self, corpus: Corpus) -> list[UtteranceFeatures]:
+        return [self.get(u) for u in corpus]
