@@ -52,6 +52,18 @@ def _vertex_normals(vertices, faces):
     return n.astype(np.float32)
 
 
+def _srgb_to_linear(rgba: np.ndarray) -> np.ndarray:
+    c = np.asarray(rgba, dtype=np.float64) / 255.0
+    rgb = np.where(c[:, :3] <= 0.04045, c[:, :3] / 12.92, ((c[:, :3] + 0.055) / 1.055) ** 2.4)
+    return np.concatenate([rgb, c[:, 3:]], axis=1).astype(np.float32)
+
+
+def _linear_to_srgb(rgba: np.ndarray) -> np.ndarray:
+    c = np.clip(np.asarray(rgba, dtype=np.float64), 0, 1)
+    rgb = np.where(c[:, :3] <= 0.0031308, 12.92 * c[:, :3], 1.055 * c[:, :3] ** (1 / 2.4) - 0.055)
+    return np.round(np.concatenate([rgb, c[:, 3:]], axis=1) * 255).astype(np.uint8)
+
+
 def _influences(weights: np.ndarray, k: int = 4):
     """Top-``k`` (joint, weight) pairs per vertex, weights summing to 1 in float32."""
     idx = np.argsort(-weights, axis=1, kind="stable")[:, :k]
@@ -127,8 +139,8 @@ def write_gltf(
         POSITION=add(verts, _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True),
         NORMAL=add(_vertex_normals(mesh.vertices, mesh.faces), _FLOAT, "VEC3", _ARRAY_BUFFER),
     )
-    if mesh.colors is not None:
-        attrs.COLOR_0 = add(mesh.colors, _UBYTE, "VEC4", _ARRAY_BUFFER, normalized=True)
+    if mesh.colors is not None:  # glTF vertex colours are linear; meshes hold sRGB bytes
+        attrs.COLOR_0 = add(_srgb_to_linear(mesh.colors), _FLOAT, "VEC4", _ARRAY_BUFFER)
     joints, w4 = _influences(weights)
     attrs.JOINTS_0 = add(joints, _UBYTE if joints.dtype == np.uint8 else _USHORT, "VEC4", _ARRAY_BUFFER)
     attrs.WEIGHTS_0 = add(w4, _FLOAT, "VEC4", _ARRAY_BUFFER)
@@ -181,10 +193,20 @@ def write_gltf(
             doc.save_json(str(tmp))
 
 
+def _colors(values: np.ndarray, accessor) -> np.ndarray:
+    """COLOR_0 (linear; float or normalised integers) → sRGB RGBA bytes."""
+    v = values.astype(np.float64)
+    if accessor.componentType != _FLOAT:
+        v = v / np.iinfo(_NP[accessor.componentType]).max
+    if v.shape[1] == 3:
+        v = np.concatenate([v, np.ones((len(v), 1))], axis=1)
+    return _linear_to_srgb(v)
+
+
 def read_gltf(path: str | os.PathLike) -> dict:
     """Decode what :func:`write_gltf` wrote (or any one-skin, one-primitive glTF) into NumPy arrays.
 
-    Returns a dict: ``positions (V, 3)``, ``faces (F, 3)``, ``colors``, ``joints (V, 4)``, ``weights
+    Returns a dict: ``positions (V, 3)``, ``faces (F, 3)``, ``colors`` (sRGB RGBA bytes), ``joints (V, 4)``, ``weights
     (V, 4)``, ``skin_joints`` (node indices), ``inverse_bind (J, 4, 4)``, ``nodes`` (pygltflib nodes),
     ``times (T,)`` and ``translations {node: (T, 3)}`` from the first animation, and ``doc``.
     """
@@ -216,7 +238,7 @@ def read_gltf(path: str | os.PathLike) -> dict:
         "doc": doc,
         "positions": read(prim.attributes.POSITION).astype(np.float64),
         "faces": read(prim.indices).reshape(-1, 3).astype(np.int64),
-        "colors": read(prim.attributes.COLOR_0) if prim.attributes.COLOR_0 is not None else None,
+        "colors": _colors(read(prim.attributes.COLOR_0), doc.accessors[prim.attributes.COLOR_0]) if prim.attributes.COLOR_0 is not None else None,
         "joints": read(prim.attributes.JOINTS_0).astype(np.int64),
         "weights": read(prim.attributes.WEIGHTS_0).astype(np.float64),
         "skin_joints": list(skin.joints),

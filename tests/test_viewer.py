@@ -1,0 +1,208 @@
+"""The viewer page in a real headless Chromium (DevTools protocol over loopback): closed vs open mouth.
+
+Skips when no Chromium is installed (Debian: apt-get install chromium) or websocket-client is missing.
+"""
+
+import base64
+import functools
+import http.server
+import io
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torchlip.animation import LipRig, default_face
+from torchlip.animation.gltf import write_gltf
+from torchlip.animation.viewer import write_viewer
+
+
+def _chromium():
+    for name in (os.environ.get("TORCHLIP_CHROMIUM"), "chromium", "chromium-browser", "google-chrome", "chrome"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+CHROMIUM = _chromium()
+try:
+    import websocket
+except ImportError:
+    websocket = None
+
+needs_browser = pytest.mark.skipif(
+    CHROMIUM is None or websocket is None,
+    reason="needs Chromium (apt-get install chromium) and websocket-client (pip install websocket-client)",
+)
+
+FPS = 30.0
+CLOSED_T, OPEN_T = 0.4, 1.5
+
+
+class DevTools:
+    """A minimal Chrome DevTools protocol session on one page target."""
+
+    def __init__(self, url):
+        self.ws = websocket.create_connection(url, timeout=60, suppress_origin=True)
+        self.next_id = 0
+        self.events = []
+
+    def call(self, method, **params):
+        self.next_id += 1
+        self.ws.send(json.dumps({"id": self.next_id, "method": method, "params": params}))
+        while True:
+            msg = json.loads(self.ws.recv())
+            if msg.get("id") == self.next_id:
+                if "error" in msg:
+                    raise RuntimeError(f"{method}: {msg['error']}")
+                return msg["result"]
+            self.events.append(msg)
+
+    def evaluate(self, expr):
+        r = self.call("Runtime.evaluate", expression=expr, returnByValue=True, awaitPromise=True)
+        if "exceptionDetails" in r:
+            raise RuntimeError(f"{expr}: {r['exceptionDetails']}")
+        return r["result"].get("value")
+
+    def wait_for(self, expr, timeout=60.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.evaluate(expr):
+                return
+            time.sleep(0.1)
+        raise TimeoutError(f"page never satisfied {expr!r}; console: {self.errors()}")
+
+    def screenshot(self):
+        from PIL import Image
+
+        data = self.call("Page.captureScreenshot", format="png")["data"]
+        return np.asarray(Image.open(io.BytesIO(base64.b64decode(data))).convert("RGB")).astype(np.int16)
+
+    def errors(self):
+        out = []
+        for e in self.events:
+            m, p = e.get("method"), e.get("params", {})
+            if m == "Runtime.consoleAPICalled" and p.get("type") in ("error", "assert"):
+                out.append(" ".join(str(a.get("value", a.get("description"))) for a in p.get("args", [])))
+            elif m == "Runtime.exceptionThrown":
+                out.append(str(p.get("exceptionDetails", {}).get("exception", {}).get("description")))
+            elif m == "Log.entryAdded" and p.get("entry", {}).get("level") == "error":
+                out.append(p["entry"].get("text"))
+        return out
+
+
+@pytest.fixture(scope="module")
+def page(tmp_path_factory):
+    d = tmp_path_factory.mktemp("viewer")
+    mesh, spec = default_face()
+    rig = LipRig(mesh.vertices, mesh.faces, spec)
+    t = torch.arange(int(2.0 * FPS)) / FPS
+    opening = torch.where(t < 0.8, 0.0, 18.0)  # closed, then wide open
+    feats = torch.stack([opening, torch.full_like(t, 50.0)], 1)
+    write_gltf(d / "talk.glb", mesh, rig.weights.double().numpy(), spec.control_points,
+               rig.control_point_tracks(feats).double().numpy(), FPS)
+    import soundfile
+
+    sr = 16000
+    tt = np.arange(int(2.0 * sr)) / sr
+    soundfile.write(d / "talk.wav", 0.1 * np.sin(2 * np.pi * 220 * tt), sr)
+    write_viewer(d / "talk.html", d / "talk.glb", audio=d / "talk.wav")
+    return d
+
+
+@pytest.fixture(scope="module")
+def browser(page):
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(page))
+    handler.log_message = lambda *a: None
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    profile = tempfile.mkdtemp(prefix="torchlip-chromium-")
+    proc = subprocess.Popen(
+        [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync",
+         f"--user-data-dir={profile}", "--remote-debugging-address=127.0.0.1", "--remote-debugging-port=0",
+         "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--autoplay-policy=no-user-gesture-required",
+         "--window-size=800,700", "about:blank"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    try:
+        port_file = Path(profile) / "DevToolsActivePort"
+        end = time.monotonic() + 60
+        while not port_file.exists() or not port_file.read_text().strip():
+            if proc.poll() is not None or time.monotonic() > end:
+                pytest.fail(f"Chromium did not start (exit {proc.poll()})")
+            time.sleep(0.1)
+        port = int(port_file.read_text().split()[0])
+        targets = json.load(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10))
+        target = next(t for t in targets if t["type"] == "page")
+        dt = DevTools(target["webSocketDebuggerUrl"])
+        for domain in ("Page", "Runtime", "Log"):
+            dt.call(f"{domain}.enable")
+        dt.call("Emulation.setDeviceMetricsOverride", width=800, height=700, deviceScaleFactor=1, mobile=False)
+        dt.call("Page.navigate", url=f"http://127.0.0.1:{server.server_address[1]}/talk.html")
+        dt.wait_for("!!(window.torchlipViewer && window.torchlipViewer.ready)")
+        yield dt
+        dt.ws.close()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        server.shutdown()
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+def mouth_region(img):
+    h, w = img.shape[:2]
+    stage_h = h - 56
+    return img[int(0.30 * stage_h) : int(0.62 * stage_h), int(0.25 * w) : int(0.75 * w)]
+
+
+@needs_browser
+def test_viewer_shows_the_mouth_closed_then_open(browser, page):
+    assert browser.evaluate("window.torchlipViewer.duration") == pytest.approx(2.0, abs=0.05)
+    assert browser.evaluate(f"window.torchlipViewer.seek({CLOSED_T})") == pytest.approx(CLOSED_T)
+    closed = browser.screenshot()
+    browser.evaluate(f"window.torchlipViewer.seek({OPEN_T})")
+    opened = browser.screenshot()
+    from PIL import Image
+
+    Image.fromarray(closed.astype(np.uint8)).save(page / "closed.png")
+    Image.fromarray(opened.astype(np.uint8)).save(page / "open.png")
+    a, b = mouth_region(closed), mouth_region(opened)
+    assert a.std() > 5, "nothing rendered in the mouth region"
+    diff = np.abs(a - b).max(axis=2)
+    assert (diff > 40).mean() > 0.02, "the mouth region did not change between the closed and the open frame"
+
+    def dark(x):  # the mouth cavity is near black-red
+        return ((x.max(axis=2) < 70)).mean()
+
+    assert dark(b) > dark(a) + 0.02, (dark(a), dark(b))
+    # the scrubber and the time label follow the seek
+    assert browser.evaluate("document.getElementById('scrub').value") == str(round(1000 * OPEN_T / 2.0))
+    assert browser.evaluate("document.getElementById('time').textContent").startswith("1.50")
+    assert browser.errors() == []
+
+
+@needs_browser
+def test_play_pause_advance_the_clock(browser):
+    browser.evaluate("window.torchlipViewer.seek(0)")
+    browser.evaluate("document.getElementById('play').click()")
+    browser.wait_for("window.torchlipViewer.time() > 0.2", timeout=30)
+    assert browser.evaluate("document.getElementById('play').textContent") == "Pause"
+    browser.evaluate("document.getElementById('play').click()")
+    t0 = browser.evaluate("window.torchlipViewer.time()")
+    time.sleep(0.3)
+    assert browser.evaluate("window.torchlipViewer.time()") == pytest.approx(t0, abs=1e-6)
+    assert browser.evaluate("window.torchlipViewer.playing") is False
+    assert browser.errors() == []
