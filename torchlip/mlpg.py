@@ -1,5 +1,5 @@
 """MLPG as ``nn.Module`` layers: configuration (windows, GV statistics) held here, maths in
-:mod:`torchlip.functional.mlpg`."""
+:mod:`torchlip.functional.paramgen`."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
-from torchlip.functional.mlpg import mlpg, mlpg_gv, trajectory_log_likelihood
+from torchlip.functional.paramgen import mlpg, mlpg_gv, trajectory_log_likelihood
 from torchlip.windows import DELTA_WINDOWS, as_windows
 
 __all__ = ["MLPG", "MLPGWithGV"]

@@ -4,7 +4,7 @@ Modules in :mod:`torchlip` hold configuration and parameters and call these func
 """
 
 from torchlip.windows import DELTA_WINDOWS, Window, apply_windows
-from torchlip.functional.mlpg import (
+from torchlip.functional.paramgen import (
     global_variance,
     mlpg,
     mlpg_em,

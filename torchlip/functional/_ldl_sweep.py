@@ -77,6 +77,11 @@ def _solve_group(lower, diag, x):
 def _axpy_shifted(y, x, alpha, shift, start, stop):
     """``y[t + shift] += alpha * x[t]`` for ``start <= t < stop``, on ``(T, L)`` planes."""
     L = x.shape[1]
+    if L < 4:  # few lanes: run along time (measured: ~2x faster for L = 2)
+        for l in range(L):
+            for t in range(start, stop):
+                y[t + shift, l] += alpha * x[t, l]
+        return
     for t in range(start, stop):
         for l in range(L):
             y[t + shift, l] += alpha * x[t, l]

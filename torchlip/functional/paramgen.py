@@ -147,10 +147,11 @@ class _Lanes:
     """
 
     WIDTH = 16
+    NATURAL_FROM = 8  # dimensions from which the natural layout is used
 
     def __init__(self, B: int, D: int, natural: bool = False):
         self.B, self.D = B, D
-        self.natural = natural or D >= 8
+        self.natural = natural or D >= self.NATURAL_FROM or B == 1
         self.Bg = 1 if self.natural else max(1, min(B, self.WIDTH // max(D, 1)))
         self.G = -(-B // self.Bg)
         self.L = self.Bg * D
