@@ -238,17 +238,21 @@ def _scan(emissions: Tensor, init: Tensor, weights: Tensor, pad: Optional[tuple]
     track = torch.is_grad_enabled() and (emissions.requires_grad or weights.requires_grad or init.requires_grad)
     step_shift = emissions.new_zeros(T, B)
     if track:  # differentiable: out-of-place steps, safe logsumexp gradient
-        post = init + emissions[0]
+        em = emissions.unbind(0)  # one backward node for all frames (indexing would be quadratic)
+        post = init + em[0]
         posts, pres, args = [post], [init], []
         for t in range(1, T):
-            view = post.unsqueeze(1) if pad is None else F.pad(post, pad, value=_NEG_INF).unfold(1, K, 1)
-            cand = view + weights
+            if pad is None:
+                cand = post.unsqueeze(1) + weights
+            else:
+                padded = F.pad(post, pad, value=_NEG_INF)
+                cand = torch.stack([padded[:, k : k + S] for k in range(K)], -1) + weights
             if use_max:
                 pre, arg = cand.max(-1)
                 args.append(arg)
             else:
                 pre = _logsumexp(cand)
-            post = pre + emissions[t]
+            post = pre + em[t]
             if t % _RENORM == 0:
                 m = _finite_max(post.detach())
                 step_shift[t] = m
