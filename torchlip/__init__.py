@@ -16,3 +16,8 @@ from torchlip import hmm
 from torchlip.hmm import GaussianMixturePool, HMMSet, MSDPool, MultiStreamHMM
 
 __all__ += ["hmm", "GaussianMixturePool", "HMMSet", "MSDPool", "MultiStreamHMM"]
+
+from torchlip import animation
+from torchlip.animation import LipRig, Skinning
+
+__all__ += ["animation", "LipRig", "Skinning"]

@@ -130,7 +130,7 @@ def write_trajectory(
             header += [f"{b}_{c}" for b in CONTROL_POINTS for c in "xyz"]
         w.writerow(header)
         for t in range(len(values)):
-            row = [f"{times[t]:.6f}", *(f"{x:.6g}" for x in values[t])]
+            row = [f"{times[t]:.6f}", *(f"{x:.9g}" for x in values[t])]
             if tracks is not None:
                 row += [f"{x:.7g}" for x in np.asarray(tracks[t]).reshape(-1)]
             w.writerow(row)

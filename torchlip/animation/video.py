@@ -53,20 +53,24 @@ class _Figure:
         self.ax.set_aspect("equal")
         self.ax.axis("off")
         lo, hi = rest.min(0), rest.max(0)
-        self.ax.set_xlim(lo[0], hi[0])
-        self.ax.set_ylim(lo[1], hi[1])
+        c, half = (lo + hi) / 2, (hi - lo) / 2 * 0.8  # the central part of the mesh: the mouth
+        self.ax.set_xlim(c[0] - half[0], c[0] + half[0])
+        self.ax.set_ylim(c[1] - half[1], c[1] + half[1])
         self.fig.patch.set_facecolor("white")
         self.polys = PolyCollection([], edgecolors="face", linewidths=0.6, antialiaseds=False)
         self.ax.add_collection(self.polys)
         self.tax = None
         if trajectory is not None:
-            self.tax = self.fig.add_axes([0.12, 0.06, 0.84, 0.2])
+            self.tax = self.fig.add_axes([0.12, 0.09, 0.76, 0.18])
             t = np.arange(len(trajectory)) / fps
+            axes = [self.tax] + ([self.tax.twinx()] if len(names) > 1 else [])
             for k, name in enumerate(names):
-                self.tax.plot(t, trajectory[:, k], lw=1.2, label=f"{name} (mm)")
+                ax = axes[min(k, len(axes) - 1)]
+                ax.plot(t, trajectory[:, k], lw=1.2, color=f"C{k}")
+                ax.set_ylabel(f"{name} (mm)", color=f"C{k}", fontsize=8)
+                ax.tick_params(labelsize=7)
             self.tax.set_xlim(0, max(t[-1], 1e-3))
-            self.tax.set_xlabel("time (s)")
-            self.tax.legend(loc="upper right", fontsize=7)
+            self.tax.set_xlabel("time (s)", fontsize=8)
             self.cursor = self.tax.axvline(0, color="k", lw=0.8)
         self.fps = fps
 
@@ -142,7 +146,7 @@ def write_preview(
                 kw = dict(audio_path=str(audio), audio_codec="aac") if audio is not None else {}
                 writer = imageio_ffmpeg.write_frames(
                     str(tmp), (w, h), fps=fps, codec="libx264", pix_fmt_out="yuv420p", macro_block_size=8,
-                    output_params=["-shortest"] if audio is not None else None, **kw
+                    **kw
                 )
                 writer.send(None)
                 for i, f in enumerate(frames):
