@@ -170,7 +170,7 @@ def mouth_region(img):
 
 @needs_browser
 def test_viewer_shows_the_mouth_closed_then_open(browser, page):
-    assert browser.evaluate("window.torchlipViewer.duration") == pytest.approx(2.0, abs=0.05)
+    assert browser.evaluate("window.torchlipViewer.duration") == pytest.approx(2.0, abs=1e-3)  # the audio's
     assert browser.evaluate(f"window.torchlipViewer.seek({CLOSED_T})") == pytest.approx(CLOSED_T)
     closed = browser.screenshot()
     browser.evaluate(f"window.torchlipViewer.seek({OPEN_T})")
@@ -189,7 +189,8 @@ def test_viewer_shows_the_mouth_closed_then_open(browser, page):
 
     assert dark(b) > dark(a) + 0.02, (dark(a), dark(b))
     # the scrubber and the time label follow the seek
-    assert browser.evaluate("document.getElementById('scrub').value") == str(round(1000 * OPEN_T / 2.0))
+    duration = browser.evaluate("window.torchlipViewer.duration")
+    assert browser.evaluate("document.getElementById('scrub').value") == str(round(1000 * OPEN_T / duration))
     assert browser.evaluate("document.getElementById('time').textContent").startswith("1.50")
     assert browser.errors() == []
 
