@@ -22,6 +22,7 @@ with transposed transitions it gives the backward variables ``beta``; ``(max, +)
 
 from __future__ import annotations
 
+import contextlib
 from typing import NamedTuple, Optional, Sequence, Union
 
 import torch
@@ -211,6 +212,26 @@ def _logsumexp(x: Tensor) -> Tensor:
 _RENORM = 4
 
 
+@contextlib.contextmanager
+def _flush_subnormals():
+    """Flush subnormal floats to zero on CPU while the recursion runs.
+
+    ``logaddexp(a, b)`` computes ``exp(-|a - b|)``, which is subnormal when the terms differ by more than
+    ~87 (float32) or ~708 (float64) nats -- common in long left-to-right chains -- and subnormal arithmetic
+    is several times slower. Flushing changes results by less than 1e-38 relative. The previous mode is
+    restored on exit.
+    """
+    probe = torch.tensor([1e-39], dtype=torch.float32)
+    already = bool((probe * 1.0) == 0)
+    if already or not torch.set_flush_denormal(True):
+        yield
+        return
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+
+
 def _finite_max(x: Tensor) -> Tensor:
     """``max`` over the last dim, 0 where it is not finite."""
     m = x.amax(-1)
@@ -361,7 +382,8 @@ def log_partition(
     """
     chain = _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
     W, pad = _forward_weights(chain)
-    alpha, _, _, shift = _scan(chain.emissions, chain.initial, W, pad, use_max=False)
+    with _flush_subnormals():
+        alpha, _, _, shift = _scan(chain.emissions, chain.initial, W, pad, use_max=False)
     return _logsumexp(_last(alpha, chain.lengths) + chain.final) + _last(shift, chain.lengths) + chain.offset
 
 
@@ -407,14 +429,16 @@ def forward_backward(
     chain = _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
     T, B, S = chain.emissions.shape
     W, pad = _forward_weights(chain)
-    alpha, _, _, shift = _scan(chain.emissions, chain.initial, W, pad, use_max=False)
+    with _flush_subnormals():
+        alpha, _, _, shift = _scan(chain.emissions, chain.initial, W, pad, use_max=False)
     log_likelihood = _logsumexp(_last(alpha, chain.lengths) + chain.final) + _last(shift, chain.lengths) + chain.offset
     with torch.no_grad():
         alpha = alpha.detach()
         flip = None if chain.mask is None else _flip_index(chain.lengths, T)
         rev_em = chain.emissions.flip(0) if flip is None else _time_gather(chain.emissions, flip)
         Wr, padr = _reverse_weights(chain)
-        rpost, rpre, _, _ = _scan(rev_em, chain.final, Wr.detach(), padr, use_max=False)
+        with _flush_subnormals():
+            rpost, rpre, _, _ = _scan(rev_em, chain.final, Wr.detach(), padr, use_max=False)
         unflip = (lambda x: x.flip(0)) if flip is None else (lambda x: _time_gather(x, flip))
         beta = unflip(rpre)  # beta_t(i)
         ab = alpha + beta
@@ -472,7 +496,8 @@ def _forward_backward_autograd(log_emissions, log_transitions, log_initial, leng
         ll = log_partition(em, A, log_initial, lengths, log_final=log_final, banded=banded)
         ok = torch.isfinite(ll)
         target = torch.where(ok, ll, ll.new_zeros(())).sum()
-        grads = torch.autograd.grad(target, (em, A) if want_xi else (em,))
+        with _flush_subnormals():
+            grads = torch.autograd.grad(target, (em, A) if want_xi else (em,))
     gamma = torch.where(ok[:, None, None], torch.nan_to_num(grads[0], nan=0.0), grads[0].new_zeros(()))
     xi = None
     if want_xi:
@@ -499,7 +524,8 @@ def viterbi(
     T, B, S = chain.emissions.shape
     W, pad = _forward_weights(chain)
     with torch.no_grad():
-        delta, _, arg, shift = _scan(chain.emissions, chain.initial, W.detach(), pad, use_max=True)
+        with _flush_subnormals():
+            delta, _, arg, shift = _scan(chain.emissions, chain.initial, W.detach(), pad, use_max=True)
         best, cur = (_last(delta, chain.lengths) + chain.final).max(-1)  # (B,)
         best = best + _last(shift, chain.lengths)
         best = best + chain.offset
