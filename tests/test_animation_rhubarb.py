@@ -14,7 +14,7 @@ SOUND = "/data/jw11_tp005.wav"  # as recorded in the reference files
 
 def cues_of(name, extended="GHX"):
     units, duration = read_units(REF / name)
-    return units_to_cues(units, duration, extended_shapes=extended)
+    return units_to_cues(units, duration, extended_shapes=extended, phone_set=None)
 
 
 @needs_ref
@@ -62,27 +62,34 @@ def test_cli_reproduces_rhubarb_files(tmp_path, fmt, golden, extra):
 
 
 def test_units_to_cues_rules():
-    units = [(0.104, 0.30, "m"), (0.30, 0.52, "AA1"), (0.52, 0.61, "aa"), (0.80, 0.9049, "f"), (0.9049, 1.0, "L")]
-    cues, dur = units_to_cues(units, duration=1.2349)
+    units = [(0.104, 0.30, "A"), (0.30, 0.52, "D"), (0.52, 0.61, "wide"), (0.80, 0.9049, "G"), (0.9049, 1.0, "H")]
+    cues, dur = units_to_cues(units, duration=1.2349, mapping={"wide": "D"}, phone_set=None)
     assert dur == 123  # rounded down
     assert cues == [
         Cue(0, 10, "X"),  # before the first unit
         Cue(10, 30, "A"),
-        Cue(30, 61, "D"),  # AA1 and aa merge
+        Cue(30, 61, "D"),  # D and "wide" (mapped to D) merge
         Cue(61, 80, "X"),  # gap
         Cue(80, 90, "G"),
         Cue(90, 100, "H"),
         Cue(100, 123, "X"),  # until the audio ends
     ]
-    basic, _ = units_to_cues(units, duration=1.2349, extended_shapes="")
+    basic, _ = units_to_cues(units, duration=1.2349, mapping={"wide": "D"}, extended_shapes="", phone_set=None)
     assert [c.shape for c in basic] == ["A", "D", "A", "C", "A"]  # X, G -> A; H -> C; A neighbours merge
     assert basic[0] == Cue(0, 30, "A")
-    mapped, _ = units_to_cues([(0, 0.5, "a"), (0.5, 1.0, "s")], mapping={"a": "C"})
-    assert [c.shape for c in mapped] == ["C", "B"]
     with pytest.raises(ValueError, match=r"no mouth shape.*'zz'"):
-        units_to_cues([(0, 1, "zz")], where="x.lab")
+        units_to_cues([(0, 1, "zz")], where="x.lab", phone_set=None)
     with pytest.raises(ValueError, match="GHX"):
-        units_to_cues([(0, 1, "m")], extended_shapes="Q")
+        units_to_cues([(0, 1, "A")], extended_shapes="Q")
+
+
+def test_phone_labels_map_through_the_phone_set():
+    pytest.importorskip("torchlip.units")
+    units = [(0.0, 0.1, "sil"), (0.1, 0.2, "M"), (0.2, 0.4, "AA1"), (0.4, 0.5, "F"), (0.5, 0.6, "UW1")]
+    cues, _ = units_to_cues(units)
+    assert [c.shape for c in cues] == ["X", "A", "D", "G", "F"]
+    with pytest.raises(ValueError, match=r"'qq'"):
+        units_to_cues([(0, 1, "qq")])
 
 
 def test_dat_drops_cues_on_the_same_frame_and_bumps_the_end():
@@ -102,9 +109,10 @@ def test_read_units_seconds_htk_and_errors(tmp_path):
     htk = tmp_path / "b.lab"
     htk.write_text("0 7520000 sil\n7520000 9200000 m -12.5\n")
     units, _ = read_units(htk)
-    assert units == [(0.0, 0.752, "sil"), (0.752, 0.92, "m")]
+    assert [u[2] for u in units] == ["sil", "m"]
+    assert [u[:2] for u in units] == [pytest.approx((0.0, 0.752)), pytest.approx((0.752, 0.92))]
     bad = tmp_path / "c.lab"
-    bad.write_text("0 1\n")
+    bad.write_text("0\n")
     with pytest.raises(ValueError, match=r"c.lab:1"):
         read_units(bad)
     bad.write_text("1.0 0.5 m\n")

@@ -164,7 +164,9 @@ def _animate_rhubarb(args, fmt: str) -> int:
     try:
         units, file_duration = read_units(args.units)
         duration = _audio_duration(args.audio) or file_duration
-        cues, dur = units_to_cues(units, duration, mapping, args.extended_shapes, where=str(args.units))
+        # Rhubarb's own files hold shapes; label files hold phones (or shapes, or --shape-map names)
+        phones = None if Path(args.units).suffix.lower() in (".json", ".xml", ".tsv") else args.phone_set
+        cues, dur = units_to_cues(units, duration, mapping, args.extended_shapes, where=str(args.units), phone_set=phones)
     except (FileNotFoundError, ValueError) as e:
         raise CLIError(str(e)) from None
     sound = str(Path(args.audio).resolve()) if args.audio else ""
@@ -208,6 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--rig", help="rig JSON: control points of --mesh (see torchlip.animation.rig)")
     a.add_argument("--fps", type=float, default=30.0, help="output frame rate (default %(default)s)")
     a.add_argument("--shape-map", help="JSON object label → Rhubarb shape (A-H, X)")
+    a.add_argument("--phone-set", default="arpabet", help="phone set of --units labels (torchlip.units; default %(default)s)")
     a.add_argument("--extended-shapes", default="GHX", help="Rhubarb extended shapes to use (default %(default)s; '' for A-F)")
     a.add_argument("--dat-frame-rate", type=int, default=24, help="Moho .dat frame rate (default %(default)s)")
     a.add_argument("--dat-use-preston-blair", action="store_true", help="Moho .dat with Preston Blair shape names")

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import escape, quoteattr
@@ -30,7 +29,6 @@ from torchlip.animation.io import atomic_write_text
 
 __all__ = [
     "SHAPES",
-    "PHONE_TO_SHAPE",
     "Cue",
     "read_units",
     "units_to_cues",
@@ -44,23 +42,6 @@ SHAPES = "ABCDEFGHX"
 BASIC_SHAPE = {"A": "A", "B": "B", "C": "C", "D": "D", "E": "E", "F": "F", "G": "A", "H": "C", "X": "A"}
 PRESTON_BLAIR = {"A": "MBP", "B": "etc", "C": "E", "D": "AI", "E": "O", "F": "U", "G": "FV", "H": "L", "X": "rest"}
 RHUBARB_FORMATS = {"rhubarb-tsv": "tsv", "rhubarb-json": "json", "rhubarb-xml": "xml", "moho-dat": "dat"}
-
-_SILENCE = ("sil", "sp", "pau", "sil0", "#", "<s>", "</s>", "breath", "h#", "x", "silence", "")
-# ARPAbet (stress digits stripped) and a few common names → Rhubarb shapes.
-PHONE_TO_SHAPE = {
-    **{p: "A" for p in ("m", "b", "p", "em")},
-    **{p: "B" for p in ("k", "g", "s", "z", "t", "d", "n", "ng", "sh", "zh", "ch", "jh", "th", "dh", "y", "hh", "iy", "ih", "r", "dx", "nx", "en")},
-    **{p: "C" for p in ("eh", "ae", "ah", "ey", "ax", "ix")},
-    **{p: "D" for p in ("aa", "ay", "aw")},
-    **{p: "E" for p in ("ao", "er", "oy", "axr")},
-    **{p: "F" for p in ("uw", "uh", "ow", "w", "ux")},
-    **{p: "G" for p in ("f", "v")},
-    **{p: "H" for p in ("l", "el")},
-    **{p: "X" for p in _SILENCE},
-    # torchlip's generated-example shapes (torchlip.demo) and plain names
-    "closed": "A", "half": "B", "open": "D", "round": "F", "rest": "X",
-}
-
 
 @dataclass(frozen=True)
 class Cue:
@@ -82,59 +63,46 @@ def _fmt(cs: int) -> str:
 def read_units(path: str | os.PathLike) -> tuple[list[tuple[float, float, str]], float | None]:
     """Timed units from a label file: ``[(start_s, end_s, label)]`` and a duration if the file has one.
 
-    Accepted: Rhubarb JSON/XML/TSV output (cues as units); ``start end label`` lines (``.lab``, ``.txt``,
-    ``.tsv``, ``.csv``; whitespace, tab or comma separated; ``#`` comments) in seconds, or in HTK's 100 ns
-    units when every time is an integer (HTK ``.lab``/``.rec``).
+    Accepted: Rhubarb output (``.json``, ``.xml``, ``.tsv``: its cues become the units, its duration the
+    duration) and ``start end label`` files read by :func:`torchlip.corpus.labels.read_lab` (HTK 100 ns
+    units or seconds, e.g. ``.lab``).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: units file not found")
-    text = path.read_text(encoding="utf-8", errors="replace")
     suffix = path.suffix.lower()
     if suffix in (".json", ".xml"):
         cues, meta = read_rhubarb(path)
         return [(c.start / 100, c.end / 100, c.shape) for c in cues], meta.get("duration")
-    rows = []
-    for n, line in enumerate(text.splitlines(), 1):
-        line = line.split("#", 1)[0].strip()
-        if not line:
-            continue
-        parts = [p for p in re.split(r"[\s,]+", line) if p]
-        if len(parts) == 2 and suffix == ".tsv":  # Rhubarb TSV: start shape
-            rows.append((parts[0], None, parts[1], n))
-            continue
-        if len(parts) < 3:
-            raise ValueError(f"{path}:{n}: expected 'start end label', got {line!r}")
-        rows.append((parts[0], parts[1], parts[2], n))
-    if not rows:
-        raise ValueError(f"{path}: no units in the file")
-    if rows[0][1] is None:  # Rhubarb TSV: each cue ends where the next starts; the last line is the end
+    if suffix == ".tsv":  # Rhubarb TSV: "start shape" lines, each cue ends where the next starts
+        rows = [line.split() for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
         try:
             times = [float(r[0]) for r in rows]
-        except ValueError as e:
-            raise ValueError(f"{path}: bad time ({e})") from None
-        return [(times[i], times[i + 1], rows[i][2]) for i in range(len(rows) - 1)], times[-1]
-    htk = all(re.fullmatch(r"-?\d+", r[0]) and re.fullmatch(r"-?\d+", r[1]) for r in rows)
-    scale = 1e7 if htk else 1.0  # HTK: 100 ns units
-    units = []
-    for s, e, label, n in rows:
-        try:
-            start, end = float(s) / scale, float(e) / scale
-        except ValueError:
-            raise ValueError(f"{path}:{n}: times must be numbers, got {s!r} {e!r}") from None
-        if end < start or start < 0:
-            raise ValueError(f"{path}:{n}: unit ends before it starts ({start} > {end})")
-        units.append((start, end, label))
-    return units, None
+            shapes = [r[1] for r in rows]
+        except (ValueError, IndexError):
+            raise ValueError(f"{path}: expected Rhubarb TSV lines 'start<TAB>shape'") from None
+        if len(rows) < 1:
+            raise ValueError(f"{path}: no cues in the file")
+        return [(times[i], times[i + 1], shapes[i]) for i in range(len(rows) - 1)], times[-1]
+    from torchlip.corpus.labels import read_lab
+
+    segments = read_lab(path)
+    if not segments:
+        raise ValueError(f"{path}: no units in the file")
+    return [(seg.start, seg.end, seg.label) for seg in segments], None
 
 
-def _shape_of(label: str, mapping: dict[str, str] | None) -> str | None:
+def _shape_of(label: str, mapping: dict[str, str] | None, phone_set: str | None) -> str | None:
     if mapping is not None and label in mapping:
         return mapping[label]
-    if label in SHAPES:
-        return label
-    key = re.sub(r"\d+$", "", label.lower())
-    return PHONE_TO_SHAPE.get(key)
+    if phone_set is not None:  # phones first: ARPAbet's B, D, F, G are phones, not shapes
+        from torchlip.units import UnknownPhoneError, get_phone_set, rhubarb_shape
+
+        try:
+            return rhubarb_shape(get_phone_set(phone_set).lookup(label))
+        except UnknownPhoneError:
+            pass
+    return label if label in SHAPES else None
 
 
 def units_to_cues(
@@ -143,20 +111,26 @@ def units_to_cues(
     mapping: dict[str, str] | None = None,
     extended_shapes: str = "GHX",
     where: str = "units",
+    phone_set: str | None = "arpabet",
 ) -> tuple[list[Cue], int]:
     """Map timed units to contiguous Rhubarb cues; returns ``(cues, duration_cs)``.
 
-    Labels map through ``mapping`` (label → shape), then Rhubarb letters, then :data:`PHONE_TO_SHAPE`
-    (case-insensitive, stress digits dropped). Gaps and the time after the last unit become X; shapes
+    Labels map through ``mapping`` (label → shape), then as phones of ``phone_set`` through
+    :func:`torchlip.units.rhubarb_shape`, then as Rhubarb letters (``phone_set=None``: labels are shapes,
+    as in Rhubarb's own files). Gaps and the time after the last unit become X; shapes
     outside ``extended_shapes`` fall back to their basic shape; neighbours with the same shape merge.
     ``duration`` defaults to the end of the last unit; it is rounded down to centiseconds.
     """
     bad = sorted({c for c in extended_shapes if c not in "GHX"})
     if bad:
         raise ValueError(f"extended shapes must be a subset of 'GHX', got {extended_shapes!r}")
-    unknown = sorted({u[2] for u in units if _shape_of(u[2], mapping) is None})
+    shape = {lab: _shape_of(lab, mapping, phone_set) for lab in {u[2] for u in units}}
+    unknown = sorted(lab for lab, sh in shape.items() if sh is None)
     if unknown:
-        raise ValueError(f"{where}: no mouth shape for label(s) {unknown[:12]}; give a --shape-map JSON (label -> A..H/X)")
+        raise ValueError(
+            f"{where}: no mouth shape for label(s) {unknown[:12]} (phone set {phone_set}); "
+            "give a --shape-map JSON (label -> A..H/X) or another --phone-set"
+        )
     if duration is None:
         duration = max((u[1] for u in units), default=0.0)
     dur = int(duration * 100 + 1e-6)  # rounded down, as Rhubarb does
@@ -173,7 +147,7 @@ def units_to_cues(
             continue
         if s > t:
             timeline.append([t, s, target("X")])
-        timeline.append([s, e, target(_shape_of(label, mapping))])
+        timeline.append([s, e, target(shape[label])])
         t = e
     if t < dur:
         timeline.append([t, dur, target("X")])
