@@ -243,3 +243,12 @@ def test_float32_long_sequences_match_float64():
     v64 = viterbi(em, W, init, lengths, log_final=final, banded=True)
     v32 = viterbi(em.float(), W.float(), init.float(), lengths, log_final=final.float(), banded=True)
     torch.testing.assert_close(v32.best_log_likelihood.double(), v64.best_log_likelihood, rtol=1e-6, atol=0)
+
+
+def test_subnormal_mode_is_restored():
+    probe = torch.tensor([1e-39], dtype=torch.float32)
+    em, A, init, final = random_problem(2, 5, 3, 0)
+    assert bool(probe * 1.0 != 0)
+    forward_backward(em, A, init)
+    viterbi(em, A, init)
+    assert bool(probe * 1.0 != 0)  # the caller's (default) mode is back

@@ -241,8 +241,9 @@ def hinit(
     """HInit on labelled segments (each batch: one unit sequence per segment, usually ``units (B, 1)``).
 
     Uniform segmentation, M-step, then ``iterations`` rounds of segmental k-means: Viterbi re-alignment
-    with the current model and re-estimation from the hard alignment. Returns the total Viterbi
-    log-likelihood per frame after each round (non-decreasing up to floors).
+    with the current model and re-estimation from the hard alignment (states are hard, mixture components
+    soft). Start from one component per state and grow with :func:`split_mixtures` (HHEd ``MU``).
+    Returns the best-path log-likelihood per frame of each round's alignment.
     """
     segments = list(segments)
     stats = None
