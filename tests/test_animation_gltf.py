@@ -80,6 +80,18 @@ def test_round_trip_skin_and_animation(tmp_path, face, suffix):
     assert json.loads(json.dumps(d["doc"].asset.extras))["torchlip"]["fps"] == 25.0
 
 
+def test_mesh_without_colours(tmp_path, face):
+    from torchlip.animation import Mesh
+
+    mesh, spec, rig = face
+    plain = Mesh(mesh.vertices, mesh.faces)
+    tracks = rig.control_point_tracks(trajectory(3)).double().numpy()
+    write_gltf(tmp_path / "p.glb", plain, rig.weights.double().numpy(), spec.control_points, tracks, 30.0)
+    d = read_gltf(tmp_path / "p.glb")
+    assert d["colors"] is None and len(d["times"]) == 3
+    np.testing.assert_allclose(gltf_skin(d, 2), rig(trajectory(3)).double().numpy()[2], atol=2e-6)
+
+
 def test_trimesh_reads_the_same_geometry_in_order(tmp_path, face):
     import trimesh
 

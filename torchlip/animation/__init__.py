@@ -1,6 +1,19 @@
 """Animation: linear blend skinning of a face mesh from lip trajectories, and exports.
 
-Conventions (units, axes) are documented in :mod:`torchlip.animation.rig`.
+    import torch
+    from torchlip.animation import LipRig, default_face
+
+    mesh, spec = default_face()                      # built-in face (metres) and its four control points
+    rig = LipRig(mesh.vertices, mesh.faces, spec)    # weights from geodesic distance, head bone, top-4
+    traj = torch.tensor([[2.0, 50.0], [12.0, 46.0]]) # (T, 2): mouth opening, mouth width in mm
+    vertices = rig(traj)                             # (T, V, 3), v' = Σ_i w_i M_i v (the seed's eq. 12)
+
+Modules: :mod:`.rig` (control points, feature → transform mapping, conventions: units and axes),
+:mod:`.skinning` (the ``Skinning`` Module over :func:`torchlip.functional.skin`), :mod:`.mesh` (trimesh
+I/O that keeps vertex order, the procedural face), :mod:`.gltf` (skinned, animated glTF 2.0),
+:mod:`.export` (trajectory npz/csv, OBJ frames), :mod:`.rhubarb` (Rhubarb Lip Sync formats),
+:mod:`.video` (MP4/GIF previews), :mod:`.viewer` (the HTML viewer page). ``torchlip animate`` and
+``torchlip view`` (:mod:`torchlip.cli`) drive them from the command line.
 """
 
 from torchlip.animation.mesh import Mesh, default_face, load_face, load_mesh, save_mesh

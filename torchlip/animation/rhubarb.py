@@ -96,7 +96,10 @@ def _shape_of(label: str, mapping: dict[str, str] | None, phone_set: str | None)
     if mapping is not None and label in mapping:
         return mapping[label]
     if phone_set is not None:  # phones first: ARPAbet's B, D, F, G are phones, not shapes
-        from torchlip.units import UnknownPhoneError, get_phone_set, rhubarb_shape
+        try:
+            from torchlip.units import UnknownPhoneError, get_phone_set, rhubarb_shape
+        except ImportError as e:
+            raise ImportError(f"mapping phone labels to mouth shapes needs torchlip.units ({e})") from e
 
         try:
             return rhubarb_shape(get_phone_set(phone_set).lookup(label))
