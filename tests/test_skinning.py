@@ -175,3 +175,15 @@ def test_top_k_keeps_largest_and_renormalises():
 def test_gradients_flow_through_weights_to_distances():
     d = (torch.rand(6, 3, dtype=torch.float64) * 1.2).requires_grad_()
     assert torch.autograd.gradcheck(lambda x: control_point_weights(x, 1.5, "gaussian", top_k=None), (d,))
+
+
+def test_out_buffer_is_filled_in_place():
+    v, w, M = random_rig(V=8, n=3, lead=(2, 5))
+    buf = torch.empty(2, 5, 8, 3, dtype=v.dtype)
+    res = skin(v, w, M, chunk=3, out=buf)
+    assert res is buf
+    torch.testing.assert_close(buf, per_vertex_oracle(v, w, M))
+    with pytest.raises(ValueError, match="out must be"):
+        skin(v, w, M, out=torch.empty(2, 5, 8, 3, dtype=torch.float32))
+    with pytest.raises(ValueError, match="gradients"):
+        skin(v, w, M.clone().requires_grad_(), out=buf)
