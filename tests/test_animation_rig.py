@@ -115,3 +115,16 @@ def test_resample_linear_interpolation():
     assert y.shape == (4, 2)  # frames at 0, 1/30, 2/30, 3/30 s
     torch.testing.assert_close(y[:, 0], torch.arange(4, dtype=torch.float64) * 100 / 30)
     torch.testing.assert_close(resample(x, 100.0, 100.0), x)
+
+
+def test_protrusion_rig_moves_the_lips_forward(face):
+    mesh, spec, _ = face
+    spec_p = RigSpec(**{**spec.__dict__, "features": ("opening", "protrusion")})
+    rig = LipRig(mesh.vertices, mesh.faces, spec_p)
+    torch.testing.assert_close(rig.neutral, torch.tensor([2.0, 0.0]))
+    v = rig(torch.tensor([[2.0, 0.0], [2.0, 4.0]])).double()
+    up, lo, left, right = spec.source_vertices
+    dz = (v[1] - v[0])[:, 2] * 1000
+    torch.testing.assert_close(dz[[up, lo]], torch.tensor([4.0, 4.0], dtype=torch.float64), atol=1e-3, rtol=0)
+    assert dz[[left, right]].abs().max() < 1e-6  # corners stay
+    assert (v[1] - v[0])[:, :2].abs().max() < 1e-6  # nothing moves sideways or up
