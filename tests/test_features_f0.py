@@ -4,6 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torchaudio
 
 from torchlip.features import (
     PitchTracker,
@@ -132,7 +133,12 @@ def test_errors_on_bad_configuration():
 
 
 def _praat_reference(wav, sr, n_frames, parselmouth):
-    snd = parselmouth.Sound(wav.double().numpy(), sampling_frequency=sr)
+    # Praat gets the same hum-free input as the tracker: some recordings (Haskins) carry 60 Hz mains hum,
+    # which Praat's autocorrelation method with a 60 Hz floor reports as voicing
+    wav = wav.double()
+    for _ in range(2):
+        wav = torchaudio.functional.highpass_biquad(wav, sr, 70.0)
+    snd = parselmouth.Sound(wav.numpy(), sampling_frequency=sr)
     pitch = snd.to_pitch_ac(time_step=0.01, pitch_floor=60.0, pitch_ceiling=600.0)
     xs = np.asarray(pitch.xs())
     f = pitch.selected_array["frequency"]
@@ -149,8 +155,9 @@ def _praat_reference(wav, sr, n_frames, parselmouth):
          "stem-e2va/wavfiles/CXYFMS13.wav"],
         ["mocha-timit/fsew0_001.wav"],
         ["xrmb/jw11_tp005.wav"],
+        ["haskins-ieee/F01_B01_S01_R01_N.mat", "haskins-ieee/M01_B01_S01_R01_N.mat"],
     ],
-    ids=["stem", "mocha", "xrmb"],
+    ids=["stem", "mocha", "xrmb", "haskins"],
 )
 def test_against_praat_on_real_speech(shared_data, files):
     parselmouth = pytest.importorskip("parselmouth", reason="praat-parselmouth (dev dependency) not installed")
@@ -159,7 +166,15 @@ def test_against_praat_on_real_speech(shared_data, files):
         path = shared_data / f
         if not path.exists():
             pytest.skip(f"{path} not found")
-        w = load_audio(path, 16000).waveform[0]
+        if path.suffix == ".mat":
+            from torchlip.corpus import open_corpus
+            from torchlip.features import resample
+
+            pytest.importorskip("scipy.io")
+            a = open_corpus(path.parent, "haskins")[path.stem].load_audio()
+            w = resample(a.waveform[0], a.sample_rate, 16000)
+        else:
+            w = load_audio(path, 16000).waveform[0]
         p = track_pitch(w, 16000)
         rf, rv = _praat_reference(w, 16000, p.f0.shape[0], parselmouth)
         both = int((p.voiced & rv).sum())

@@ -4,6 +4,8 @@ torchaudio's :func:`~torchaudio.functional.detect_pitch_frequency` picks one nor
 peak per frame with no path constraint and reports sub-harmonics (220 Hz for a 440 Hz sine), and it makes
 no voicing decision, so the tracker is written here, in torch, batched over leading dims:
 
+0. a high-pass (4th order at 70 Hz, two :func:`torchaudio.functional.highpass_biquad`) removes DC and
+   50/60 Hz mains hum, which is periodic and would otherwise be tracked as a 60 Hz "voice";
 1. **YIN** (de Cheveigné & Kawahara 2002) per frame ``t`` (centred at ``t * hop``), integration window
    ``W = ceil(sr / f_min)``, lags ``tau in [sr / f_max, sr / f_min]``:
    ``d_t(tau) = sum_{j<W} (x_j - x_{j+tau})^2 = E_0 + E_tau - 2 r(tau)`` (``r`` by FFT) and the cumulative
@@ -95,13 +97,14 @@ def track_pitch(
     f_min: float = 60.0,
     f_max: float = 600.0,
     n_candidates: int = 5,
-    voicing_threshold: float = 0.35,
+    voicing_threshold: float = 0.45,
     octave_cost: float = 0.1,
     jump_cost: float = 0.5,
     switch_cost: float = 0.15,
     silence_threshold: float = 0.03,
     silence_cost: float = 1.0,
-    highpass: Optional[float] = 50.0,
+    highpass: Optional[float] = 70.0,
+    highpass_order: int = 4,
 ) -> Pitch:
     """Track F0 of ``waveform`` ``(..., samples)``; see the module docstring for the algorithm.
 
@@ -115,8 +118,9 @@ def track_pitch(
         raise ValueError(f"track_pitch: need 0 < f_min < f_max < sample_rate / 2, got {f_min}, {f_max}, {sample_rate}")
     lead = waveform.shape[:-1]
     x = waveform.reshape(-1, waveform.shape[-1]).to(torch.float64)
-    if highpass:
-        x = torchaudio.functional.highpass_biquad(x, sample_rate, highpass)
+    if highpass:  # cascaded biquads: removes DC, breath noise and 50/60 Hz mains hum
+        for _ in range(max(1, highpass_order // 2)):
+            x = torchaudio.functional.highpass_biquad(x, sample_rate, highpass)
     cmnd, rms = yin_difference(x, sample_rate, frame_shift, f_min)  # (B, T, L), (B, T)
     B, T, L = cmnd.shape
     tau_min = max(2, int(math.floor(sample_rate / f_max)))

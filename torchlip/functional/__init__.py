@@ -62,3 +62,15 @@ __all__ += [
     "top_k_weights",
     "translations_to_transforms",
 ]
+
+from torchlip.features.speech import frame_energy, mel_cepstrum, speech_features
+from torchlip.features.f0 import f0_msd_streams, track_pitch, yin_difference
+from torchlip.features.lips import fill_gaps, lip_features, lip_geometry, resample_motion, window_mask
+from torchlip.features.normalise import mean_variance_normalise
+
+__all__ += [
+    "frame_energy", "mel_cepstrum", "speech_features",
+    "f0_msd_streams", "track_pitch", "yin_difference",
+    "fill_gaps", "lip_features", "lip_geometry", "resample_motion", "window_mask",
+    "mean_variance_normalise",
+]
