@@ -252,3 +252,30 @@ def test_subnormal_mode_is_restored():
     forward_backward(em, A, init)
     viterbi(em, A, init)
     assert bool(probe * 1.0 != 0)  # the caller's (default) mode is back
+
+
+@pytest.mark.parametrize("banded", [False, True])
+def test_log_partition_gradients(banded):
+    from torchlip.functional.hmm import _log_partition_tracked
+
+    g = torch.Generator().manual_seed(4)
+    B, T, S = 3, 7, 4
+    em = torch.randn(B, T, S, generator=g, dtype=torch.float64, requires_grad=True)
+    A = torch.log_softmax(torch.randn(S, 3 if banded else S, generator=g, dtype=torch.float64), -1).requires_grad_(True)
+    init = torch.log_softmax(torch.randn(S, generator=g, dtype=torch.float64), -1).requires_grad_(True)
+    final = torch.randn(B, S, generator=g, dtype=torch.float64, requires_grad=True)
+    lengths = torch.tensor([7, 4, 1])
+    args = (em, A, init, lengths)
+    kw = dict(log_final=final, banded=banded)
+    w = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+    fast = torch.autograd.grad((log_partition(*args, **kw) * w).sum(), (em, A, init, final))
+    ref = torch.autograd.grad((_log_partition_tracked(*args, final, banded) * w).sum(), (em, A, init, final))
+    for a, b in zip(fast, ref):
+        torch.testing.assert_close(a, b)
+    # the log-likelihood returned by forward_backward carries the same gradient
+    fb = forward_backward(*args, **kw)
+    again = torch.autograd.grad((fb.log_likelihood * w).sum(), (em, A, init, final))
+    for a, b in zip(again, ref):
+        torch.testing.assert_close(a, b)
+    assert torch.autograd.gradcheck(lambda e, a, i, f: log_partition(e, a, i, lengths, log_final=f, banded=banded),
+                                    (em, A, init, final))

@@ -365,6 +365,82 @@ def _last(x: Tensor, lengths: Tensor) -> Tensor:
     return x.gather(0, idx.expand(1, *x.shape[1:]))[0]
 
 
+def _forward_pass(chain: _Chain):
+    """``alpha (T, B, S)`` (shifted per frame) and ``log p(O) - offset (B,)``."""
+    W, pad = _forward_weights(chain)
+    with _flush_subnormals():
+        alpha, _, _, shift = _scan(chain.emissions, chain.initial, W, pad, use_max=False)
+    ll = _logsumexp(_last(alpha, chain.lengths) + chain.final) + _last(shift, chain.lengths)
+    return alpha, ll
+
+
+@torch.no_grad()
+def _backward_pass(chain: _Chain, alpha: Tensor, want_xi: bool):
+    """The beta recursion (the forward scan on the reversed chain) and the posteriors.
+
+    Returns ``gamma (T, B, S)`` (zero on padding and for sequences with no path) and, if ``want_xi``,
+    ``xi (B, S, S)`` / ``(B, S, K)``.
+    """
+    T = alpha.shape[0]
+    flip = None if chain.mask is None else _flip_index(chain.lengths, T)
+    rev_em = chain.emissions.flip(0) if flip is None else _time_gather(chain.emissions, flip)
+    Wr, padr = _reverse_weights(chain)
+    with _flush_subnormals():
+        rpost, rpre, _, _ = _scan(rev_em, chain.final, Wr, padr, use_max=False)
+    unflip = (lambda x: x.flip(0)) if flip is None else (lambda x: _time_gather(x, flip))
+    beta = unflip(rpre)  # beta_t(i), with the same per-frame shift as alpha's partner frame
+    ab = alpha + beta
+    log_z = torch.logsumexp(ab, -1, keepdim=True)  # (T, B, 1)
+    dead = ~torch.isfinite(log_z)
+    if chain.mask is not None:
+        dead = dead | ~chain.mask
+    gamma = torch.where(dead, ab.new_zeros(()), torch.softmax(ab, -1))
+    xi = None
+    if want_xi:
+        log_z_safe = torch.where(dead, log_z.new_zeros(()), log_z)
+        xi = _transition_posteriors(chain, alpha, unflip(rpost), log_z_safe, dead)
+    return gamma, xi
+
+
+class _LogPartition(torch.autograd.Function):
+    """``log p(O)`` whose backward pass is the beta recursion: ``d log p(O) / d log b_j(o_t) = gamma_t(j)``,
+    ``d / d log a = xi``, ``d / d log a_{entry,j} = gamma_0(j)``, ``d / d log a_{j,exit} = gamma_{L-1}(j)``.
+    Sequences with no path get zero gradients. Once differentiable.
+    """
+
+    @staticmethod
+    def forward(ctx, emissions, initial, final, transitions, lengths, mask, banded, precomputed):
+        chain = _Chain(emissions, initial, final, transitions, lengths, mask, banded, None)
+        alpha, ll = _forward_pass(chain) if precomputed is None else precomputed
+        ctx.save_for_backward(emissions, initial, final, transitions, lengths, alpha)
+        ctx.mask, ctx.banded = mask, banded
+        return ll
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        emissions, initial, final, transitions, lengths, alpha = ctx.saved_tensors
+        chain = _Chain(emissions, initial, final, transitions, lengths, ctx.mask, ctx.banded, None)
+        need = ctx.needs_input_grad
+        gamma, xi = _backward_pass(chain, alpha, want_xi=need[3])
+        g = grad[:, None]
+        return (
+            gamma * grad[None, :, None] if need[0] else None,
+            gamma[0] * g if need[1] else None,
+            _last(gamma, lengths) * g if need[2] else None,
+            xi * grad[:, None, None] if need[3] else None,
+            None, None, None, None,
+        )
+
+
+def _apply_log_partition(chain: _Chain, precomputed=None) -> Tensor:
+    ll = _LogPartition.apply(
+        chain.emissions, chain.initial, chain.final, chain.transitions, chain.lengths, chain.mask, chain.banded,
+        precomputed,
+    )
+    return ll + chain.offset
+
+
 def log_partition(
     log_emissions: Tensor,
     log_transitions: Tensor,
@@ -378,13 +454,19 @@ def log_partition(
 
     Shapes: ``log_emissions (B, T, S)``, ``log_transitions`` ``(S, S)``/``(B, S, S)`` (or ``(S, K)``/``(B, S, K)``
     with ``banded=True``), ``log_initial`` and ``log_final`` ``(S,)``/``(B, S)``, ``lengths (B,)``.
-    Its gradient with respect to ``log_emissions`` is the state posteriors.
+    The backward pass is the beta recursion: the gradient with respect to ``log_emissions`` is the state
+    posteriors ``gamma``, with respect to ``log_transitions`` the transition posteriors ``sum_t xi_t``.
     """
     chain = _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
-    W, pad = _forward_weights(chain)
-    with _flush_subnormals():
-        alpha, _, _, shift = _scan(chain.emissions, chain.initial, W, pad, use_max=False)
-    return _logsumexp(_last(alpha, chain.lengths) + chain.final) + _last(shift, chain.lengths) + chain.offset
+    if not torch.is_grad_enabled():
+        return _forward_pass(chain)[1] + chain.offset
+    return _apply_log_partition(chain)
+
+
+def _log_partition_tracked(log_emissions, log_transitions, log_initial, lengths, log_final, banded) -> Tensor:
+    """:func:`log_partition` with autograd recording every step of the recursion (for ``method="autograd"``)."""
+    chain = _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
+    return _forward_pass(chain)[1] + chain.offset
 
 
 def forward_backward(
@@ -407,18 +489,19 @@ def forward_backward(
         log_initial: ``(S,)`` / ``(B, S)`` ``log a_{entry,j}``.
         lengths: ``(B,)`` frames per sequence (``1 <= L <= T``); ``None``: all ``T``.
         log_final: ``(S,)`` / ``(B, S)`` ``log a_{j,exit}``; ``None``: zeros (free end).
-        return_transitions: also return ``sum_{t<L-1} xi_t`` in the layout of ``log_transitions``.
-        method: ``"backward"`` (hand-written beta recursion, the same scan on the reversed chain) or
-            ``"autograd"`` (``gamma = d log p(O) / d log_emissions``, ``xi = d log p(O) / d log a``).
+        return_transitions: also return ``sum_{t<L-1} xi_t`` in the layout of ``log_transitions``
+            (``(B, S, S)`` or ``(B, S, K)``).
+        method: ``"backward"`` (hand-written beta recursion: the same scan on the reversed chain) or
+            ``"autograd"`` (autograd through every step: ``gamma = d log p(O) / d log_emissions``,
+            ``xi = d log p(O) / d log a``).
 
     Returns:
         :class:`ForwardBackward` ``(log_likelihood (B,), state_posteriors (B, T, S), transition_posteriors)``.
-        ``gamma_t(j) = softmax_j(alpha_t(j) + beta_t(j))``, i.e. normalised by
+        With ``"backward"``, ``gamma_t(j) = softmax_j(alpha_t(j) + beta_t(j))``, i.e. normalised by
         ``log Z_t = logsumexp_j(alpha_t + beta_t)`` (equal to ``log p(O)`` up to rounding), so that every frame
-        sums to 1 to machine precision. A sequence with
-        ``log p(O) = -inf`` (no path) gets zero posteriors, never NaN.
-        With ``method="backward"`` the log-likelihood is differentiable when autograd is enabled (use
-        :func:`log_partition` for gradients in general); posteriors are not.
+        sums to 1 to machine precision. A sequence with ``log p(O) = -inf`` (no path) gets zero posteriors,
+        never NaN. With ``"backward"`` the log-likelihood is differentiable (as :func:`log_partition`);
+        posteriors are not.
     """
     if method not in ("backward", "autograd"):
         raise ValueError(f"method: expected 'backward' or 'autograd', got {method!r}")
@@ -427,30 +510,16 @@ def forward_backward(
             log_emissions, log_transitions, log_initial, lengths, log_final, banded, return_transitions
         )
     chain = _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
-    T, B, S = chain.emissions.shape
-    W, pad = _forward_weights(chain)
-    with _flush_subnormals():
-        alpha, _, _, shift = _scan(chain.emissions, chain.initial, W, pad, use_max=False)
-    log_likelihood = _logsumexp(_last(alpha, chain.lengths) + chain.final) + _last(shift, chain.lengths) + chain.offset
     with torch.no_grad():
-        alpha = alpha.detach()
-        flip = None if chain.mask is None else _flip_index(chain.lengths, T)
-        rev_em = chain.emissions.flip(0) if flip is None else _time_gather(chain.emissions, flip)
-        Wr, padr = _reverse_weights(chain)
-        with _flush_subnormals():
-            rpost, rpre, _, _ = _scan(rev_em, chain.final, Wr.detach(), padr, use_max=False)
-        unflip = (lambda x: x.flip(0)) if flip is None else (lambda x: _time_gather(x, flip))
-        beta = unflip(rpre)  # beta_t(i)
-        ab = alpha + beta
-        log_z = torch.logsumexp(ab, -1, keepdim=True)  # (T, B, 1)
-        dead = ~torch.isfinite(log_z)
-        if chain.mask is not None:
-            dead = dead | ~chain.mask
-        log_z_safe = torch.where(dead, log_z.new_zeros(()), log_z)
-        gamma = torch.where(dead, ab.new_zeros(()), torch.softmax(ab, -1))
-        xi = None
-        if return_transitions:
-            xi = _transition_posteriors(chain, alpha, unflip(rpost), log_z_safe, dead)
+        plain = _Chain(*(t.detach() if isinstance(t, Tensor) else t for t in chain))
+        alpha, ll = _forward_pass(plain)
+        gamma, xi = _backward_pass(plain, alpha, return_transitions)
+    if torch.is_grad_enabled() and any(
+        isinstance(t, Tensor) and t.requires_grad for t in (chain.emissions, chain.initial, chain.final, chain.transitions)
+    ):
+        log_likelihood = _apply_log_partition(chain, precomputed=(alpha, ll))
+    else:
+        log_likelihood = ll + chain.offset
     return ForwardBackward(log_likelihood, gamma.transpose(0, 1), xi)
 
 
@@ -493,7 +562,7 @@ def _forward_backward_autograd(log_emissions, log_transitions, log_initial, leng
         A = torch.as_tensor(log_transitions).detach()
         if want_xi:
             A = A.to(em.dtype).expand(B, *A.shape[-2:]).clone().requires_grad_(True)
-        ll = log_partition(em, A, log_initial, lengths, log_final=log_final, banded=banded)
+        ll = _log_partition_tracked(em, A, log_initial, lengths, log_final, banded)
         ok = torch.isfinite(ll)
         target = torch.where(ok, ll, ll.new_zeros(())).sum()
         with _flush_subnormals():
