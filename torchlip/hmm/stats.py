@@ -128,7 +128,6 @@ def _composite_with_leaves(model: MultiStreamHMM, units, unit_lengths):
 def _collect(model, features, comp, graph, lengths, gamma, xi, log_likelihood, ok, pool_ll) -> HMMStats:
     """Statistics from composite-state posteriors ``gamma (B, T, S)`` and banded ``xi (B, S, K)``."""
     B, T, S = gamma.shape
-    hs = model.hmm_set
     stats = zero_stats(model, model.active_streams())
     acc_dtype = torch.float64
     for n in model.active_streams():
