@@ -35,7 +35,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from torchlip.functional.skinning import control_point_weights, skin, translations_to_transforms
+from torchlip.animation.skinning import Skinning
+from torchlip.functional.skinning import control_point_weights, translations_to_transforms
 
 __all__ = [
     "CONTROL_POINTS",
@@ -230,7 +231,7 @@ def geodesic_distances(vertices: np.ndarray, faces: np.ndarray, sources: list[in
 
 
 class LipRig(nn.Module):
-    """A skinned face driven by lip features: rig weights and rest mesh as buffers.
+    """A skinned face driven by lip features: a :class:`Skinning` of the rest mesh plus the feature mapping.
 
     Args:
         vertices: ``(V, 3)`` rest mesh (mesh units), ``faces``: ``(F, 3)`` (for geodesic distances).
@@ -255,8 +256,7 @@ class LipRig(nn.Module):
             d = torch.cdist(v, pts)
         w = control_point_weights(d, torch.as_tensor(spec.radius), spec.falloff, top_k=top_k)
         neutral = spec.calibrated_neutral()
-        self.register_buffer("vertices", v.float())
-        self.register_buffer("weights", w.float())
+        self.skinning = Skinning(v.float(), w.float())
         self.register_buffer("control_points", pts.float())
         self.register_buffer("neutral", torch.tensor([neutral[n] for n in spec.features], dtype=torch.float32))
         self.faces = np.asarray(faces, dtype=np.int64)
@@ -264,6 +264,16 @@ class LipRig(nn.Module):
     @property
     def feature_names(self) -> tuple[str, ...]:
         return self.spec.features
+
+    @property
+    def vertices(self) -> Tensor:
+        """``(V, 3)`` rest mesh."""
+        return self.skinning.vertices
+
+    @property
+    def weights(self) -> Tensor:
+        """``(V, 5)`` skinning weights over :data:`BONES`."""
+        return self.skinning.weights
 
     def translations(self, features: Tensor) -> Tensor:
         return feature_translations(features, self.neutral, self.spec.units_per_mm, self.spec.features)
@@ -277,7 +287,7 @@ class LipRig(nn.Module):
         return self.control_points.to(features.dtype) + self.translations(features)
 
     def forward(self, features: Tensor) -> Tensor:
-        return skin(self.vertices, self.weights, self.transforms(features.to(self.vertices.dtype)))
+        return self.skinning(self.transforms(features.to(self.vertices.dtype)))
 
 
 def resample(features: Tensor, src_rate: float, dst_rate: float) -> Tensor:
