@@ -42,6 +42,22 @@ def line(name, best, med, work, ref=None):
     print(f"  {name:<52s} best {best * 1e3:9.1f} ms  median {med * 1e3:9.1f} ms  {work / best / 1e6:8.2f} M frame-states/s{ratio}")
 
 
+def timeit_interleaved(fns, repeats):
+    """Time several callables round-robin (so load changes on a shared machine hit them alike).
+
+    ``fns``: ``{name: fn}``; returns ``{name: (best, median)}``.
+    """
+    for fn in fns.values():
+        fn()  # warm-up
+    times = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: (min(ts), statistics.median(ts)) for name, ts in times.items()}
+
+
 def case_gmm_hmm(repeats):
     S, M, D, B, T = 5, 2, 39, 64, 300
     rng = np.random.default_rng(0)
@@ -60,8 +76,8 @@ def case_gmm_hmm(repeats):
     X = means[seg, 0][None] + rng.normal(size=(B, T, D))
     work = B * T * S
     print(f"case 1: {S}-state left-to-right GMM-HMM, M={M}, D={D}, {B} sequences x {T} frames (one E-step)")
-
-    ref_time = None
+    fns, checks = {}, {}
+    REF = "hmmlearn GMMHMM._do_estep (float64)"
     try:
         from hmmlearn import hmm
 
@@ -71,12 +87,11 @@ def case_gmm_hmm(repeats):
         ref._check()  # sets the (flat) priors' shapes, as fit() does
         Xf = X.reshape(B * T, D)
         lengths = [T] * B
-        best, med = timeit(lambda: ref._do_estep(Xf, lengths), repeats)
-        ref_time = best
-        _, ref_logprob = ref._do_estep(Xf, lengths)
-        line("hmmlearn GMMHMM._do_estep (float64)", best, med, work)
+        fns[REF] = lambda: ref._do_estep(Xf, lengths)
+        ref_logprob = ref._do_estep(Xf, lengths)[1]
     except ImportError:
         print("  hmmlearn: not installed")
+        ref_logprob = None
 
     try:
         import pomegranate
@@ -94,12 +109,9 @@ def case_gmm_hmm(repeats):
         ]
         pm = DenseHMM(dists, edges=f32(trans), starts=f32(start), ends=f32(np.ones(S)))
         Xt = f32(X)
-        best, med = timeit(lambda: pm.summarize(Xt), repeats)
-        line(f"pomegranate {pomegranate.__version__} DenseHMM.summarize (float32)", best, med, work, ref_time)
-        if ref_time is not None:
-            pll = float(pm.summarize(Xt).double().sum())
-            print(f"    log-likelihood pomegranate {pll:.6f}  hmmlearn {ref_logprob:.6f}  "
-                  f"rel.diff {abs(pll - ref_logprob) / abs(ref_logprob):.1e}")
+        name = f"pomegranate {pomegranate.__version__} DenseHMM.summarize (float32)"
+        fns[name] = lambda: pm.summarize(Xt)
+        checks[name] = float(pm.summarize(Xt).double().sum())
     except ImportError:
         print("  pomegranate: not installed")
 
@@ -117,25 +129,30 @@ def case_gmm_hmm(repeats):
         x = torch.from_numpy(X).to(dtype)
         units = torch.zeros(B, 1, dtype=torch.long)
         feats = {"speech": x}
-        name = str(dtype).replace("torch.", "")
-        best, med = timeit(lambda: accumulate(model, feats, units), repeats)
-        line(f"torchlip accumulate (HERest E-step, {name})", best, med, work, ref_time)
-        # same model as hmmlearn (free end): emissions + forward-backward, log-likelihood check
+        dname = str(dtype).replace("torch.", "")
+        # same model as hmmlearn (free end): emissions + forward-backward with transition posteriors
         logA = torch.log(band).to(dtype)
         logpi = torch.log(torch.from_numpy(start)).to(dtype)
 
-        def fb(method="backward"):
+        def fb(method="backward", pool=pool, x=x, logA=logA, logpi=logpi):
             with torch.no_grad():
                 em = pool(x)
                 return forward_backward(em, logA, logpi, banded=True, return_transitions=True, method=method)
 
-        best, med = timeit(fb, repeats)
-        line(f"torchlip emissions + forward_backward ({name})", best, med, work, ref_time)
-        best, med = timeit(lambda: fb("autograd"), repeats)
-        line(f"torchlip emissions + forward_backward autograd ({name})", best, med, work, ref_time)
-        if ref_time is not None:
-            ll = float(fb().log_likelihood.double().sum())
-            print(f"    log-likelihood torchlip {ll:.6f}  hmmlearn {ref_logprob:.6f}  rel.diff {abs(ll - ref_logprob) / abs(ref_logprob):.1e}")
+        fns[f"torchlip accumulate (HERest E-step, {dname})"] = (
+            lambda model=model, feats=feats, units=units: accumulate(model, feats, units)
+        )
+        fns[f"torchlip emissions + forward_backward ({dname})"] = fb
+        fns[f"torchlip emissions + forward_backward autograd ({dname})"] = lambda fb=fb: fb("autograd")
+        checks[f"torchlip emissions + forward_backward ({dname})"] = float(fb().log_likelihood.double().sum())
+
+    res = timeit_interleaved(fns, repeats)
+    ref_time = res[REF][0] if REF in res else None
+    for name, (best, med) in res.items():
+        line(name, best, med, work, None if name == REF else ref_time)
+        if name in checks and ref_logprob is not None:
+            ll = checks[name]
+            print(f"    log-likelihood {ll:.6f}  hmmlearn {ref_logprob:.6f}  rel.diff {abs(ll - ref_logprob) / abs(ref_logprob):.1e}")
 
 
 def case_composite(repeats):
