@@ -18,6 +18,11 @@ Transitions come in two layouts that share one recursion:
 The recursion is written once, over a semiring: ``(logsumexp, +)`` gives the forward variables
 ``alpha_t(j) = log b_j(o_t) + logsumexp_i(alpha_{t-1}(i) + log a_ij)``; run on the time-reversed chain
 with transposed transitions it gives the backward variables ``beta``; ``(max, +)`` gives Viterbi.
+The gradient of :func:`log_partition` is computed by that same backward recursion (``d log p(O) / d log b = gamma``).
+
+Numerics: every frame of ``log_emissions`` is first shifted by its maximum over states and the running
+variables are renormalised every few frames (the shifts are added back to ``log p(O)``), so float32 stays
+accurate over thousands of frames; posteriors are normalised per frame.
 """
 
 from __future__ import annotations
