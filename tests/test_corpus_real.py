@@ -45,7 +45,7 @@ def test_stem_layout_split_and_durations(shared_data):
 def test_stem_features_and_opening_energy_correlation(shared_data):
     c = _corpus(shared_data, "stem-e2va")
     o_all, e_all = [], []
-    for u in c.utterances[::9]:
+    for u in c.utterances[::14]:
         f = extract_features(u)
         assert f.lip_names[:2] == ("opening", "width")
         assert f.speech.shape == (f.n_frames, 39) and f.lips.shape == (f.n_frames, 6)

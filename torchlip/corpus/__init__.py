@@ -24,6 +24,7 @@ from torchlip.corpus.readers import (
     read_xrmb_txy,
 )
 from torchlip.corpus.c3d import read_c3d, write_c3d
+from torchlip.corpus.vtl import DEMO_CORPUS, open_demo_corpus
 from torchlip.corpus.cache import CACHE_VERSION, FeatureCache, FeatureConfig, UtteranceFeatures, extract_features
 
 __all__ = [
@@ -32,5 +33,6 @@ __all__ = [
     "segments_from_frames", "write_htk_lab", "write_textgrid",
     "open_corpus", "read_generic", "read_haskins", "read_mocha", "read_mocha_ema", "read_stem_e2va", "read_xrmb",
     "read_xrmb_txy", "read_c3d", "write_c3d",
+    "DEMO_CORPUS", "open_demo_corpus",
     "CACHE_VERSION", "FeatureCache", "FeatureConfig", "UtteranceFeatures", "extract_features",
 ]

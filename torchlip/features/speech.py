@@ -198,7 +198,7 @@ class SpeechFeatures(torch.nn.Module):
 
     def config(self) -> dict:
         return dict(self.kwargs, input_rate=self.input_rate, model_rate=self.model_rate,
-                    windows=[list(map(list, [w[:2]])) + [list(w[2])] for w in self.windows] if self.windows else None)
+                    windows=[[w[0], w[1], list(w[2])] for w in self.windows] if self.windows else None)
 
     def feature_names(self) -> list[str]:
         names = [f"c{i}" for i in range(1, self.kwargs["n_ceps"] + 1)] + (["logE"] if self.kwargs["energy"] else [])
