@@ -100,6 +100,28 @@ def praat_accuracy(corpus, limit=None):
           f"(worst utterance VDE {100 * worst[1]:.1f} %)")
 
 
+def vtl_truth():
+    """GPE of the tracker against the F0 that was imposed on the shipped VocalTractLab corpus."""
+    import json
+
+    from torchlip.corpus import DEMO_CORPUS, open_demo_corpus
+    from torchlip.features import load_audio
+
+    demo = open_demo_corpus()
+    rate = json.loads((DEMO_CORPUS / "corpus.json").read_text())["motion_rate"]
+    err = n = 0
+    for u in demo:
+        p = track_pitch(load_audio(u.files[0]).waveform[0], 16000)
+        truth = np.load(DEMO_CORPUS / "f0" / f"{u.id}.npy")
+        ref = np.interp(np.arange(p.f0.shape[0]) * 0.01, np.arange(len(truth)) / rate, truth)
+        v = p.voiced.numpy()
+        err += int((np.abs(p.f0.numpy()[v] - ref[v]) > 0.2 * ref[v]).sum())
+        n += int(v.sum())
+    print(f"
+F0 vs the imposed contour of the VocalTractLab demo corpus ({len(demo)} utterances, {n} voiced frames): "
+          f"GPE {100 * err / max(n, 1):.2f} %")
+
+
 def opening_energy(corpus):
     rs, o_all, e_all = [], [], []
     for u in corpus:
@@ -131,6 +153,7 @@ def main():
         if (args.data / name).is_dir():
             praat_accuracy(open_corpus(args.data / name), 20 if args.quick else None)
     opening_energy(stem[:20] if args.quick else stem)
+    vtl_truth()
 
 
 if __name__ == "__main__":

@@ -209,3 +209,23 @@ def test_manifest(tmp_path):
     f = m["utterances"][0]["files"][0]
     assert f["path"] == "audio/a.wav" and len(f["sha256"]) == 64 and f["bytes"] > 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["audio", "manifest.json"]
+
+
+def test_generic_textgrid_labels_and_2d_csv(tmp_path):
+    pytest.importorskip("textgrid", reason="textgrid (optional dependency) not installed")
+    from torchlip.corpus import write_textgrid
+
+    for d in ("audio", "motion", "labels"):
+        (tmp_path / d).mkdir()
+    sf.write(tmp_path / "audio" / "u.wav", _speech(0.5)[0], SR)
+    n = 50
+    o = _opening(0.5, 100.0)
+    rows = np.column_stack([np.full(n, 3.0), o / 2, np.full(n, 1.0), -o / 2])
+    np.savetxt(tmp_path / "motion" / "u.csv", rows, delimiter=",", header="UL_x,UL_y,LL_x,LL_y", comments="", fmt="%.5f")
+    write_textgrid(tmp_path / "labels" / "u.TextGrid", [Segment(0, 0.2, "sil"), Segment(0.2, 0.5, "a")])
+    (tmp_path / "corpus.json").write_text(json.dumps({"motion_rate": 100}))
+    u = open_corpus(tmp_path)[0]
+    assert [s.label for s in u.load_labels()] == ["sil", "a"]
+    f = extract_features(u)
+    assert f.lip_names[:2] == ("opening", "protrusion")
+    assert torch.allclose(f.lips[:, 1], torch.tensor(2.0), atol=1e-4)  # mean lip x in the head frame
