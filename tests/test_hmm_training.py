@@ -182,3 +182,10 @@ def test_update_bad_options():
         update(model, s, min_occupancy=-1)
     with pytest.raises(ValueError, match="no data"):
         herest(model, [], 1)
+
+
+def test_all_reduce_needs_an_initialised_group():
+    model = make_model()
+    batches = [make_data(0)]
+    with pytest.raises(ValueError, match="not initialised"):
+        herest(model, batches, 1, distributed=True)
