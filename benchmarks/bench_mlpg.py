@@ -35,6 +35,20 @@ def timeit(fn, repeats):
     return statistics.median(ts)
 
 
+def round_robin(fns: dict, rounds: int) -> dict:
+    """Median time of each callable, timed in interleaved rounds so that load on a shared machine
+    falls on all of them alike (the ratios stay meaningful even when the absolute times drift)."""
+    for fn in fns.values():
+        fn()  # warm-up (and JIT compilation on the first call)
+    ts = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            t0 = CLOCK()
+            fn()
+            ts[name].append(CLOCK() - t0)
+    return {name: statistics.median(v) for name, v in ts.items()}
+
+
 def problem(B, T, D, seed=0):
     g = torch.Generator().manual_seed(seed)
     mean = torch.randn(B, T, 3 * D, generator=g, dtype=torch.float64)
@@ -124,8 +138,6 @@ def run_setting(B, T, D, repeats, dense_systems):
     print(f"\n== B={B}, T={T}, D={D} (float64) ==")
     mean, prec = problem(B, T, D)
     c = mlpg(mean, prec)
-    t_fwd = timeit(lambda: mlpg(mean, prec), repeats)
-
     m = mean.clone().requires_grad_(True)
     p = prec.clone().requires_grad_(True)
 
@@ -133,18 +145,31 @@ def run_setting(B, T, D, repeats, dense_systems):
         m.grad = p.grad = None
         mlpg(m, p).sum().backward()
 
-    t_fb = timeit(fwd_bwd, repeats)
-
     mn, pn = mean.numpy(), prec.numpy()
     bands = numpy_band(mn, pn)
     ref = lapack_loop(bands)
     err = float(np.abs(ref - c.numpy()).max())
-    t_lapack = timeit(lambda: lapack_loop(bands), repeats)
-    t_band = timeit(lambda: numpy_band(mn, pn), repeats)
+    fns = {
+        "fwd": lambda: mlpg(mean, prec),
+        "fb": fwd_bwd,
+        "lapack": lambda: lapack_loop(bands),
+        "band": lambda: numpy_band(mn, pn),
+    }
+    nn_mlpg = nnmnkwii_mlpg()
+    if nn_mlpg is not None:
+        win = [(lo, hi, np.asarray(cf)) for lo, hi, cf in DELTA_WINDOWS]
+        var = 1.0 / pn
+        out = np.stack([nn_mlpg(mn[b], var[b], win) for b in range(B)])
+        # nnmnkwii keeps the dynamic rows at the edges (zero padding outside); compare away from the edges.
+        err_n = float(np.abs(out[:, 5:-5] - c.numpy()[:, 5:-5]).max())
+        fns["nn"] = lambda: [nn_mlpg(mn[b], var[b], win) for b in range(B)]
+    times = round_robin(fns, repeats)
+    t_fwd, t_fb, t_lapack, t_band = times["fwd"], times["fb"], times["lapack"], times["band"]
+    t_nn = times.get("nn")
 
     xd, pairs = dense_solve(mean, prec, dense_systems)
     err_d = max(float((xd[i] - c[b, :, d]).abs().max()) for i, (b, d) in enumerate(pairs))
-    t_dense = timeit(lambda: dense_solve(mean, prec, dense_systems), max(1, repeats // 3))
+    t_dense = timeit(lambda: dense_solve(mean, prec, dense_systems), 1)
     t_dense *= (B * D) / len(pairs)
 
     print(f"  (a) torchlip forward            {t_fwd * 1e3:9.2f} ms")
@@ -153,15 +178,7 @@ def run_setting(B, T, D, repeats, dense_systems):
           f"not counted)  max |diff| {err:.1e}")
     extra = "" if len(pairs) == B * D else f", extrapolated from {len(pairs)} of {B * D} systems"
     print(f"  (d) dense torch.linalg.solve    {t_dense * 1e3:9.2f} ms   (max |diff| {err_d:.1e}{extra})")
-    nn_mlpg = nnmnkwii_mlpg()
-    t_nn = None
-    if nn_mlpg is not None:
-        win = [(lo, hi, np.asarray(cf)) for lo, hi, cf in DELTA_WINDOWS]
-        var = 1.0 / pn
-        out = np.stack([nn_mlpg(mn[b], var[b], win) for b in range(B)])
-        # nnmnkwii keeps the dynamic rows at the edges (zero padding outside); compare away from the edges.
-        err_n = float(np.abs(out[:, 5:-5] - c.numpy()[:, 5:-5]).max())
-        t_nn = timeit(lambda: [nn_mlpg(mn[b], var[b], win) for b in range(B)], max(1, repeats // 2))
+    if t_nn is not None:
         print(f"  (e) nnmnkwii paramgen.mlpg      {t_nn * 1e3:9.2f} ms   (max |diff| away from the edges {err_n:.1e})")
     print("  ratios (peer time / torchlip time, > 1 means torchlip is faster):")
     print(f"    LAPACK loop / forward            {t_lapack / t_fwd:7.2f}x   (target >= 2)")
@@ -174,13 +191,13 @@ def run_setting(B, T, D, repeats, dense_systems):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--repeats", type=int, default=15, help="interleaved rounds per setting")
     ap.add_argument("--quick", action="store_true", help="fewer repeats and no T=16000 scaling run")
     ap.add_argument("--threads", type=int, default=None, help="threads for torch and the compiled kernels")
     ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                     help="wall time (default) or this process's CPU time (robust on a busy machine with --threads 1)")
     args = ap.parse_args()
-    repeats = 3 if args.quick else args.repeats
+    repeats = 5 if args.quick else args.repeats
     if args.threads:
         import numba
 

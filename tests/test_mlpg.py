@@ -447,3 +447,20 @@ def test_concurrent_calls_from_python_threads_are_safe():
         results = list(pool.map(lambda mp: mlpg(*mp), problems))
     for got, exp in zip(results, expected):
         torch.testing.assert_close(got, exp, atol=0, rtol=0)
+
+
+def test_serial_and_parallel_kernels_agree(monkeypatch):
+    from torchlip.functional import _ldl_sweep
+
+    mean, prec = random_problem(5, 300, 3, 9, seed=21)
+    lengths = torch.tensor([300, 250, 3, 100, 299])
+    results = []
+    for threshold in (1 << 62, 0):  # always serial, then always parallel
+        monkeypatch.setattr(_ldl_sweep._Kernel, "PARALLEL_FROM", threshold)
+        m, p = mean.clone().requires_grad_(), prec.clone().requires_grad_()
+        c = mlpg(m, p, lengths=lengths)
+        c.pow(2).sum().backward()
+        var = mlpg_variance(prec, lengths=lengths)
+        results.append((c.detach(), m.grad, p.grad, var))
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, atol=0, rtol=0)

@@ -16,8 +16,32 @@ equations is a handful of shifted ``axpy`` passes over whole ``(T, L)`` planes.
 
 from __future__ import annotations
 
+import functools
+import types
+
 import numpy as np
 from numba import njit, prange
+
+
+class _Kernel:
+    """A kernel compiled twice: on one thread for small problems, on numba's thread pool for large ones.
+
+    Handing a small problem to a thread pool costs more than it saves (waking the threads, and on a
+    small machine competing with PyTorch's own pool), so ``work`` (systems x frames) picks the version.
+    """
+
+    PARALLEL_FROM = 1 << 16
+
+    def __init__(self, fn):
+        self.serial = njit(cache=True)(fn)
+        twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_parallel", fn.__defaults__,
+                                  fn.__closure__)
+        twin.__qualname__ = fn.__qualname__ + "_parallel"  # its own on-disk cache entry
+        self.parallel = njit(parallel=True, cache=True)(twin)
+        functools.update_wrapper(self, fn)
+
+    def __call__(self, *args, work: int):
+        return (self.parallel if work >= self.PARALLEL_FROM else self.serial)(*args)
 
 __all__ = ["ldl_factor", "ldl_solve", "ldl_inverse_band", "mlpg_forward", "mlpg_gradients"]
 
@@ -146,7 +170,7 @@ def _assemble_group(mean, prec, valid, coef, left, right, band, rhs, ok, pu, pm)
                 if cc != 0.0:
                     _axpy_shifted(band[s2 - s1], pu[k], cc, s1, start, stop)
 
-@njit(parallel=True, cache=True)
+@_Kernel
 def ldl_factor(band, lower, diag, rel_pivot):
     """Factor every system (``band`` untouched); ``rel_pivot (G, L)`` = smallest ``D[t] / A[t, t]``
     (``<= 0`` or tiny: singular)."""
@@ -155,7 +179,7 @@ def ldl_factor(band, lower, diag, rel_pivot):
         _factor_group(lower[g], band[g, 0], diag[g], rel_pivot[g])
 
 
-@njit(parallel=True, cache=True)
+@_Kernel
 def ldl_solve(lower, diag, rhs, out):
     """``out = A^{-1} rhs`` for ``rhs (G, T, L)``."""
     for g in prange(rhs.shape[0]):
@@ -163,7 +187,7 @@ def ldl_solve(lower, diag, rhs, out):
         _solve_group(lower[g], diag[g], out[g])
 
 
-@njit(parallel=True, cache=True)
+@_Kernel
 def ldl_inverse_band(lower, diag, out):
     """Band of ``S = A^{-1}``: ``out[g, o, t, l] = S[t, t+o]``, by the backward Takahashi recursion
 
@@ -193,7 +217,7 @@ def ldl_inverse_band(lower, diag, out):
                 out[g, 0, j, l] = s
 
 
-@njit(parallel=True, cache=True)
+@_Kernel
 def mlpg_forward(mean, prec, valid, coef, left, right, rdiag, rhs, ok, lower, diag, rel_pivot, c):
     """Assemble, factor and solve every group while it is hot in cache.
 
@@ -217,7 +241,7 @@ def mlpg_forward(mean, prec, valid, coef, left, right, rdiag, rhs, ok, lower, di
                     c[g, t, l] = 0.0
 
 
-@njit(parallel=True, cache=True)
+@_Kernel
 def mlpg_gradients(mean, ok, prec, coef, left, right, lower, diag, c, grad_c, grad_mean, grad_prec):
     """Backward of MLPG: ``lam = R^{-1} dL/dc`` by one more sweep on the stored factor (``grad_c (G, T, L)``
     is overwritten with ``lam``), then on used rows ``grad_mean[g,t,k,l] = p (W_k lam)_t`` and

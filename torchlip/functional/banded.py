@@ -352,7 +352,8 @@ class BandedSPD:
             self._diag = torch.empty(B, T, L, dtype=torch.float64)
             rel = torch.ones(B, L, dtype=torch.float64)
             if b.numel():
-                _ldl_sweep.ldl_factor(b.numpy(), self._lower.numpy(), self._diag.numpy(), rel.numpy())
+                _ldl_sweep.ldl_factor(b.numpy(), self._lower.numpy(), self._diag.numpy(), rel.numpy(),
+                                      work=B * T * L)
             self.relative_pivot = rel.to(self.device)
         else:
             q = max(w - 1, 1)
@@ -403,7 +404,7 @@ class BandedSPD:
             if r.numel():
                 from torchlip.functional import _ldl_sweep
 
-                _ldl_sweep.ldl_solve(self._lower.numpy(), self._diag.numpy(), r.numpy(), out.numpy())
+                _ldl_sweep.ldl_solve(self._lower.numpy(), self._diag.numpy(), r.numpy(), out.numpy(), work=B * T * L)
             return out.to(self.device)
         q = self._q
         n = self._factor.n_blocks
@@ -429,7 +430,7 @@ class BandedSPD:
             if out.numel():
                 from torchlip.functional import _ldl_sweep
 
-                _ldl_sweep.ldl_inverse_band(self._lower.numpy(), self._diag.numpy(), out.numpy())
+                _ldl_sweep.ldl_inverse_band(self._lower.numpy(), self._diag.numpy(), out.numpy(), work=B * T * L)
             return out.to(self.device)
         q = self._q
         N = B * L

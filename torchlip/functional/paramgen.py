@@ -228,7 +228,7 @@ class _System:
             _ldl_sweep.mlpg_forward(
                 mean_l.numpy(), prec_l.numpy(), valid_l.numpy(), coef.numpy(), self.left.numpy(),
                 self.right.numpy(), rdiag.numpy(), rhs.numpy(), ok.numpy(), lower.numpy(), diag.numpy(),
-                rel.numpy(), c.numpy(),
+                rel.numpy(), c.numpy(), work=B * T * D,
             )
             self.kernel_args = (mean_l, ok, prec_l, c)  # lane layout, for the backward kernel
             self.ok, self.rdiag, self.rhs = lanes.unpack(ok), lanes.unpack(rdiag), lanes.unpack(rhs)
@@ -372,7 +372,7 @@ class _MLPGFunction(torch.autograd.Function):
             _ldl_sweep.mlpg_gradients(
                 mean_l.numpy(), ok_l.numpy(), prec_l.numpy(), sys_.coef.numpy(), sys_.left.numpy(),
                 sys_.right.numpy(), sys_.fac._lower.numpy(), sys_.fac._diag.numpy(), c_l.numpy(), g_l.numpy(),
-                gm.numpy(), gp.numpy(),
+                gm.numpy(), gp.numpy(), work=sys_.B * sys_.T * sys_.D,
             )
             unpack = sys_.lanes.unpack
             return unpack(gm).flatten(-2).to(dt), unpack(gp).flatten(-2).to(dt), None
