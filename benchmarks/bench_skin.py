@@ -3,7 +3,8 @@
     python benchmarks/bench_skin.py [--vertices 10000] [--frames 6000] [--repeats 3]
 
 Float32 on CPU, 4 control points + head bone (5 transforms per frame). Each method runs in a fresh
-subprocess so its peak resident memory (``ru_maxrss``) is its own; the figure reported is the peak above
+subprocess so its peak resident memory (``ru_maxrss``) is its own, once per round, rounds interleaving the
+methods; the best round counts; the figure reported is the peak above
 the process's resident size before skinning, less the output itself (one result is alive at a time;
 ``out=`` reuses one buffer, which also saves the page faults of a fresh 700 MB result).
 """
@@ -64,7 +65,14 @@ def main() -> int:
     print(f"skinning {V} vertices x {F} frames, 5 bones, float32, CPU, {torch.get_num_threads()} threads")
     print(f"output tensor itself: {out_mib:.0f} MiB (not counted in 'extra peak')\n")
     print(f"{'method':<22}{'best s':>9}{'M vertex-frames/s':>20}{'extra peak MiB':>16}{'vs loop':>9}")
-    res = {name: run(expr, V, F, a.repeats) for name, expr in METHODS.items()}
+    # Rounds interleave the methods, so that load from other processes on the shared cores hits them alike;
+    # each method keeps its best round.
+    res: dict[str, dict] = {}
+    for _ in range(a.repeats):
+        for name, expr in METHODS.items():
+            r = run(expr, V, F, 1)
+            if name not in res or r["best"] < res[name]["best"]:
+                res[name] = {**r, "peak_kib": max(r["peak_kib"], res.get(name, r)["peak_kib"])}
     loop = res["per-frame loop"]["best"]
     for name, r in res.items():
         rate = V * F / r["best"] / 1e6
