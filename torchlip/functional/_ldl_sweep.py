@@ -112,30 +112,33 @@ def _axpy_shifted(y, x, alpha, shift, start, stop):
 
 
 @njit(cache=True)
-def _assemble_group(mean, prec, valid, coef, left, right, band, rhs, ok, pu, pm):
+def _assemble_group(mean, prec, length, mask, coef, left, right, band, rhs, ok, pu, pm):
     """MLPG normal equations of one group: ``band (w, T, L) <- W^T P W`` (+ identity rows for frames that do
-    not exist), ``rhs (T, L) <- W^T P mu``, ``ok[t, k, l]`` = the row's whole support exists. ``pu, pm
-    (K, T, L)`` are work planes (used precision, precision x mean). Unused rows are never read, so they
-    may hold anything; the caller validates the used ones."""
+    not exist), ``rhs (T, L) <- W^T P mu``, ``ok[t, k, l]`` = the row's whole support exists. A frame exists
+    when ``t < length`` and ``mask[t, l]``. ``pu, pm (K, T, L)`` are work planes (used precision, precision x
+    mean). Unused rows never contribute. Returns flags of bad used rows: 1 = non-finite precision,
+    2 = negative precision, 4 = non-finite mean."""
     T, K, L = mean.shape
     J = coef.shape[1]
     h = (J - 1) // 2
-    w = band.shape[0]
     band[:] = 0.0
     rhs[:] = 0.0
-    complete = True
-    for t in range(T):
-        for l in range(L):
-            if not valid[t, l]:
-                band[0, t, l] = 1.0
-                complete = False
     # missing[t] = number of frames before t that do not exist: a support [a, b] exists iff
     # missing[b + 1] == missing[a].
     missing = np.zeros((T + 1, L), dtype=np.int32)
-    if not complete:
-        for t in range(T):
-            for l in range(L):
-                missing[t + 1, l] = missing[t, l] + (0 if valid[t, l] else 1)
+    complete = True
+    for t in range(T):
+        for l in range(L):
+            there = t < length and mask[t, l]
+            missing[t + 1, l] = missing[t, l] + (0 if there else 1)
+            if not there:
+                band[0, t, l] = 1.0
+                complete = False
+    # Per-lane accumulators (independent, so the lane loops vectorise): NaN iff a used value is NaN or
+    # infinite; the lowest used precision.
+    bad_p = np.zeros(L)
+    bad_m = np.zeros(L)
+    lowest = np.zeros(L)
     for t in range(T):
         for k in range(K):
             a0 = t - left[k]
@@ -145,19 +148,17 @@ def _assemble_group(mean, prec, valid, coef, left, right, band, rhs, ok, pu, pm)
                     ok[t, k, l] = False
                     pu[k, t, l] = 0.0
                     pm[k, t, l] = 0.0
-            elif complete:
-                for l in range(L):
-                    ok[t, k, l] = True
-                    p = prec[t, k, l]
-                    pu[k, t, l] = p
-                    pm[k, t, l] = p * mean[t, k, l]
-            else:
-                for l in range(L):
-                    use = missing[b1, l] == missing[a0, l]
-                    ok[t, k, l] = use
-                    p = prec[t, k, l] if use else 0.0
-                    pu[k, t, l] = p
-                    pm[k, t, l] = p * mean[t, k, l] if use else 0.0
+                continue
+            for l in range(L):
+                use = complete or missing[b1, l] == missing[a0, l]
+                ok[t, k, l] = use
+                p = prec[t, k, l] if use else 0.0
+                m = mean[t, k, l] if use else 0.0
+                bad_p[l] += p * 0.0
+                bad_m[l] += m * 0.0
+                lowest[l] = min(lowest[l], p)
+                pu[k, t, l] = p
+                pm[k, t, l] = p * m
     for k in range(K):
         start, stop = left[k], T - right[k]
         for s1 in range(-left[k], right[k] + 1):
@@ -169,6 +170,16 @@ def _assemble_group(mean, prec, valid, coef, left, right, band, rhs, ok, pu, pm)
                 cc = c1 * coef[k, h + s2]
                 if cc != 0.0:
                     _axpy_shifted(band[s2 - s1], pu[k], cc, s1, start, stop)
+    flag = 0
+    for l in range(L):
+        if bad_p[l] != 0.0:
+            flag |= 1
+        elif lowest[l] < 0:
+            flag |= 2
+        if bad_m[l] != 0.0:
+            flag |= 4
+    return flag
+
 
 @_Kernel
 def ldl_factor(band, lower, diag, rel_pivot):
@@ -218,19 +229,20 @@ def ldl_inverse_band(lower, diag, out):
 
 
 @_Kernel
-def mlpg_forward(mean, prec, valid, coef, left, right, rdiag, rhs, ok, lower, diag, rel_pivot, c):
+def mlpg_forward(mean, prec, lengths, mask, coef, left, right, rdiag, rhs, ok, lower, diag, rel_pivot, c, status):
     """Assemble, factor and solve every group while it is hot in cache.
 
-    ``mean, prec (G, T, K, L)``, ``valid (G, T, L)``; writes ``lower (G, w, T, L)`` (the band of ``R`` is
-    assembled there and factored in place), ``rdiag`` (``R``'s diagonal), ``rhs, diag, c (G, T, L)``,
-    ``ok (G, T, K, L)`` and ``rel_pivot (G, L)``. Systems with a non-positive pivot get ``c = 0``: the caller
-    raises.
+    ``mean, prec (G, T, K, L)``, ``lengths (G,)``, ``mask (G, T, L)`` (any strides); writes ``lower
+    (G, w, T, L)`` (the band of ``R`` is assembled there and factored in place), ``rdiag`` (``R``'s diagonal),
+    ``rhs, diag, c (G, T, L)``, ``ok (G, T, K, L)``, ``rel_pivot (G, L)`` and ``status (G,)`` (input flags,
+    see ``_assemble_group``). Systems with a non-positive pivot get ``c = 0``: the caller raises.
     """
     G, T, K, L = mean.shape
     for g in prange(G):
         pu = np.empty((K, T, L))
         pm = np.empty((K, T, L))
-        _assemble_group(mean[g], prec[g], valid[g], coef, left, right, lower[g], rhs[g], ok[g], pu, pm)
+        status[g] = _assemble_group(mean[g], prec[g], lengths[g], mask[g], coef, left, right, lower[g], rhs[g],
+                                    ok[g], pu, pm)
         rdiag[g] = lower[g, 0]
         _factor_group(lower[g], rdiag[g], diag[g], rel_pivot[g])
         c[g] = rhs[g]
@@ -242,15 +254,20 @@ def mlpg_forward(mean, prec, valid, coef, left, right, rdiag, rhs, ok, lower, di
 
 
 @_Kernel
-def mlpg_gradients(mean, ok, prec, coef, left, right, lower, diag, c, grad_c, grad_mean, grad_prec):
+def mlpg_gradients(mean, ok, prec, lengths, mask, coef, left, right, lower, diag, c, grad_c, grad_mean, grad_prec):
     """Backward of MLPG: ``lam = R^{-1} dL/dc`` by one more sweep on the stored factor (``grad_c (G, T, L)``
-    is overwritten with ``lam``), then on used rows ``grad_mean[g,t,k,l] = p (W_k lam)_t`` and
-    ``grad_prec[g,t,k,l] = (W_k lam)_t (mu - (W_k c)_t)``; zero elsewhere."""
+    is zeroed on frames that do not exist, then overwritten with ``lam``), then on used rows
+    ``grad_mean[g,t,k,l] = p (W_k lam)_t`` and ``grad_prec[g,t,k,l] = (W_k lam)_t (mu - (W_k c)_t)``;
+    zero elsewhere."""
     G, T, K, L = mean.shape
     J = coef.shape[1]
     h = (J - 1) // 2
     for g in prange(G):
         lam = grad_c[g]
+        for t in range(T):
+            for l in range(L):
+                if not (t < lengths[g] and mask[g, t, l]):
+                    lam[t, l] = 0.0
         _solve_group(lower[g], diag[g], lam)
         wl = np.empty(L)
         wc = np.empty(L)

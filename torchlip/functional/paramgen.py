@@ -99,16 +99,17 @@ class _Inputs:
         self.mean = mean.to(dtype).reshape(B, T, K, D)
         self.precision = precision.to(dtype).reshape(B, T, K, D)
 
-        valid = torch.ones(B, T, D, dtype=torch.bool, device=mean.device)
+        self.lengths = None
         if lengths is not None:
             lengths = torch.as_tensor(lengths, device=mean.device)
             if lengths.dim() != 1 or lengths.shape[0] != B:
                 raise ValueError(f"lengths: expected shape ({B},), got {tuple(lengths.shape)}")
-            if lengths.is_floating_point() or lengths.is_complex():
+            if lengths.is_floating_point() or lengths.is_complex() or lengths.dtype == torch.bool:
                 raise ValueError("lengths: expected integers")
             if bool(((lengths < 0) | (lengths > T)).any()):
                 raise ValueError(f"lengths: values must lie in [0, {T}], got {lengths.tolist()}")
-            valid &= (torch.arange(T, device=mean.device)[None, :] < lengths[:, None])[..., None]
+            self.lengths = lengths.to(torch.int64)
+        self.mask = None
         if mask is not None:
             mask = torch.as_tensor(mask, device=mean.device)
             if mask.dtype != torch.bool:
@@ -119,8 +120,21 @@ class _Inputs:
                 mask = mask.unsqueeze(-1)
             if mask.dim() != 3 or mask.shape[0] != B or mask.shape[1] != T or mask.shape[2] not in (1, D):
                 raise ValueError(f"mask: expected (B, T) or (B, T, D) = ({B}, {T}[, {D}]), got {tuple(mask.shape)}")
-            valid &= mask
-        self.valid = valid
+            self.mask = mask.expand(B, T, D)
+        self._valid = None
+
+    @property
+    def valid(self) -> torch.Tensor:
+        """``(B, T, D)`` bool: frames that exist (inside ``lengths`` and ``mask``)."""
+        if self._valid is None:
+            B, T, D = self.B, self.T, self.D
+            valid = torch.ones(B, T, D, dtype=torch.bool, device=self.mean.device)
+            if self.lengths is not None:
+                valid &= (torch.arange(T, device=valid.device)[None, :] < self.lengths[:, None])[..., None]
+            if self.mask is not None:
+                valid &= self.mask
+            self._valid = valid
+        return self._valid
 
 
 @functools.lru_cache(maxsize=64)
@@ -135,46 +149,6 @@ def _window_arrays(windows: tuple) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     left = torch.tensor([w.left for w in windows], dtype=torch.int64)
     right = torch.tensor([w.right for w in windows], dtype=torch.int64)
     return coef, left, right, h, max(w.left + w.right for w in windows)
-
-
-class _Lanes:
-    """How the ``B x D`` sequences are laid out for the compiled kernels: ``G`` groups of ``L`` lanes.
-
-    The kernels advance the lanes of a group together (vectorised) and run groups on parallel threads.
-    With ``D >= 8`` the natural layout is used as it is (``G = B``, ``L = D``, no copies); with fewer
-    dimensions (lip features: ``D = 2``) ``Bg`` consecutive batch elements share a group (``L = Bg D``, up to
-    16 lanes), so that short lane loops do not dominate. Padding lanes are complete, well-posed dummies.
-    """
-
-    WIDTH = 16
-    NATURAL_FROM = 8  # dimensions from which the natural layout is used
-
-    def __init__(self, B: int, D: int, natural: bool = False):
-        self.B, self.D = B, D
-        self.natural = natural or D >= self.NATURAL_FROM or B == 1
-        self.Bg = 1 if self.natural else max(1, min(B, self.WIDTH // max(D, 1)))
-        self.G = -(-B // self.Bg)
-        self.L = self.Bg * D
-
-    def pack(self, x: torch.Tensor, fill: float = 0.0) -> torch.Tensor:
-        """``(B, *mid, D) -> (G, *mid, L)``."""
-        if self.natural:
-            return x
-        mid = x.shape[1:-1]
-        out = x.new_full((self.G, *mid, self.Bg, self.D), fill)
-        for g in range(self.G):
-            b0 = g * self.Bg
-            nb = min(self.Bg, self.B - b0)
-            out[g, ..., :nb, :] = x[b0 : b0 + nb].movedim(0, -2)
-        return out.view(self.G, *mid, self.L)
-
-    def unpack(self, y: torch.Tensor) -> torch.Tensor:
-        """``(G, *mid, L) -> (B, *mid, D)``."""
-        if self.natural:
-            return y
-        mid = y.shape[1:-1]
-        x = y.view(self.G, *mid, self.Bg, self.D).movedim(-2, 1)
-        return x.reshape(self.G * self.Bg, *mid, self.D)[: self.B]
 
 
 class _System:
@@ -203,42 +177,44 @@ class _System:
         self.engine = engine if engine is not None else ("sweep" if dev.type == "cpu" else "cr")
         if self.engine == "sweep" and dev.type != "cpu":
             raise ValueError(f"engine: 'sweep' runs on CPU tensors only, got device {dev}")
-        self.valid = inp.valid  # (B, T, D)
         self.mean = inp.mean.detach().to(f64)  # (B, T, K, D), any strides (a global precision stays a view)
         self.precision = inp.precision.detach().to(f64)
         self._fac = self._c = self._pe = self._mu = None
         w_ = self.p + 1
 
         if self.engine == "sweep":
+            # One compiled pass per batch element: validity from lengths/mask, checks of the used rows,
+            # assembly, factorisation and solve; no other tensor op touches the data.
             from torchlip.functional import _ldl_sweep
 
-            lanes = self.lanes = _Lanes(B, D)
-            G, L = lanes.G, lanes.L
-            mean_l = lanes.pack(self.mean)
-            prec_l = lanes.pack(self.precision, fill=1.0)
-            valid_l = lanes.pack(self.valid, fill=True).contiguous()
-            G, L = lanes.G, lanes.L
-            lower = torch.empty(G, w_, T, L, dtype=f64)
-            rdiag = torch.empty(G, T, L, dtype=f64)
-            rhs = torch.empty(G, T, L, dtype=f64)
-            diag = torch.empty(G, T, L, dtype=f64)
-            c = torch.empty(G, T, L, dtype=f64)
-            ok = torch.empty(G, T, K, L, dtype=torch.bool)
-            rel = torch.empty(G, L, dtype=f64)
+            lengths = inp.lengths if inp.lengths is not None else torch.full((B,), T, dtype=torch.int64)
+            mask = inp.mask if inp.mask is not None else torch.ones(1, 1, 1, dtype=torch.bool).expand(B, T, D)
+            lower = torch.empty(B, w_, T, D, dtype=f64)
+            rdiag = torch.empty(B, T, D, dtype=f64)
+            rhs = torch.empty(B, T, D, dtype=f64)
+            diag = torch.empty(B, T, D, dtype=f64)
+            c = torch.empty(B, T, D, dtype=f64)
+            ok = torch.empty(B, T, K, D, dtype=torch.bool)
+            rel = torch.empty(B, D, dtype=f64)
+            status = torch.zeros(B, dtype=torch.int64)
             _ldl_sweep.mlpg_forward(
-                mean_l.numpy(), prec_l.numpy(), valid_l.numpy(), coef.numpy(), self.left.numpy(),
-                self.right.numpy(), rdiag.numpy(), rhs.numpy(), ok.numpy(), lower.numpy(), diag.numpy(),
-                rel.numpy(), c.numpy(), work=B * T * D,
+                self.mean.numpy(), self.precision.numpy(), lengths.numpy(), mask.numpy(), coef.numpy(),
+                self.left.numpy(), self.right.numpy(), rdiag.numpy(), rhs.numpy(), ok.numpy(), lower.numpy(),
+                diag.numpy(), rel.numpy(), c.numpy(), status.numpy(), work=B * T * D,
             )
-            self.kernel_args = (mean_l, ok, prec_l, c)  # lane layout, for the backward kernel
-            self.ok, self.rdiag, self.rhs = lanes.unpack(ok), lanes.unpack(rdiag), lanes.unpack(rhs)
-            if check_finite:
-                self._check(mean_name, precision_name)
+            self.ok, self.rdiag, self.rhs = ok, rdiag, rhs
+            self._lengths, self._mask = lengths, mask
+            flags = int(status.max()) if check_finite else 0
+            if flags & 1:
+                raise ValueError(f"{precision_name}: contains NaN or Inf")
+            if flags & 2:
+                raise ValueError(f"{precision_name}: must be non-negative")
+            if flags & 4:
+                raise ValueError(f"{mean_name}: contains NaN or Inf")
             self._fac = BandedSPD.from_ldl(lower, diag, rel)
-            self._c = lanes.unpack(c)
+            self._c = c
             return
 
-        self.lanes = _Lanes(B, D, natural=True)  # the cyclic-reduction engine works in the natural layout
         vp = torch.nn.functional.pad(self.valid, (0, 0, h, h)).unfold(1, J, 1)  # (B, T, D, J): valid[t+j-h]
         self.ok = torch.stack([vp[..., h - w.left : h + w.right + 1].all(-1) for w in windows], dim=2)
         if check_finite:
@@ -257,6 +233,11 @@ class _System:
         self.band = band
         self.rdiag = band[:, 0]
         self.rhs = self.WT(self.pe * self.mu)
+
+    @property
+    def valid(self) -> torch.Tensor:
+        """``(B, T, D)`` bool: frames that exist."""
+        return self.inp.valid
 
     def _check(self, mean_name: str, precision_name: str) -> None:
         """NaN/Inf or negative values in the rows that are used are errors; unused rows may hold anything.
@@ -301,7 +282,7 @@ class _System:
             fac.check(name=name)
         except SingularSystemError:
             tol = max(1e-13, 16 * self.T * torch.finfo(torch.float64).eps)
-            bad = (~(self.lanes.unpack(fac.relative_pivot) > tol)).nonzero()
+            bad = (~(fac.relative_pivot > tol)).nonzero()
             b, d = (int(v) for v in bad[0])
             raise SingularSystemError(
                 f"{name}: the system W^T P W is singular for batch element {b}, dimension {d} "
@@ -322,15 +303,15 @@ class _System:
 
     def solve(self, rhs: torch.Tensor) -> torch.Tensor:
         """``R^{-1} rhs`` with the stored factor, ``(B, T, D) -> (B, T, D)``."""
-        return self.lanes.unpack(self.fac.solve(self.lanes.pack(rhs)))
+        return self.fac.solve(rhs)
 
     def logdet(self) -> torch.Tensor:
         """``log det R`` per sequence, ``(B, D)``."""
-        return self.lanes.unpack(self.fac.logdet())
+        return self.fac.logdet()
 
     def inverse_band(self) -> torch.Tensor:
         """Band of ``R^{-1}`` by diagonals, ``(B, p+1, T, D)``."""
-        return self.lanes.unpack(self.fac.inverse_band())
+        return self.fac.inverse_band()
 
     def quad(self, c: torch.Tensor) -> torch.Tensor:
         """``(W c - mu)^T P (W c - mu)`` per sequence, ``(B, D)``."""
@@ -360,22 +341,21 @@ class _MLPGFunction(torch.autograd.Function):
     def backward(ctx, grad_c):
         sys_ = ctx.sys
         dt = grad_c.dtype
-        g = (grad_c.to(torch.float64) * sys_.valid).contiguous()
         c = sys_.solution()
         if sys_.engine == "sweep":
             from torchlip.functional import _ldl_sweep
 
-            mean_l, ok_l, prec_l, c_l = sys_.kernel_args
-            g_l = sys_.lanes.pack(g).contiguous()
-            gm = torch.empty(mean_l.shape, dtype=torch.float64)
-            gp = torch.empty(mean_l.shape, dtype=torch.float64)
+            g = grad_c.to(torch.float64, copy=True).contiguous()  # overwritten by the kernel
+            gm = torch.empty(sys_.mean.shape, dtype=torch.float64)
+            gp = torch.empty(sys_.mean.shape, dtype=torch.float64)
             _ldl_sweep.mlpg_gradients(
-                mean_l.numpy(), ok_l.numpy(), prec_l.numpy(), sys_.coef.numpy(), sys_.left.numpy(),
-                sys_.right.numpy(), sys_.fac._lower.numpy(), sys_.fac._diag.numpy(), c_l.numpy(), g_l.numpy(),
-                gm.numpy(), gp.numpy(), work=sys_.B * sys_.T * sys_.D,
+                sys_.mean.numpy(), sys_.ok.numpy(), sys_.precision.numpy(), sys_._lengths.numpy(),
+                sys_._mask.numpy(), sys_.coef.numpy(), sys_.left.numpy(), sys_.right.numpy(),
+                sys_.fac._lower.numpy(), sys_.fac._diag.numpy(), c.numpy(), g.numpy(), gm.numpy(), gp.numpy(),
+                work=sys_.B * sys_.T * sys_.D,
             )
-            unpack = sys_.lanes.unpack
-            return unpack(gm).flatten(-2).to(dt), unpack(gp).flatten(-2).to(dt), None
+            return gm.flatten(-2).to(dt), gp.flatten(-2).to(dt), None
+        g = grad_c.to(torch.float64) * sys_.valid
         wl = sys_.W(sys_.solve(g))
         grad_mean = (sys_.pe * wl).flatten(-2).to(dt) if ctx.needs_input_grad[0] else None
         grad_prec = None
