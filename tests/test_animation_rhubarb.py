@@ -120,3 +120,23 @@ def test_read_units_seconds_htk_and_errors(tmp_path):
         read_units(bad)
     with pytest.raises(FileNotFoundError, match="nope.lab"):
         read_units(tmp_path / "nope.lab")
+
+
+@needs_ref
+def test_cli_json_takes_duration_and_sound_file_from_the_audio(tmp_path):
+    wav = REF.parents[1] / "data" / "xrmb" / "jw11_tp005.wav"
+    if not wav.is_file():
+        pytest.skip("the XRMB recording is not in ../shared/data")
+    out = tmp_path / "cues.json"
+    assert main(["animate", "--units", str(REF / "out.json"), "--audio", str(wav), "--out", str(out)]) == 0
+    got = out.read_text().replace(json_string(str(wav.resolve())), json_string(SOUND))
+    assert got == (REF / "out.json").read_text()  # 5.024 s of audio -> "duration": 5.02
+    out_xml = tmp_path / "cues.xml"
+    assert main(["animate", "--units", str(REF / "out.tsv"), "--audio", str(wav), "--out", str(out_xml)]) == 0
+    assert out_xml.read_text().replace(str(wav.resolve()), SOUND) == (REF / "out.xml").read_text()
+
+
+def json_string(s):
+    import json
+
+    return json.dumps(s)
