@@ -52,6 +52,10 @@ def _factor_group(a, adiag, diag, worst):
     lower factor on exit (``a[o, j, l] = L[j+o, j]``, ``a[0] = 1``); ``adiag (T, L)`` is ``A``'s diagonal (for
     the relative pivots); writes ``diag`` (``D``) and ``worst[l] = min_t D[t] / A[t, t]``."""
     w, T, L = a.shape
+    if L < 4:  # few lanes: one system at a time (short lane loops would cost more than they overlap)
+        for l in range(L):
+            worst[l] = _factor_lane(a, adiag, diag, l)
+        return
     inv = np.empty(L)
     for l in range(L):
         worst[l] = np.inf
@@ -79,9 +83,55 @@ def _factor_group(a, adiag, diag, worst):
 
 
 @njit(cache=True)
+def _factor_lane(a, adiag, diag, l):
+    """:func:`_factor_group` for lane ``l`` alone; returns its relative pivot."""
+    w, T, _ = a.shape
+    worst = np.inf
+    for j in range(T):
+        kmax = min(w - 1, T - 1 - j)
+        dj = a[0, j, l]
+        d0 = adiag[j, l]
+        r = dj / d0 if d0 > 0 else (dj if dj <= 0 else np.inf)
+        worst = r if not (r >= worst) else worst
+        diag[j, l] = dj
+        a[0, j, l] = 1.0
+        inv = 1.0 / dj if dj > 0 else 0.0
+        for o in range(1, kmax + 1):
+            a[o, j, l] *= inv
+        for o in range(kmax + 1, w):
+            a[o, j, l] = 0.0
+        for a1 in range(1, kmax + 1):
+            la = a[a1, j, l] * dj
+            for b1 in range(a1, kmax + 1):
+                a[b1 - a1, j + a1, l] -= la * a[b1, j, l]
+    return worst
+
+
+@njit(cache=True)
+def _solve_lane(lower, diag, x, l):
+    """:func:`_solve_group` for lane ``l`` alone."""
+    w, T, _ = lower.shape
+    for j in range(T):
+        xj = x[j, l]
+        for o in range(1, min(w - 1, T - 1 - j) + 1):
+            x[j + o, l] -= lower[o, j, l] * xj
+    for j in range(T):
+        x[j, l] /= diag[j, l]
+    for j in range(T - 1, -1, -1):
+        s = x[j, l]
+        for o in range(1, min(w - 1, T - 1 - j) + 1):
+            s -= lower[o, j, l] * x[j + o, l]
+        x[j, l] = s
+
+
+@njit(cache=True)
 def _solve_group(lower, diag, x):
     """In place ``x <- A^{-1} x`` for one group, ``x (T, L)``: sweep with ``L``, scale by ``D``, back with ``L^T``."""
     w, T, L = lower.shape
+    if L < 4:
+        for l in range(L):
+            _solve_lane(lower, diag, x, l)
+        return
     for j in range(T):
         kmax = min(w - 1, T - 1 - j)
         for o in range(1, kmax + 1):
@@ -111,6 +161,18 @@ def _axpy_shifted(y, x, alpha, shift, start, stop):
             y[t + shift, l] += alpha * x[t, l]
 
 
+@njit(cache=True, fastmath={"reassoc", "nsz"})
+def _scan(x):
+    """``(any NaN or infinite, any negative)`` of a flat array: a sum of ``x * 0`` is NaN iff some ``x`` is
+    NaN or infinite. Reassociation (and only that: NaN and Inf keep their meaning) lets the sums vectorise."""
+    acc = 0.0
+    neg = 0.0
+    for i in range(x.size):
+        acc += x[i] * 0.0
+        neg += 1.0 if x[i] < 0 else 0.0
+    return acc != 0.0, neg > 0
+
+
 @njit(cache=True)
 def _assemble_group(mean, prec, length, mask, coef, left, right, band, rhs, ok, pu, pm):
     """MLPG normal equations of one group: ``band (w, T, L) <- W^T P W`` (+ identity rows for frames that do
@@ -134,11 +196,6 @@ def _assemble_group(mean, prec, length, mask, coef, left, right, band, rhs, ok, 
             if not there:
                 band[0, t, l] = 1.0
                 complete = False
-    # Per-lane accumulators (independent, so the lane loops vectorise): NaN iff a used value is NaN or
-    # infinite; the lowest used precision.
-    bad_p = np.zeros(L)
-    bad_m = np.zeros(L)
-    lowest = np.zeros(L)
     for t in range(T):
         for k in range(K):
             a0 = t - left[k]
@@ -148,17 +205,27 @@ def _assemble_group(mean, prec, length, mask, coef, left, right, band, rhs, ok, 
                     ok[t, k, l] = False
                     pu[k, t, l] = 0.0
                     pm[k, t, l] = 0.0
-                continue
-            for l in range(L):
-                use = complete or missing[b1, l] == missing[a0, l]
-                ok[t, k, l] = use
-                p = prec[t, k, l] if use else 0.0
-                m = mean[t, k, l] if use else 0.0
-                bad_p[l] += p * 0.0
-                bad_m[l] += m * 0.0
-                lowest[l] = min(lowest[l], p)
-                pu[k, t, l] = p
-                pm[k, t, l] = p * m
+            elif complete:
+                for l in range(L):
+                    ok[t, k, l] = True
+                    p = prec[t, k, l]
+                    pu[k, t, l] = p
+                    pm[k, t, l] = p * mean[t, k, l]
+            else:
+                for l in range(L):
+                    use = missing[b1, l] == missing[a0, l]
+                    ok[t, k, l] = use
+                    pu[k, t, l] = prec[t, k, l] if use else 0.0
+                    pm[k, t, l] = prec[t, k, l] * mean[t, k, l] if use else 0.0
+    # Checks of the used rows (unused rows hold zeros).
+    flag = 0
+    nonfinite, negative = _scan(pu.reshape(pu.size))
+    if nonfinite:
+        flag |= 1
+    elif negative:
+        flag |= 2
+    if not flag & 1 and _scan(pm.reshape(pm.size))[0]:
+        flag |= 4
     for k in range(K):
         start, stop = left[k], T - right[k]
         for s1 in range(-left[k], right[k] + 1):
@@ -170,14 +237,6 @@ def _assemble_group(mean, prec, length, mask, coef, left, right, band, rhs, ok, 
                 cc = c1 * coef[k, h + s2]
                 if cc != 0.0:
                     _axpy_shifted(band[s2 - s1], pu[k], cc, s1, start, stop)
-    flag = 0
-    for l in range(L):
-        if bad_p[l] != 0.0:
-            flag |= 1
-        elif lowest[l] < 0:
-            flag |= 2
-        if bad_m[l] != 0.0:
-            flag |= 4
     return flag
 
 
