@@ -117,8 +117,7 @@ def vtl_truth():
         v = p.voiced.numpy()
         err += int((np.abs(p.f0.numpy()[v] - ref[v]) > 0.2 * ref[v]).sum())
         n += int(v.sum())
-    print(f"
-F0 vs the imposed contour of the VocalTractLab demo corpus ({len(demo)} utterances, {n} voiced frames): "
+    print(f"\nF0 vs the imposed contour of the VocalTractLab demo corpus ({len(demo)} utterances, {n} voiced frames): "
           f"GPE {100 * err / max(n, 1):.2f} %")
 
 
