@@ -177,8 +177,8 @@ def _scan(x):
 def _assemble_group(mean, prec, length, mask, coef, left, right, band, rhs, ok, pu, pm):
     """MLPG normal equations of one group: ``band (w, T, L) <- W^T P W`` (+ identity rows for frames that do
     not exist), ``rhs (T, L) <- W^T P mu``, ``ok[t, k, l]`` = the row's whole support exists. A frame exists
-    when ``t < length`` and ``mask[t, l]``. ``pu, pm (K, T, L)`` are work planes (used precision, precision x
-    mean). Unused rows never contribute. Returns flags of bad used rows: 1 = non-finite precision,
+    when ``t < length`` and ``mask[t, l]``. ``pu, pm (T, L)`` are work planes (used precision, precision x
+    mean of one window's rows). Unused rows never contribute. Returns flags of bad used rows: 1 = non-finite precision,
     2 = negative precision, 4 = non-finite mean."""
     T, K, L = mean.shape
     J = coef.shape[1]
@@ -196,47 +196,47 @@ def _assemble_group(mean, prec, length, mask, coef, left, right, band, rhs, ok, 
             if not there:
                 band[0, t, l] = 1.0
                 complete = False
-    for t in range(T):
-        for k in range(K):
+    flag = 0
+    for k in range(K):
+        # Used precision and precision x mean of window k's rows (zero on unused rows).
+        for t in range(T):
             a0 = t - left[k]
             b1 = t + right[k] + 1
             if a0 < 0 or b1 > T:
                 for l in range(L):
                     ok[t, k, l] = False
-                    pu[k, t, l] = 0.0
-                    pm[k, t, l] = 0.0
+                    pu[t, l] = 0.0
+                    pm[t, l] = 0.0
             elif complete:
                 for l in range(L):
                     ok[t, k, l] = True
                     p = prec[t, k, l]
-                    pu[k, t, l] = p
-                    pm[k, t, l] = p * mean[t, k, l]
+                    pu[t, l] = p
+                    pm[t, l] = p * mean[t, k, l]
             else:
                 for l in range(L):
                     use = missing[b1, l] == missing[a0, l]
                     ok[t, k, l] = use
-                    pu[k, t, l] = prec[t, k, l] if use else 0.0
-                    pm[k, t, l] = prec[t, k, l] * mean[t, k, l] if use else 0.0
-    # Checks of the used rows (unused rows hold zeros).
-    flag = 0
-    nonfinite, negative = _scan(pu.reshape(pu.size))
-    if nonfinite:
-        flag |= 1
-    elif negative:
-        flag |= 2
-    if not flag & 1 and _scan(pm.reshape(pm.size))[0]:
-        flag |= 4
-    for k in range(K):
+                    pu[t, l] = prec[t, k, l] if use else 0.0
+                    pm[t, l] = prec[t, k, l] * mean[t, k, l] if use else 0.0
+        nonfinite, negative = _scan(pu.reshape(pu.size))
+        if nonfinite:
+            flag |= 1
+        elif negative:
+            flag |= 2
+        if not nonfinite and _scan(pm.reshape(pm.size))[0]:
+            flag |= 4
+        # R += W_k^T diag(pu) W_k and r += W_k^T pm, one shifted axpy per pair of taps.
         start, stop = left[k], T - right[k]
         for s1 in range(-left[k], right[k] + 1):
             c1 = coef[k, h + s1]
             if c1 == 0.0:
                 continue
-            _axpy_shifted(rhs, pm[k], c1, s1, start, stop)
+            _axpy_shifted(rhs, pm, c1, s1, start, stop)
             for s2 in range(s1, right[k] + 1):
                 cc = c1 * coef[k, h + s2]
                 if cc != 0.0:
-                    _axpy_shifted(band[s2 - s1], pu[k], cc, s1, start, stop)
+                    _axpy_shifted(band[s2 - s1], pu, cc, s1, start, stop)
     return flag
 
 
@@ -298,8 +298,8 @@ def mlpg_forward(mean, prec, lengths, mask, coef, left, right, rdiag, rhs, ok, l
     """
     G, T, K, L = mean.shape
     for g in prange(G):
-        pu = np.empty((K, T, L))
-        pm = np.empty((K, T, L))
+        pu = np.empty((T, L))
+        pm = np.empty((T, L))
         status[g] = _assemble_group(mean[g], prec[g], lengths[g], mask[g], coef, left, right, lower[g], rhs[g],
                                     ok[g], pu, pm)
         rdiag[g] = lower[g, 0]
