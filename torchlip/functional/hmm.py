@@ -544,12 +544,12 @@ def _transition_posteriors(chain: _Chain, alpha: Tensor, ebeta: Tensor, log_z: T
     if chain.mask is not None:
         valid = valid & chain.mask[1:]
     if chain.banded:
-        # log a_{i,i+k} does not depend on t: sum over t in log space first, then add it
+        # each term is a probability (<= 1), so it is exponentiated directly and summed over t
         base = torch.where(valid, alpha[:-1] - log_z[:-1], alpha.new_full((), _NEG_INF))  # (T-1, B, S)
         nxt = ebeta[1:]
-        for k in range(K):
-            shifted = nxt if k == 0 else F.pad(nxt[:, :, k:], (0, k), value=_NEG_INF)
-            out[:, :, k] = torch.exp(torch.logsumexp(base + shifted, 0) + A[:, :, k])
+        for k in range(min(K, S)):
+            lx = base[:, :, : S - k] + nxt[:, :, k:] + A[:, : S - k, k]
+            out[:, : S - k, k] = torch.exp(lx).sum(0)
         return out
     step = max(1, _CHUNK_ELEMENTS // max(1, B * S * K))
     for t0 in range(0, T - 1, step):
