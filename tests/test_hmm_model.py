@@ -246,6 +246,13 @@ def test_gmm_log_likelihood_direct():
             comps.append(lp + w[s, m])
         ref[..., s] = torch.logsumexp(torch.stack(comps, -1), -1)
     torch.testing.assert_close(pool(x), ref, rtol=1e-10, atol=1e-9)
+    # an unused component (weight 0, e.g. after resize_mixtures) changes nothing
+    bigger = random_pool(3, 2, 4, 9)
+    bigger.resize_mixtures(3)
+    assert torch.isneginf(bigger.log_weights[:, 2]).all()
+    ll, comps = bigger(x, return_components=True)
+    torch.testing.assert_close(ll, ref, rtol=1e-10, atol=1e-9)
+    assert torch.isneginf(comps[..., 2]).all() and not torch.isnan(comps).any()
     # float32 with far-from-origin data stays accurate (centring)
     p32 = random_pool(3, 2, 4, 9).float()
     torch.testing.assert_close(p32(x.float()).double(), ref, rtol=1e-4, atol=1e-3)

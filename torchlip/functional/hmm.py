@@ -638,7 +638,8 @@ def diag_gmm_log_likelihood(
 
     ``log b_j(o) = logsumexp_m [log c_jm + log N(o; mu_jm, diag(sigma^2_jm))]`` with
     ``log N = -1/2 [D log 2 pi + sum_d log sigma^2 + sum_d o_d^2 / sigma^2 - 2 o_d mu_d / sigma^2 + mu_d^2 / sigma^2]``:
-    the quadratic form is expanded so that all ``S * M`` components are one ``(N, D) @ (D, S M)`` product.
+    the quadratic form is expanded so that all ``S * M`` components (weights and normalisers included) are one
+    ``(N, 2 D + 1) @ (2 D + 1, S M)`` product.
     Observations and means are first centred on the mean of the means (less cancellation in float32).
 
     Shapes: ``observations (..., D)``, ``means (S, M, D)``, ``log_variances (S, M, D)``, ``log_weights (S, M)``
@@ -657,13 +658,16 @@ def diag_gmm_log_likelihood(
     mu = (means - centre).transpose(0, 1)  # (M, S, D)
     lv = log_variances.transpose(0, 1)
     prec = torch.exp(-lv)
-    quad = (
-        (x * x) @ prec.reshape(M * S, D).t()
-        - 2.0 * (x @ (mu * prec).reshape(M * S, D).t())
-        + (mu * mu * prec).sum(-1).reshape(1, M * S)
-    )
-    log_norm = -0.5 * (D * _LOG_2PI + lv.sum(-1).reshape(1, M * S) + quad)
-    comp = log_norm.reshape(-1, M, S) + torch.log_softmax(log_weights, -1).t()  # (N, M, S)
+    # one product [o^2, o, 1] @ [-prec / 2; mu prec; const]^T gives log c_jm + log N_jm(o) for every component
+    const = (
+        torch.log_softmax(log_weights, -1).t()
+        - 0.5 * (D * _LOG_2PI + lv.sum(-1) + (mu * mu * prec).sum(-1))
+    )  # (M, S)
+    weight = torch.cat(
+        [(-0.5 * prec).reshape(M * S, D), (mu * prec).reshape(M * S, D), const.reshape(M * S, 1)], 1
+    )  # (M S, 2 D + 1)
+    feats = torch.cat([x * x, x, x.new_ones(x.shape[0], 1)], 1)  # (N, 2 D + 1)
+    comp = (feats @ weight.t()).reshape(-1, M, S)  # (N, M, S)
     if M <= 4:
         out = comp[:, 0]
         for m in range(1, M):

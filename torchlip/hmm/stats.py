@@ -146,11 +146,12 @@ def _collect(model, features, comp, graph, lengths, gamma, xi, log_likelihood, o
             st.space[:, 0] = (gp * v).sum((0, 1)).to(acc_dtype)
             st.space[:, 1] = (gp * (1 - v)).sum((0, 1)).to(acc_dtype)
             x = torch.where(voiced[..., None], x, x.new_zeros(()))
-        occ = (gp[..., None, :] * resp).reshape(B * T, M * P)  # L_jm(t), component-major
+        occ = resp.mul_(gp[..., None, :]).reshape(B * T, M * P)  # L_jm(t), component-major
         xf = x.reshape(B * T, D)
+        moments = (occ.t() @ torch.cat([xf, xf * xf], 1)).reshape(M, P, 2 * D).transpose(0, 1)  # one product
         st.occupancy += occ.sum(0).reshape(M, P).t().to(acc_dtype)
-        st.first += (occ.t() @ xf).reshape(M, P, D).transpose(0, 1).to(acc_dtype)
-        st.second += (occ.t() @ (xf * xf)).reshape(M, P, D).transpose(0, 1).to(acc_dtype)
+        st.first += moments[..., :D].to(acc_dtype)
+        st.second += moments[..., D:].to(acc_dtype)
     # transition counts: VJP of the composite's gather back to the shared (N, K) / (N,) parameters
     c, band, entry = graph
     with torch.enable_grad():
