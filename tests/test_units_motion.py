@@ -11,6 +11,14 @@ from torchlip.windows import apply_windows
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
+@pytest.fixture(scope="module")
+def shared_data():
+    if not DATA.is_dir():
+        pytest.skip(f"real corpora not found at {DATA}")
+    pytest.importorskip("scipy.io", reason="SciPy is needed for the STEM .mat files")
+    return DATA
+
+
 def _synthetic(n_utts=6, seed=0):
     """Piecewise-constant lip targets (3 known units) joined by smooth transitions, plus noise."""
     g = torch.Generator().manual_seed(seed)
@@ -77,13 +85,10 @@ def test_masked_frames_carry_no_evidence():
 
 
 @pytest.mark.parametrize("K", [2, 6])
-def test_real_stem_units(K):
-    if not DATA.is_dir():
-        pytest.skip(f"real corpora not found at {DATA}")
-    pytest.importorskip("scipy.io")
+def test_real_stem_units(shared_data, K):
     from torchlip.corpus import open_corpus
 
-    c = open_corpus(DATA / "stem-e2va")
+    c = open_corpus(shared_data / "stem-e2va")
     feats, valid = [], []
     for u in c.utterances[:12]:
         m = u.load_motion()
