@@ -5,7 +5,8 @@
 Peers: (c) a loop of LAPACK banded Cholesky solves (``scipy.linalg.solveh_banded``) over every
 (sequence, dimension), with the banded normal equations built vectorised in NumPy beforehand (not timed,
 to favour the peer); (d) a dense ``torch.linalg.solve``; (e) nnmnkwii's ``paramgen.mlpg`` when it imports.
-Every peer's output is checked against torchlip's before its time is reported.
+Every peer's output is checked against torchlip's before its time is reported. Times are medians of warm
+calls, measured in interleaved rounds (see ``round_robin``).
 """
 
 from __future__ import annotations
@@ -35,17 +36,19 @@ def timeit(fn, repeats):
     return statistics.median(ts)
 
 
-def round_robin(fns: dict, rounds: int) -> dict:
-    """Median time of each callable, timed in interleaved rounds so that load on a shared machine
-    falls on all of them alike (the ratios stay meaningful even when the absolute times drift)."""
+def round_robin(fns: dict, rounds: int, inner: int = 5) -> dict:
+    """Median per-call time of each callable in its warm steady state: every round runs each callable
+    ``inner`` times in a row (timing each call), and the rounds interleave the callables so that load on
+    a shared machine falls on all of them alike."""
     for fn in fns.values():
         fn()  # warm-up (and JIT compilation on the first call)
     ts = {name: [] for name in fns}
     for _ in range(rounds):
         for name, fn in fns.items():
-            t0 = CLOCK()
-            fn()
-            ts[name].append(CLOCK() - t0)
+            for _ in range(inner):
+                t0 = CLOCK()
+                fn()
+                ts[name].append(CLOCK() - t0)
     return {name: statistics.median(v) for name, v in ts.items()}
 
 

@@ -23,14 +23,18 @@ import numpy as np
 from numba import njit, prange
 
 
+_BLOCK = 256  # frames per assembly block
+
+
 class _Kernel:
     """A kernel compiled twice: on one thread for small problems, on numba's thread pool for large ones.
 
-    Handing a small problem to a thread pool costs more than it saves (waking the threads, and on a
-    small machine competing with PyTorch's own pool), so ``work`` (systems x frames) picks the version.
+    Handing a small problem to a thread pool costs more than it saves (waking the threads), and a single
+    group cannot be split, so ``work`` (systems x frames) and ``groups`` pick the version. (Measured on 2
+    cores: 20 000 system-frames in 10 groups run 1.8x faster on the pool.)
     """
 
-    PARALLEL_FROM = 1 << 16
+    PARALLEL_FROM = 1 << 12
 
     def __init__(self, fn):
         self.serial = njit(cache=True)(fn)
@@ -40,8 +44,8 @@ class _Kernel:
         self.parallel = njit(parallel=True, cache=True)(twin)
         functools.update_wrapper(self, fn)
 
-    def __call__(self, *args, work: int):
-        return (self.parallel if work >= self.PARALLEL_FROM else self.serial)(*args)
+    def __call__(self, *args, work: int, groups: int):
+        return (self.parallel if work >= self.PARALLEL_FROM and groups > 1 else self.serial)(*args)
 
 __all__ = ["ldl_factor", "ldl_solve", "ldl_inverse_band", "mlpg_forward", "mlpg_gradients"]
 
@@ -148,17 +152,17 @@ def _solve_group(lower, diag, x):
 
 
 @njit(cache=True)
-def _axpy_shifted(y, x, alpha, shift, start, stop):
-    """``y[t + shift] += alpha * x[t]`` for ``start <= t < stop``, on ``(T, L)`` planes."""
+def _axpy_shifted(y, x, alpha, shift, start, stop, offset):
+    """``y[t + shift] += alpha * x[t - offset]`` for ``start <= t < stop``, on ``(T, L)`` planes."""
     L = x.shape[1]
     if L < 4:  # few lanes: run along time (measured: ~2x faster for L = 2)
         for l in range(L):
             for t in range(start, stop):
-                y[t + shift, l] += alpha * x[t, l]
+                y[t + shift, l] += alpha * x[t - offset, l]
         return
     for t in range(start, stop):
         for l in range(L):
-            y[t + shift, l] += alpha * x[t, l]
+            y[t + shift, l] += alpha * x[t - offset, l]
 
 
 @njit(cache=True, fastmath={"reassoc", "nsz"})
@@ -174,11 +178,31 @@ def _scan(x):
 
 
 @njit(cache=True)
+def _rows_lanewise(mean, prec, missing, complete, lk, rk, k, t0, t1, ok, pu, pm):
+    """The row pass of :func:`_assemble_group` for few lanes: one lane at a time, along time."""
+    T, K, L = mean.shape
+    for l in range(L):
+        for t in range(t0, t1):
+            i = t - t0
+            a0 = t - lk
+            b1 = t + rk + 1
+            use = a0 >= 0 and b1 <= T and (complete or missing[b1, l] == missing[a0, l])
+            ok[t, k, l] = use
+            if use:
+                p = prec[t, k, l]
+                pu[i, l] = p
+                pm[i, l] = p * mean[t, k, l]
+            else:
+                pu[i, l] = 0.0
+                pm[i, l] = 0.0
+
+
+@njit(cache=True)
 def _assemble_group(mean, prec, length, mask, coef, left, right, band, rhs, ok, pu, pm):
     """MLPG normal equations of one group: ``band (w, T, L) <- W^T P W`` (+ identity rows for frames that do
     not exist), ``rhs (T, L) <- W^T P mu``, ``ok[t, k, l]`` = the row's whole support exists. A frame exists
-    when ``t < length`` and ``mask[t, l]``. ``pu, pm (T, L)`` are work planes (used precision, precision x
-    mean of one window's rows). Unused rows never contribute. Returns flags of bad used rows: 1 = non-finite precision,
+    when ``t < length`` and ``mask[t, l]``. ``pu, pm (TB, L)`` are work planes (used precision, precision x
+    mean of one window's rows in a block of ``TB`` frames). Unused rows never contribute. Returns flags of bad used rows: 1 = non-finite precision,
     2 = negative precision, 4 = non-finite mean."""
     T, K, L = mean.shape
     J = coef.shape[1]
@@ -196,47 +220,55 @@ def _assemble_group(mean, prec, length, mask, coef, left, right, band, rhs, ok, 
             if not there:
                 band[0, t, l] = 1.0
                 complete = False
+    # Work in blocks of frames so that the planes being accumulated stay in cache on long sequences.
     flag = 0
-    for k in range(K):
-        # Used precision and precision x mean of window k's rows (zero on unused rows).
-        for t in range(T):
-            a0 = t - left[k]
-            b1 = t + right[k] + 1
-            if a0 < 0 or b1 > T:
-                for l in range(L):
-                    ok[t, k, l] = False
-                    pu[t, l] = 0.0
-                    pm[t, l] = 0.0
-            elif complete:
-                for l in range(L):
-                    ok[t, k, l] = True
-                    p = prec[t, k, l]
-                    pu[t, l] = p
-                    pm[t, l] = p * mean[t, k, l]
-            else:
-                for l in range(L):
-                    use = missing[b1, l] == missing[a0, l]
-                    ok[t, k, l] = use
-                    pu[t, l] = prec[t, k, l] if use else 0.0
-                    pm[t, l] = prec[t, k, l] * mean[t, k, l] if use else 0.0
-        nonfinite, negative = _scan(pu.reshape(pu.size))
-        if nonfinite:
-            flag |= 1
-        elif negative:
-            flag |= 2
-        if not nonfinite and _scan(pm.reshape(pm.size))[0]:
-            flag |= 4
-        # R += W_k^T diag(pu) W_k and r += W_k^T pm, one shifted axpy per pair of taps.
-        start, stop = left[k], T - right[k]
-        for s1 in range(-left[k], right[k] + 1):
-            c1 = coef[k, h + s1]
-            if c1 == 0.0:
-                continue
-            _axpy_shifted(rhs, pm, c1, s1, start, stop)
-            for s2 in range(s1, right[k] + 1):
-                cc = c1 * coef[k, h + s2]
-                if cc != 0.0:
-                    _axpy_shifted(band[s2 - s1], pu, cc, s1, start, stop)
+    TB = pu.shape[0]
+    for t0 in range(0, T, TB):
+        t1 = min(T, t0 + TB)
+        for k in range(K):
+            # Used precision and precision x mean of window k's rows t0..t1 (zero on unused rows).
+            if L < 4:
+                _rows_lanewise(mean, prec, missing, complete, left[k], right[k], k, t0, t1, ok, pu, pm)
+            for t in range(t0, t1) if L >= 4 else range(0):
+                i = t - t0
+                a0 = t - left[k]
+                b1 = t + right[k] + 1
+                if a0 < 0 or b1 > T:
+                    for l in range(L):
+                        ok[t, k, l] = False
+                        pu[i, l] = 0.0
+                        pm[i, l] = 0.0
+                elif complete:
+                    for l in range(L):
+                        ok[t, k, l] = True
+                        p = prec[t, k, l]
+                        pu[i, l] = p
+                        pm[i, l] = p * mean[t, k, l]
+                else:
+                    for l in range(L):
+                        use = missing[b1, l] == missing[a0, l]
+                        ok[t, k, l] = use
+                        pu[i, l] = prec[t, k, l] if use else 0.0
+                        pm[i, l] = prec[t, k, l] * mean[t, k, l] if use else 0.0
+            n = (t1 - t0) * L
+            nonfinite, negative = _scan(pu.reshape(pu.size)[:n])
+            if nonfinite:
+                flag |= 1
+            elif negative:
+                flag |= 2
+            if not nonfinite and _scan(pm.reshape(pm.size)[:n])[0]:
+                flag |= 4
+            # R += W_k^T diag(pu) W_k and r += W_k^T pm, one shifted axpy per pair of taps.
+            start, stop = max(t0, left[k]), min(t1, T - right[k])
+            for s1 in range(-left[k], right[k] + 1):
+                c1 = coef[k, h + s1]
+                if c1 == 0.0:
+                    continue
+                _axpy_shifted(rhs, pm, c1, s1, start, stop, t0)
+                for s2 in range(s1, right[k] + 1):
+                    cc = c1 * coef[k, h + s2]
+                    if cc != 0.0:
+                        _axpy_shifted(band[s2 - s1], pu, cc, s1, start, stop, t0)
     return flag
 
 
@@ -298,8 +330,8 @@ def mlpg_forward(mean, prec, lengths, mask, coef, left, right, rdiag, rhs, ok, l
     """
     G, T, K, L = mean.shape
     for g in prange(G):
-        pu = np.empty((T, L))
-        pm = np.empty((T, L))
+        pu = np.empty((min(T, _BLOCK), L))
+        pm = np.empty((min(T, _BLOCK), L))
         status[g] = _assemble_group(mean[g], prec[g], lengths[g], mask[g], coef, left, right, lower[g], rhs[g],
                                     ok[g], pu, pm)
         rdiag[g] = lower[g, 0]
@@ -328,6 +360,23 @@ def mlpg_gradients(mean, ok, prec, lengths, mask, coef, left, right, lower, diag
                 if not (t < lengths[g] and mask[g, t, l]):
                     lam[t, l] = 0.0
         _solve_group(lower[g], diag[g], lam)
+        if L < 4:  # few lanes: one lane at a time, along time
+            for l in range(L):
+                for t in range(T):
+                    for k in range(K):
+                        if not ok[g, t, k, l]:
+                            grad_mean[g, t, k, l] = 0.0
+                            grad_prec[g, t, k, l] = 0.0
+                            continue
+                        a = 0.0
+                        b = 0.0
+                        for s in range(-left[k], right[k] + 1):
+                            cf = coef[k, h + s]
+                            a += cf * lam[t + s, l]
+                            b += cf * c[g, t + s, l]
+                        grad_mean[g, t, k, l] = prec[g, t, k, l] * a
+                        grad_prec[g, t, k, l] = a * (mean[g, t, k, l] - b)
+            continue
         wl = np.empty(L)
         wc = np.empty(L)
         for t in range(T):

@@ -353,7 +353,7 @@ class BandedSPD:
             rel = torch.ones(B, L, dtype=torch.float64)
             if b.numel():
                 _ldl_sweep.ldl_factor(b.numpy(), self._lower.numpy(), self._diag.numpy(), rel.numpy(),
-                                      work=B * T * L)
+                                      work=B * T * L, groups=B)
             self.relative_pivot = rel.to(self.device)
         else:
             q = max(w - 1, 1)
@@ -404,7 +404,7 @@ class BandedSPD:
             if r.numel():
                 from torchlip.functional import _ldl_sweep
 
-                _ldl_sweep.ldl_solve(self._lower.numpy(), self._diag.numpy(), r.numpy(), out.numpy(), work=B * T * L)
+                _ldl_sweep.ldl_solve(self._lower.numpy(), self._diag.numpy(), r.numpy(), out.numpy(), work=B * T * L, groups=B)
             return out.to(self.device)
         q = self._q
         n = self._factor.n_blocks
@@ -430,7 +430,7 @@ class BandedSPD:
             if out.numel():
                 from torchlip.functional import _ldl_sweep
 
-                _ldl_sweep.ldl_inverse_band(self._lower.numpy(), self._diag.numpy(), out.numpy(), work=B * T * L)
+                _ldl_sweep.ldl_inverse_band(self._lower.numpy(), self._diag.numpy(), out.numpy(), work=B * T * L, groups=B)
             return out.to(self.device)
         q = self._q
         N = B * L

@@ -200,7 +200,7 @@ class _System:
             _ldl_sweep.mlpg_forward(
                 self.mean.numpy(), self.precision.numpy(), lengths.numpy(), mask.numpy(), coef.numpy(),
                 self.left.numpy(), self.right.numpy(), rdiag.numpy(), rhs.numpy(), ok.numpy(), lower.numpy(),
-                diag.numpy(), rel.numpy(), c.numpy(), status.numpy(), work=B * T * D,
+                diag.numpy(), rel.numpy(), c.numpy(), status.numpy(), work=B * T * D, groups=B,
             )
             self.ok, self.rdiag, self.rhs = ok, rdiag, rhs
             self._lengths, self._mask = lengths, mask
@@ -352,7 +352,7 @@ class _MLPGFunction(torch.autograd.Function):
                 sys_.mean.numpy(), sys_.ok.numpy(), sys_.precision.numpy(), sys_._lengths.numpy(),
                 sys_._mask.numpy(), sys_.coef.numpy(), sys_.left.numpy(), sys_.right.numpy(),
                 sys_.fac._lower.numpy(), sys_.fac._diag.numpy(), c.numpy(), g.numpy(), gm.numpy(), gp.numpy(),
-                work=sys_.B * sys_.T * sys_.D,
+                work=sys_.B * sys_.T * sys_.D, groups=sys_.B,
             )
             return gm.flatten(-2).to(dt), gp.flatten(-2).to(dt), None
         g = grad_c.to(torch.float64) * sys_.valid
