@@ -183,6 +183,6 @@ def test_against_praat_on_real_speech(shared_data, files):
         n += p.f0.shape[0]
         nb += both
         assert both > 20
-    # pooled over frames (VDE) and over frames voiced in both tracks (GPE); targets of the issue
+    # pooled over frames (VDE) and over frames voiced in both tracks (GPE); targets: GPE <= 5 %, VDE <= 10 %
     assert vde / n <= 0.10
     assert gpe / nb <= 0.05

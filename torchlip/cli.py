@@ -57,7 +57,7 @@ def _audio_duration(path: str | None) -> float | None:
 
 
 def _model_trajectory(model_dir: Path, audio: str | None):
-    """Trajectory from a trained model: ``LipSynthesizer.load(dir)`` on the audio (issue 5's interface)."""
+    """Trajectory from a trained model: ``LipSynthesizer.load(dir)`` on the audio."""
     if not model_dir.is_dir():
         raise CLIError(
             f"no trained model at {model_dir}; run python train.py (or pass --trajectory FILE.csv|npz, "
