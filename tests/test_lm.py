@@ -43,7 +43,7 @@ def test_arpa_round_trip(tmp_path):
         for v in back.vocabulary:
             assert back.log10_prob(u, v) == pytest.approx(lm.log10_prob(u, v), abs=2e-6)
     assert back.score(list("abc")) == pytest.approx(lm.score(list("abc")), abs=1e-4)
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["units.arpa"]  # no temporary left behind
 
 
 def test_scores_are_natural_logs_of_the_chain():

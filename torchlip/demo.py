@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import tempfile
 import time
 
 import torch
 
 from torchlip.functional import global_variance, mlpg, mlpg_gv, mlpg_variance
 from torchlip.windows import apply_windows
+from torchlip.io import atomic_write_text
 
 SHAPES = {"closed": 2.0, "half": 9.0, "open": 16.0, "round": 7.0}  # mouth opening targets, mm
 
@@ -59,17 +59,8 @@ def generate(seed: int, n_units: int = 40, states: int = 3, frame_rate: float = 
 
 
 def _write_csv_atomic(path: str, header: list[str], columns: list[torch.Tensor]) -> None:
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path) or ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(",".join(header) + "\n")
-            for row in zip(*[c.tolist() for c in columns]):
-                f.write(",".join(f"{v:.6g}" for v in row) + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    rows = [",".join(header)] + [",".join(f"{v:.6g}" for v in row) for row in zip(*[c.tolist() for c in columns])]
+    atomic_write_text(path, "\n".join(rows) + "\n")
 
 
 def _report(name, c, rec):

@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections import Counter
 from typing import Iterable, Sequence
+from torchlip.io import atomic_write_text
 
 __all__ = ["BigramLM", "BOS", "EOS"]
 
@@ -151,16 +151,7 @@ class BigramLM:
         for (u, v) in sorted(self.bigram):
             lines.append(f"{self.bigram[(u, v)]:.6f}\t{u} {v}")
         lines += ["", "\\end\\", ""]
-        folder = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".arpa")
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                f.write("\n".join(lines))
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        atomic_write_text(path, "\n".join(lines))
 
     @classmethod
     def from_arpa(cls, path: str | os.PathLike) -> "BigramLM":

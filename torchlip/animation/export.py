@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from torchlip.animation.io import atomic_dir, atomic_path, atomic_write_text
+from torchlip.io import atomic_dir, atomic_path, atomic_write_text
 from torchlip.animation.rig import CONTROL_POINTS, FEATURES
 
 __all__ = ["Trajectory", "read_trajectory", "write_trajectory", "write_obj_sequence", "align_features"]

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from torchlip.animation.io import atomic_path
+from torchlip.io import atomic_path
 from torchlip.animation.rig import BONES
 
 __all__ = ["write_gltf", "read_gltf"]

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from torchlip.animation.io import atomic_path
+from torchlip.io import atomic_path
 from torchlip.animation.rig import RigSpec, load_rig
 
 __all__ = ["Mesh", "load_mesh", "save_mesh", "default_face", "load_face"]

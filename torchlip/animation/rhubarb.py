@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import escape, quoteattr
 
-from torchlip.animation.io import atomic_write_text
+from torchlip.io import atomic_write_text
 
 __all__ = [
     "SHAPES",

@@ -165,7 +165,7 @@ class RigSpec:
             raise ValueError(f"{where}: {e}") from e
 
     def save(self, path: str | os.PathLike) -> None:
-        from torchlip.animation.io import atomic_write_text
+        from torchlip.io import atomic_write_text
 
         atomic_write_text(path, json.dumps(self.to_json(), indent=2) + "\n")
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from torchlip.animation.io import atomic_path
+from torchlip.io import atomic_path
 
 __all__ = ["render_mesh_image", "write_preview"]
 

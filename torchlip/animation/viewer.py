@@ -14,7 +14,7 @@ import html
 import os
 from pathlib import Path
 
-from torchlip.animation.io import atomic_write_text
+from torchlip.io import atomic_write_text
 
 __all__ = ["write_viewer"]
 

@@ -12,7 +12,6 @@ import fnmatch
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, NamedTuple, Optional, Sequence, Union
@@ -21,6 +20,7 @@ import torch
 
 from torchlip.corpus.labels import Segment
 from torchlip.features.audio import Audio
+from torchlip.io import atomic_write_text
 
 __all__ = ["CorpusError", "LipSpec", "Motion", "Utterance", "Corpus", "file_digest"]
 
@@ -209,14 +209,5 @@ class Corpus(Sequence):
     def write_manifest(self, path: Union[str, os.PathLike], digests: bool = True) -> Path:
         """Write :meth:`manifest` as JSON (temp file + ``os.replace``)."""
         path = Path(path)
-        text = json.dumps(self.manifest(digests), indent=1, sort_keys=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                f.write(text)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        atomic_write_text(path, json.dumps(self.manifest(digests), indent=1, sort_keys=True))
         return path

@@ -8,14 +8,13 @@ the format motion-capture tools exchange.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from torchlip.corpus.base import CorpusError
+from torchlip.io import atomic_path
 
 __all__ = ["read_c3d", "write_c3d"]
 
@@ -71,12 +70,5 @@ def write_c3d(path, markers: dict, rate: float) -> None:
     c["parameters"]["POINT"]["RATE"]["value"] = [float(rate)]
     c["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
     c["data"]["points"] = pts
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.c3d")
-    os.close(fd)
-    try:
-        c.write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path, suffix=".c3d") as tmp:
+        c.write(str(tmp))

@@ -20,7 +20,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Union
@@ -34,6 +33,7 @@ from torchlip.features.f0 import f0_msd_streams, track_pitch
 from torchlip.features.lips import lip_features
 from torchlip.features.speech import mel_cepstrum
 from torchlip.windows import DELTA_WINDOWS, apply_windows
+from torchlip.io import atomic_path
 
 __all__ = ["FeatureConfig", "UtteranceFeatures", "extract_features", "FeatureCache", "CACHE_VERSION"]
 
@@ -156,15 +156,8 @@ class FeatureCache:
             "frame_shift": repr(feats.frame_shift),
             "config": self.config.to_json(),
         }
-        fd, tmp = tempfile.mkstemp(dir=self.root, prefix=path.stem, suffix=".tmp")
-        os.close(fd)
-        try:
-            save_file(tensors, tmp, metadata=meta)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_path(path) as tmp:
+            save_file(tensors, str(tmp), metadata=meta)
         self.misses += 1
         return feats
 

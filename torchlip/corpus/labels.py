@@ -10,12 +10,11 @@ second); MOCHA-TIMIT and XRMB use the same three columns in seconds. :func:`read
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import NamedTuple, Optional, Sequence
 
 import torch
+from torchlip.io import atomic_path, atomic_write_text
 
 __all__ = [
     "LabelError",
@@ -40,19 +39,6 @@ class Segment(NamedTuple):
     start: float  # seconds
     end: float  # seconds
     label: str
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def read_lab(path, units: str = "auto") -> list[Segment]:
@@ -113,7 +99,7 @@ def write_htk_lab(path, segments: Sequence[Segment]) -> None:
         if any(c.isspace() for c in s.label) or not s.label:
             raise LabelError(f"{path}: label {s.label!r} is empty or contains white space")
         lines.append(f"{a} {b} {s.label}\n")
-    _atomic_write_text(Path(path), "".join(lines))
+    atomic_write_text(Path(path), "".join(lines))
 
 
 def _textgrid():
@@ -160,15 +146,8 @@ def write_textgrid(path, segments: Sequence[Segment], tier: str = "phones") -> N
     for s in segments:
         it.add(s.start, s.end, s.label)
     tg.append(it)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    try:
-        tg.write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp:
+        tg.write(str(tmp))
 
 
 def frame_labels(segments: Sequence[Segment], n_frames: int, frame_shift: float = 0.01, fill: str = "sil") -> list[str]:

@@ -44,6 +44,7 @@ import torch
 
 from torchlip.corpus.labels import Segment, write_htk_lab
 from torchlip.units.phones import SAMPA_DE, UnknownPhoneError
+from torchlip.io import atomic_path, atomic_write_text
 
 __all__ = ["DEMO_CORPUS", "open_demo_corpus", "VtlUtterance", "check_phones", "random_phrase", "f0_contour", "synthesize", "generate_corpus",
            "verify_corpus", "PAUSE", "VTL_VOWELS", "VTL_CONSONANTS"]
@@ -199,15 +200,11 @@ def _write_utterance(root: Path, uid: str, utt: VtlUtterance, sample_rate: int, 
     ld = np.maximum(utt.lip_distance, 0.0) * 10.0  # mm
     lp = utt.lip_protrusion * 10.0
     markers = np.stack([np.stack([lp, ld / 2], -1), np.stack([lp, -ld / 2], -1)], 1).astype(np.float32)
-    fd, tmp = tempfile.mkstemp(dir=root / "motion", suffix=".tmp.npy")
-    os.close(fd)
-    np.save(tmp, markers, allow_pickle=False)
-    os.replace(tmp, root / "motion" / f"{uid}.npy")
+    with atomic_path(root / "motion" / f"{uid}.npy") as tmp:
+        np.save(tmp, markers, allow_pickle=False)
     write_htk_lab(root / "labels" / f"{uid}.lab", utt.segments)
-    fd, tmp = tempfile.mkstemp(dir=root / "f0", suffix=".tmp.npy")
-    os.close(fd)
-    np.save(tmp, utt.glottis[:, 0].astype(np.float32), allow_pickle=False)
-    os.replace(tmp, root / "f0" / f"{uid}.npy")
+    with atomic_path(root / "f0" / f"{uid}.npy") as tmp:
+        np.save(tmp, utt.glottis[:, 0].astype(np.float32), allow_pickle=False)
 
 
 def _one(args):
@@ -235,10 +232,7 @@ def generate_corpus(root, n: int = 150, seed: int = 0, sample_rate: int = 16000,
                       "gain": gain, "vocaltractlab_api": vtl.get_version()},
     }
     text = json.dumps(cfg, indent=1, sort_keys=True) + "\n"
-    fd, tmp = tempfile.mkstemp(dir=root, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, root / "corpus.json")
+    atomic_write_text(root / "corpus.json", text)
     todo = [(str(root), seed, i, sample_rate, gain) for i in (range(n) if ids is None else ids)]
     if jobs > 1:
         import multiprocessing as mp

@@ -19,13 +19,13 @@ Every loaded file is checked; a file that cannot feed the feature extractors rai
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import NamedTuple, Optional, Union
 
 import numpy as np
 import torch
 import torchaudio
+from torchlip.io import atomic_path
 
 __all__ = [
     "AudioError",
@@ -146,15 +146,8 @@ def save_audio(path: PathLike, waveform: torch.Tensor, sample_rate: int, subtype
         w = w[None]
     if w.dim() != 2:
         raise AudioError(f"{path}: expected (channels, samples), got shape {tuple(waveform.shape)}")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp" + path.suffix)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         sf.write(tmp, w.T.numpy(), int(sample_rate), subtype=subtype, format=path.suffix.lstrip(".").upper() or "WAV")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def resample(waveform: torch.Tensor, orig_freq: int, new_freq: int) -> torch.Tensor:

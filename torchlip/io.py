@@ -1,4 +1,4 @@
-"""Whole-or-nothing output: write beside the target, then ``os.replace`` it into place."""
+"""Whole-or-nothing output for the whole library: write beside the target, then ``os.replace`` it into place."""
 
 from __future__ import annotations
 
