@@ -68,12 +68,19 @@ def test_batched_equals_per_sequence_and_unbatched(engine):
         torch.testing.assert_close(batched[b, :L], single, atol=1e-12, rtol=1e-12)
 
 
-def test_engines_agree_on_long_sequences():
-    mean, prec = random_problem(2, 1500, 3, 4, seed=3)
+@pytest.mark.parametrize("D", [2, 5])
+def test_engines_agree_on_long_sequences(D):
+    # Several assembly/factorisation blocks, with sequence ends and excluded frames on block boundaries.
+    mean, prec = random_problem(2, 1500, 3, D, seed=3)
     lengths = torch.tensor([1500, 1001])
-    a = mlpg(mean, prec, lengths=lengths, engine="sweep")
-    b = mlpg(mean, prec, lengths=lengths, engine="cr")
+    mask = torch.rand(2, 1500, D, generator=torch.Generator().manual_seed(4)) > 0.02
+    mask[:, 250:258] = False
+    mask[0, 511:513] = False
+    a = mlpg(mean, prec, lengths=lengths, mask=mask, engine="sweep")
+    b = mlpg(mean, prec, lengths=lengths, mask=mask, engine="cr")
     torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-9)
+    ref = dense_per_sequence(mean[:, :600], prec[:, :600], DELTA_WINDOWS, torch.tensor([600, 600]), mask[:, :600])
+    torch.testing.assert_close(mlpg(mean[:, :600], prec[:, :600], mask=mask[:, :600]), ref, atol=1e-10, rtol=1e-10)
 
 
 def test_padding_values_have_no_influence():

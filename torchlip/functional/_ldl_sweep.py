@@ -51,25 +51,48 @@ __all__ = ["ldl_factor", "ldl_solve", "ldl_inverse_band", "mlpg_forward", "mlpg_
 
 
 @njit(cache=True)
-def _factor_group(a, adiag, diag, worst):
-    """In-place band LDL^T of one group: ``a (w, T, L)`` holds the upper band of ``A`` on entry and the unit
-    lower factor on exit (``a[o, j, l] = L[j+o, j]``, ``a[0] = 1``); ``adiag (T, L)`` is ``A``'s diagonal (for
-    the relative pivots); writes ``diag`` (``D``) and ``worst[l] = min_t D[t] / A[t, t]``."""
+def _factor_rows(a, adiag, diag, worst, j0, j1):
+    """Rows ``j0 .. j1-1`` of the in-place band LDL^T of one group: ``a (w, T, L)`` holds the upper band of
+    ``A`` on entry and the unit lower factor on exit (``a[o, j, l] = L[j+o, j]``, ``a[0] = 1``); ``adiag
+    (T, L)`` is ``A``'s diagonal (for the relative pivots); writes ``diag`` (``D``) and folds
+    ``D[t] / A[t, t]`` into the running minimum ``worst (L,)``. Rows must be factored in order; a row's band
+    must be complete (the Schur updates it sends to the next ``p`` rows are additive, so those rows may
+    still be receiving their own entries).
+
+    With several lanes the lane loop is innermost (every step a vector operation over the group); with
+    few lanes one system at a time runs faster than short lane loops.
+    """
     w, T, L = a.shape
-    if L < 4:  # few lanes: one system at a time (short lane loops would cost more than they overlap)
+    if L < 4:
         for l in range(L):
-            worst[l] = _factor_lane(a, adiag, diag, l)
+            wl = worst[l]
+            for j in range(j0, j1):
+                kmax = min(w - 1, T - 1 - j)
+                dj = a[0, j, l]
+                d0 = adiag[j, l]
+                r = dj / d0 if d0 > 0 else (dj if dj <= 0 else np.inf)
+                wl = r if not (r >= wl) else wl  # NaN-propagating minimum
+                diag[j, l] = dj
+                a[0, j, l] = 1.0
+                inv = 1.0 / dj if dj > 0 else 0.0
+                for o in range(1, kmax + 1):
+                    a[o, j, l] *= inv
+                for o in range(kmax + 1, w):
+                    a[o, j, l] = 0.0
+                for a1 in range(1, kmax + 1):
+                    la = a[a1, j, l] * dj
+                    for b1 in range(a1, kmax + 1):
+                        a[b1 - a1, j + a1, l] -= la * a[b1, j, l]
+            worst[l] = wl
         return
     inv = np.empty(L)
-    for l in range(L):
-        worst[l] = np.inf
-    for j in range(T):
+    for j in range(j0, j1):
         kmax = min(w - 1, T - 1 - j)
         for l in range(L):
             dj = a[0, j, l]
             d0 = adiag[j, l]
             r = dj / d0 if d0 > 0 else (dj if dj <= 0 else np.inf)
-            worst[l] = r if not (r >= worst[l]) else worst[l]  # NaN-propagating minimum
+            worst[l] = r if not (r >= worst[l]) else worst[l]
             diag[j, l] = dj
             a[0, j, l] = 1.0
             inv[l] = 1.0 / dj if dj > 0 else 0.0
@@ -87,68 +110,49 @@ def _factor_group(a, adiag, diag, worst):
 
 
 @njit(cache=True)
-def _factor_lane(a, adiag, diag, l):
-    """:func:`_factor_group` for lane ``l`` alone; returns its relative pivot."""
-    w, T, _ = a.shape
-    worst = np.inf
-    for j in range(T):
-        kmax = min(w - 1, T - 1 - j)
-        dj = a[0, j, l]
-        d0 = adiag[j, l]
-        r = dj / d0 if d0 > 0 else (dj if dj <= 0 else np.inf)
-        worst = r if not (r >= worst) else worst
-        diag[j, l] = dj
-        a[0, j, l] = 1.0
-        inv = 1.0 / dj if dj > 0 else 0.0
-        for o in range(1, kmax + 1):
-            a[o, j, l] *= inv
-        for o in range(kmax + 1, w):
-            a[o, j, l] = 0.0
-        for a1 in range(1, kmax + 1):
-            la = a[a1, j, l] * dj
-            for b1 in range(a1, kmax + 1):
-                a[b1 - a1, j + a1, l] -= la * a[b1, j, l]
-    return worst
+def _factor_group(a, adiag, diag, worst):
+    """The whole in-place band LDL^T of one group (see :func:`_factor_rows`)."""
+    for l in range(worst.shape[0]):
+        worst[l] = np.inf
+    _factor_rows(a, adiag, diag, worst, 0, a.shape[1])
 
 
 @njit(cache=True)
-def _solve_lane(lower, diag, x, l):
-    """:func:`_solve_group` for lane ``l`` alone."""
-    w, T, _ = lower.shape
-    for j in range(T):
-        xj = x[j, l]
-        for o in range(1, min(w - 1, T - 1 - j) + 1):
-            x[j + o, l] -= lower[o, j, l] * xj
-    for j in range(T):
-        x[j, l] /= diag[j, l]
-    for j in range(T - 1, -1, -1):
-        s = x[j, l]
-        for o in range(1, min(w - 1, T - 1 - j) + 1):
-            s -= lower[o, j, l] * x[j + o, l]
-        x[j, l] = s
-
-
-@njit(cache=True)
-def _solve_group(lower, diag, x):
-    """In place ``x <- A^{-1} x`` for one group, ``x (T, L)``: sweep with ``L``, scale by ``D``, back with ``L^T``."""
+def _forward_rows(lower, diag, rhs, y, j0, j1):
+    """Rows ``j0 .. j1-1`` of ``L D z = rhs``, in order: ``y`` holds minus the updates pushed so far;
+    row ``j`` becomes ``y_j = rhs_j + y_j``, pushes ``-L[j+o, j] y_j`` to the next rows, and ends as
+    ``z_j = y_j / d_j``."""
     w, T, L = lower.shape
-    if L < 4:
-        for l in range(L):
-            _solve_lane(lower, diag, x, l)
-        return
-    for j in range(T):
+    for j in range(j0, j1):
         kmax = min(w - 1, T - 1 - j)
+        for l in range(L):
+            y[j, l] += rhs[j, l]
         for o in range(1, kmax + 1):
             for l in range(L):
-                x[j + o, l] -= lower[o, j, l] * x[j, l]
-    for j in range(T):
+                y[j + o, l] -= lower[o, j, l] * y[j, l]
         for l in range(L):
-            x[j, l] /= diag[j, l]
+            y[j, l] /= diag[j, l]
+
+
+@njit(cache=True)
+def _backward_rows(lower, x):
+    """``L^T x = z`` in place, from the last row up."""
+    w, T, L = lower.shape
     for j in range(T - 1, -1, -1):
         kmax = min(w - 1, T - 1 - j)
         for o in range(1, kmax + 1):
             for l in range(L):
                 x[j, l] -= lower[o, j, l] * x[j + o, l]
+
+
+@njit(cache=True)
+def _solve_group(lower, diag, x):
+    """In place ``x <- A^{-1} x`` for one group, ``x (T, L)``: ``L D z = x``, then ``L^T x = z``."""
+    T, L = x.shape
+    y = np.zeros((T, L))
+    _forward_rows(lower, diag, x, y, 0, T)
+    x[:] = y
+    _backward_rows(lower, x)
 
 
 @njit(cache=True)
@@ -179,7 +183,7 @@ def _scan(x):
 
 @njit(cache=True)
 def _rows_lanewise(mean, prec, missing, complete, lk, rk, k, t0, t1, ok, pu, pm):
-    """The row pass of :func:`_assemble_group` for few lanes: one lane at a time, along time."""
+    """The row pass of :func:`_assemble_block` for few lanes: one lane at a time, along time."""
     T, K, L = mean.shape
     for l in range(L):
         for t in range(t0, t1):
@@ -198,20 +202,14 @@ def _rows_lanewise(mean, prec, missing, complete, lk, rk, k, t0, t1, ok, pu, pm)
 
 
 @njit(cache=True)
-def _assemble_group(mean, prec, length, mask, coef, left, right, band, rhs, ok, pu, pm):
-    """MLPG normal equations of one group: ``band (w, T, L) <- W^T P W`` (+ identity rows for frames that do
-    not exist), ``rhs (T, L) <- W^T P mu``, ``ok[t, k, l]`` = the row's whole support exists. A frame exists
-    when ``t < length`` and ``mask[t, l]``. ``pu, pm (TB, L)`` are work planes (used precision, precision x
-    mean of one window's rows in a block of ``TB`` frames). Unused rows never contribute. Returns flags of bad used rows: 1 = non-finite precision,
-    2 = negative precision, 4 = non-finite mean."""
-    T, K, L = mean.shape
-    J = coef.shape[1]
-    h = (J - 1) // 2
+def _assemble_start(length, mask, band, rhs, missing):
+    """Zero the band and right-hand side of one group, put identity rows at frames that do not exist
+    (``t >= length`` or not ``mask[t, l]``) and fill ``missing (T+1, L)``: the number of such frames before
+    ``t``, so that a support ``[a, b]`` exists iff ``missing[b + 1] == missing[a]``. Returns whether every
+    frame exists."""
+    w, T, L = band.shape
     band[:] = 0.0
     rhs[:] = 0.0
-    # missing[t] = number of frames before t that do not exist: a support [a, b] exists iff
-    # missing[b + 1] == missing[a].
-    missing = np.zeros((T + 1, L), dtype=np.int32)
     complete = True
     for t in range(T):
         for l in range(L):
@@ -220,16 +218,26 @@ def _assemble_group(mean, prec, length, mask, coef, left, right, band, rhs, ok, 
             if not there:
                 band[0, t, l] = 1.0
                 complete = False
-    # Work in blocks of frames so that the planes being accumulated stay in cache on long sequences.
+    return complete
+
+
+@njit(cache=True)
+def _assemble_block(mean, prec, missing, complete, coef, left, right, band, rhs, ok, pu, pm, t0, t1):
+    """Add the rows ``t0 .. t1-1`` of every window to the MLPG normal equations of one group:
+    ``band (w, T, L) += W^T P W`` and ``rhs (T, L) += W^T P mu`` over the used rows (a row is used when its
+    whole support exists), ``ok[t, k, l]`` = row used. ``pu, pm (>= t1-t0, L)`` are work planes. Unused rows
+    are never read. Returns flags of bad used rows: 1 = non-finite precision, 2 = negative precision,
+    4 = non-finite mean."""
+    T, K, L = mean.shape
+    J = coef.shape[1]
+    h = (J - 1) // 2
     flag = 0
-    TB = pu.shape[0]
-    for t0 in range(0, T, TB):
-        t1 = min(T, t0 + TB)
-        for k in range(K):
-            # Used precision and precision x mean of window k's rows t0..t1 (zero on unused rows).
-            if L < 4:
-                _rows_lanewise(mean, prec, missing, complete, left[k], right[k], k, t0, t1, ok, pu, pm)
-            for t in range(t0, t1) if L >= 4 else range(0):
+    for k in range(K):
+        # Used precision and precision x mean of window k's rows (zero on unused rows).
+        if L < 4:
+            _rows_lanewise(mean, prec, missing, complete, left[k], right[k], k, t0, t1, ok, pu, pm)
+        else:
+            for t in range(t0, t1):
                 i = t - t0
                 a0 = t - left[k]
                 b1 = t + right[k] + 1
@@ -250,25 +258,25 @@ def _assemble_group(mean, prec, length, mask, coef, left, right, band, rhs, ok, 
                         ok[t, k, l] = use
                         pu[i, l] = prec[t, k, l] if use else 0.0
                         pm[i, l] = prec[t, k, l] * mean[t, k, l] if use else 0.0
-            n = (t1 - t0) * L
-            nonfinite, negative = _scan(pu.reshape(pu.size)[:n])
-            if nonfinite:
-                flag |= 1
-            elif negative:
-                flag |= 2
-            if not nonfinite and _scan(pm.reshape(pm.size)[:n])[0]:
-                flag |= 4
-            # R += W_k^T diag(pu) W_k and r += W_k^T pm, one shifted axpy per pair of taps.
-            start, stop = max(t0, left[k]), min(t1, T - right[k])
-            for s1 in range(-left[k], right[k] + 1):
-                c1 = coef[k, h + s1]
-                if c1 == 0.0:
-                    continue
-                _axpy_shifted(rhs, pm, c1, s1, start, stop, t0)
-                for s2 in range(s1, right[k] + 1):
-                    cc = c1 * coef[k, h + s2]
-                    if cc != 0.0:
-                        _axpy_shifted(band[s2 - s1], pu, cc, s1, start, stop, t0)
+        n = (t1 - t0) * L
+        nonfinite, negative = _scan(pu.reshape(pu.size)[:n])
+        if nonfinite:
+            flag |= 1
+        elif negative:
+            flag |= 2
+        if not nonfinite and _scan(pm.reshape(pm.size)[:n])[0]:
+            flag |= 4
+        # R += W_k^T diag(pu) W_k and r += W_k^T pm, one shifted axpy per pair of taps.
+        start, stop = max(t0, left[k]), min(t1, T - right[k])
+        for s1 in range(-left[k], right[k] + 1):
+            c1 = coef[k, h + s1]
+            if c1 == 0.0:
+                continue
+            _axpy_shifted(rhs, pm, c1, s1, start, stop, t0)
+            for s2 in range(s1, right[k] + 1):
+                cc = c1 * coef[k, h + s2]
+                if cc != 0.0:
+                    _axpy_shifted(band[s2 - s1], pu, cc, s1, start, stop, t0)
     return flag
 
 
@@ -321,27 +329,56 @@ def ldl_inverse_band(lower, diag, out):
 
 @_Kernel
 def mlpg_forward(mean, prec, lengths, mask, coef, left, right, rdiag, rhs, ok, lower, diag, rel_pivot, c, status):
-    """Assemble, factor and solve every group while it is hot in cache.
+    """Assemble, factor and solve every group, block by block so that a long sequence passes through the
+    cache once on the way down (assembly, factorisation and forward substitution of a block of frames
+    follow each other) and once on the way up (back substitution).
 
     ``mean, prec (G, T, K, L)``, ``lengths (G,)``, ``mask (G, T, L)`` (any strides); writes ``lower
     (G, w, T, L)`` (the band of ``R`` is assembled there and factored in place), ``rdiag`` (``R``'s diagonal),
     ``rhs, diag, c (G, T, L)``, ``ok (G, T, K, L)``, ``rel_pivot (G, L)`` and ``status (G,)`` (input flags,
-    see ``_assemble_group``). Systems with a non-positive pivot get ``c = 0``: the caller raises.
+    see :func:`_assemble_block`). Systems with a non-positive pivot get ``c = 0``: the caller raises.
     """
     G, T, K, L = mean.shape
+    w = lower.shape[1]
+    reach = 0  # rows of R still receive entries from windows up to this many frames later
+    for k in range(K):
+        reach = max(reach, left[k])
     for g in prange(G):
-        pu = np.empty((min(T, _BLOCK), L))
-        pm = np.empty((min(T, _BLOCK), L))
-        status[g] = _assemble_group(mean[g], prec[g], lengths[g], mask[g], coef, left, right, lower[g], rhs[g],
-                                    ok[g], pu, pm)
-        rdiag[g] = lower[g, 0]
-        _factor_group(lower[g], rdiag[g], diag[g], rel_pivot[g])
-        c[g] = rhs[g]
-        _solve_group(lower[g], diag[g], c[g])
+        TB = min(T, _BLOCK)
+        pu = np.empty((TB, L))
+        pm = np.empty((TB, L))
+        missing = np.zeros((T + 1, L), dtype=np.int32)
+        a = lower[g]
+        complete = _assemble_start(lengths[g], mask[g], a, rhs[g], missing)
+        worst = rel_pivot[g]
         for l in range(L):
-            if not (rel_pivot[g, l] > 0):
+            worst[l] = np.inf
+        y = c[g]
+        y[:] = 0.0
+        flag = 0
+        done = 0  # rows whose diagonal has been recorded
+        factored = 0  # rows factored and forward-substituted
+        for t0 in range(0, T, TB):
+            t1 = min(T, t0 + TB)
+            flag |= _assemble_block(mean[g], prec[g], missing, complete, coef, left, right, a, rhs[g], ok[g],
+                                    pu, pm, t0, t1)
+            # Rows below `ready` have all their entries; a row can be factored once the p rows its Schur
+            # update reaches are ready too (their diagonals recorded before any update lands).
+            ready = T if t1 == T else max(0, t1 - reach)
+            for r in range(done, ready):
+                for l in range(L):
+                    rdiag[g, r, l] = a[0, r, l]
+            done = ready
+            upto = T if t1 == T else max(factored, ready - (w - 1))
+            _factor_rows(a, rdiag[g], diag[g], worst, factored, upto)
+            _forward_rows(a, diag[g], rhs[g], y, factored, upto)
+            factored = upto
+        status[g] = flag
+        _backward_rows(a, y)
+        for l in range(L):
+            if not (worst[l] > 0):
                 for t in range(T):
-                    c[g, t, l] = 0.0
+                    y[t, l] = 0.0
 
 
 @_Kernel
