@@ -328,18 +328,21 @@ def ldl_inverse_band(lower, diag, out):
 
 
 @_Kernel
-def mlpg_forward(mean, prec, lengths, mask, coef, left, right, rdiag, rhs, ok, lower, diag, rel_pivot, c, status):
+def mlpg_forward(mean, prec, lengths, mask, coef, left, right, keep, lower, diag, rel_pivot, c, status):
     """Assemble, factor and solve every group, block by block so that a long sequence passes through the
     cache once on the way down (assembly, factorisation and forward substitution of a block of frames
     follow each other) and once on the way up (back substitution).
 
-    ``mean, prec (G, T, K, L)``, ``lengths (G,)``, ``mask (G, T, L)`` (any strides); writes ``lower
-    (G, w, T, L)`` (the band of ``R`` is assembled there and factored in place), ``rdiag`` (``R``'s diagonal),
-    ``rhs, diag, c (G, T, L)``, ``ok (G, T, K, L)``, ``rel_pivot (G, L)`` and ``status (G,)`` (input flags,
-    see :func:`_assemble_block`). Systems with a non-positive pivot get ``c = 0``: the caller raises.
+    ``mean, prec (G, T, K, L)``, ``lengths (G,)``, ``mask (G, T, L)`` (any strides); writes ``c (G, T, L)``,
+    ``rel_pivot (G, L)`` and ``status (G,)`` (input flags, see :func:`_assemble_block`). With ``keep`` the
+    factor is written to ``lower (G, w, T, L)`` and ``diag (G, T, L)`` (the band of ``R`` is assembled in
+    ``lower`` and factored in place); otherwise it lives in scratch space and those arguments are unused.
+    Systems with a non-positive pivot get ``c = 0``: the caller raises.
     """
     G, T, K, L = mean.shape
-    w = lower.shape[1]
+    w = 1
+    for k in range(K):
+        w = max(w, left[k] + right[k] + 1)
     reach = 0  # rows of R still receive entries from windows up to this many frames later
     for k in range(K):
         reach = max(reach, left[k])
@@ -348,8 +351,16 @@ def mlpg_forward(mean, prec, lengths, mask, coef, left, right, rdiag, rhs, ok, l
         pu = np.empty((TB, L))
         pm = np.empty((TB, L))
         missing = np.zeros((T + 1, L), dtype=np.int32)
-        a = lower[g]
-        complete = _assemble_start(lengths[g], mask[g], a, rhs[g], missing)
+        rdiag = np.empty((T, L))
+        rhs = np.empty((T, L))
+        ok = np.empty((T, K, L), dtype=np.bool_)
+        if keep:
+            a = lower[g]
+            dg = diag[g]
+        else:
+            a = np.empty((w, T, L))
+            dg = np.empty((T, L))
+        complete = _assemble_start(lengths[g], mask[g], a, rhs, missing)
         worst = rel_pivot[g]
         for l in range(L):
             worst[l] = np.inf
@@ -360,18 +371,18 @@ def mlpg_forward(mean, prec, lengths, mask, coef, left, right, rdiag, rhs, ok, l
         factored = 0  # rows factored and forward-substituted
         for t0 in range(0, T, TB):
             t1 = min(T, t0 + TB)
-            flag |= _assemble_block(mean[g], prec[g], missing, complete, coef, left, right, a, rhs[g], ok[g],
-                                    pu, pm, t0, t1)
+            flag |= _assemble_block(mean[g], prec[g], missing, complete, coef, left, right, a, rhs, ok, pu, pm,
+                                    t0, t1)
             # Rows below `ready` have all their entries; a row can be factored once the p rows its Schur
             # update reaches are ready too (their diagonals recorded before any update lands).
             ready = T if t1 == T else max(0, t1 - reach)
             for r in range(done, ready):
                 for l in range(L):
-                    rdiag[g, r, l] = a[0, r, l]
+                    rdiag[r, l] = a[0, r, l]
             done = ready
             upto = T if t1 == T else max(factored, ready - (w - 1))
-            _factor_rows(a, rdiag[g], diag[g], worst, factored, upto)
-            _forward_rows(a, diag[g], rhs[g], y, factored, upto)
+            _factor_rows(a, rdiag, dg, worst, factored, upto)
+            _forward_rows(a, dg, rhs, y, factored, upto)
             factored = upto
         status[g] = flag
         _backward_rows(a, y)
@@ -382,57 +393,69 @@ def mlpg_forward(mean, prec, lengths, mask, coef, left, right, rdiag, rhs, ok, l
 
 
 @_Kernel
-def mlpg_gradients(mean, ok, prec, lengths, mask, coef, left, right, lower, diag, c, grad_c, grad_mean, grad_prec):
+def mlpg_gradients(mean, prec, lengths, mask, coef, left, right, lower, diag, c, grad_c, grad_mean, grad_prec):
     """Backward of MLPG: ``lam = R^{-1} dL/dc`` by one more sweep on the stored factor (``grad_c (G, T, L)``
     is zeroed on frames that do not exist, then overwritten with ``lam``), then on used rows
     ``grad_mean[g,t,k,l] = p (W_k lam)_t`` and ``grad_prec[g,t,k,l] = (W_k lam)_t (mu - (W_k c)_t)``;
-    zero elsewhere."""
+    zero elsewhere (rows are used when their window's support exists, as in the forward pass)."""
     G, T, K, L = mean.shape
     J = coef.shape[1]
     h = (J - 1) // 2
     for g in prange(G):
+        missing = np.zeros((T + 1, L), dtype=np.int32)
+        for t in range(T):
+            for l in range(L):
+                there = t < lengths[g] and mask[g, t, l]
+                missing[t + 1, l] = missing[t, l] + (0 if there else 1)
         lam = grad_c[g]
         for t in range(T):
             for l in range(L):
-                if not (t < lengths[g] and mask[g, t, l]):
+                if missing[t + 1, l] != missing[t, l]:
                     lam[t, l] = 0.0
         _solve_group(lower[g], diag[g], lam)
-        if L < 4:  # few lanes: one lane at a time, along time
-            for l in range(L):
-                for t in range(T):
-                    for k in range(K):
-                        if not ok[g, t, k, l]:
+        if L >= 4:  # lanes innermost: every step a vector operation over the group
+            wl = np.empty(L)
+            wc = np.empty(L)
+            for t in range(T):
+                for k in range(K):
+                    a0 = t - left[k]
+                    b1 = t + right[k] + 1
+                    if a0 < 0 or b1 > T:
+                        for l in range(L):
                             grad_mean[g, t, k, l] = 0.0
                             grad_prec[g, t, k, l] = 0.0
-                            continue
-                        a = 0.0
-                        b = 0.0
-                        for s in range(-left[k], right[k] + 1):
-                            cf = coef[k, h + s]
-                            a += cf * lam[t + s, l]
-                            b += cf * c[g, t + s, l]
-                        grad_mean[g, t, k, l] = prec[g, t, k, l] * a
-                        grad_prec[g, t, k, l] = a * (mean[g, t, k, l] - b)
-            continue
-        wl = np.empty(L)
-        wc = np.empty(L)
-        for t in range(T):
-            for k in range(K):
-                for l in range(L):
-                    wl[l] = 0.0
-                    wc[l] = 0.0
-                for s in range(-left[k], right[k] + 1):
-                    u = t + s
-                    cf = coef[k, h + s]
-                    if u < 0 or u >= T or cf == 0.0:
                         continue
                     for l in range(L):
-                        wl[l] += cf * lam[u, l]
-                        wc[l] += cf * c[g, u, l]
-                for l in range(L):
-                    if ok[g, t, k, l]:
-                        grad_mean[g, t, k, l] = prec[g, t, k, l] * wl[l]
-                        grad_prec[g, t, k, l] = wl[l] * (mean[g, t, k, l] - wc[l])
-                    else:
+                        wl[l] = 0.0
+                        wc[l] = 0.0
+                    for s in range(-left[k], right[k] + 1):
+                        cf = coef[k, h + s]
+                        if cf != 0.0:
+                            for l in range(L):
+                                wl[l] += cf * lam[t + s, l]
+                                wc[l] += cf * c[g, t + s, l]
+                    for l in range(L):
+                        if missing[b1, l] == missing[a0, l]:
+                            grad_mean[g, t, k, l] = prec[g, t, k, l] * wl[l]
+                            grad_prec[g, t, k, l] = wl[l] * (mean[g, t, k, l] - wc[l])
+                        else:
+                            grad_mean[g, t, k, l] = 0.0
+                            grad_prec[g, t, k, l] = 0.0
+            continue
+        for l in range(L):  # few lanes: one at a time, along time
+            for t in range(T):
+                for k in range(K):
+                    a0 = t - left[k]
+                    b1 = t + right[k] + 1
+                    if a0 < 0 or b1 > T or missing[b1, l] != missing[a0, l]:
                         grad_mean[g, t, k, l] = 0.0
                         grad_prec[g, t, k, l] = 0.0
+                        continue
+                    wl = 0.0
+                    wc = 0.0
+                    for s in range(-left[k], right[k] + 1):
+                        cf = coef[k, h + s]
+                        wl += cf * lam[t + s, l]
+                        wc += cf * c[g, t + s, l]
+                    grad_mean[g, t, k, l] = prec[g, t, k, l] * wl
+                    grad_prec[g, t, k, l] = wl * (mean[g, t, k, l] - wc)

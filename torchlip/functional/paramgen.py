@@ -151,6 +151,16 @@ def _window_arrays(windows: tuple) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     return coef, left, right, h, max(w.left + w.right for w in windows)
 
 
+class _PivotsOnly:
+    """What is left of a factor that was not kept: its relative pivots, for the singularity check."""
+
+    def __init__(self, relative_pivot: torch.Tensor, shape):
+        self.relative_pivot = relative_pivot
+        self.shape = shape
+
+    check = BandedSPD.check
+
+
 class _System:
     """The normal equations ``R c = r``, ``R = W^T P W``, ``r = W^T P mu``, of ``B x D`` sequences.
 
@@ -161,7 +171,7 @@ class _System:
     """
 
     def __init__(self, inp: _Inputs, check_finite: bool = True, mean_name="mean", precision_name="precision",
-                 engine: str | None = None):
+                 engine: str | None = None, keep_factor: bool = True):
         B, T, K, D = inp.B, inp.T, inp.K, inp.D
         dev = inp.mean.device
         f64 = torch.float64
@@ -170,7 +180,6 @@ class _System:
         windows = inp.windows
         coef, self.left, self.right, h, self.p = _window_arrays(windows)
         self.h = h
-        J = 2 * h + 1
         coef = coef.to(dev)
         self.coef = coef  # coef[k, h + s] = w_k[s]
         engine = engine if engine is not None else inp.engine
@@ -179,30 +188,28 @@ class _System:
             raise ValueError(f"engine: 'sweep' runs on CPU tensors only, got device {dev}")
         self.mean = inp.mean.detach().to(f64)  # (B, T, K, D), any strides (a global precision stays a view)
         self.precision = inp.precision.detach().to(f64)
-        self._fac = self._c = self._pe = self._mu = None
+        self._fac = self._c = self._pe = self._mu = self._ok = self._band = self._rhs = None
         w_ = self.p + 1
 
         if self.engine == "sweep":
             # One compiled pass per batch element: validity from lengths/mask, checks of the used rows,
-            # assembly, factorisation and solve; no other tensor op touches the data.
+            # assembly, factorisation and solve. The factor is kept only when asked for (gradients, the
+            # likelihood, the posterior variance); otherwise it lives in the kernel's scratch space.
             from torchlip.functional import _ldl_sweep
 
             lengths = inp.lengths if inp.lengths is not None else torch.full((B,), T, dtype=torch.int64)
             mask = inp.mask if inp.mask is not None else torch.ones(1, 1, 1, dtype=torch.bool).expand(B, T, D)
-            lower = torch.empty(B, w_, T, D, dtype=f64)
-            rdiag = torch.empty(B, T, D, dtype=f64)
-            rhs = torch.empty(B, T, D, dtype=f64)
-            diag = torch.empty(B, T, D, dtype=f64)
+            shape = (B, w_, T, D) if keep_factor else (1, 1, 1, 1)
+            lower = torch.empty(shape, dtype=f64)
+            diag = torch.empty(shape[0], shape[2], shape[3], dtype=f64)
             c = torch.empty(B, T, D, dtype=f64)
-            ok = torch.empty(B, T, K, D, dtype=torch.bool)
             rel = torch.empty(B, D, dtype=f64)
             status = torch.zeros(B, dtype=torch.int64)
             _ldl_sweep.mlpg_forward(
                 self.mean.numpy(), self.precision.numpy(), lengths.numpy(), mask.numpy(), coef.numpy(),
-                self.left.numpy(), self.right.numpy(), rdiag.numpy(), rhs.numpy(), ok.numpy(), lower.numpy(),
-                diag.numpy(), rel.numpy(), c.numpy(), status.numpy(), work=B * T * D, groups=B,
+                self.left.numpy(), self.right.numpy(), keep_factor, lower.numpy(), diag.numpy(), rel.numpy(),
+                c.numpy(), status.numpy(), work=B * T * D, groups=B,
             )
-            self.ok, self.rdiag, self.rhs = ok, rdiag, rhs
             self._lengths, self._mask = lengths, mask
             flags = int(status.max()) if check_finite else 0
             if flags & 1:
@@ -211,28 +218,52 @@ class _System:
                 raise ValueError(f"{precision_name}: must be non-negative")
             if flags & 4:
                 raise ValueError(f"{mean_name}: contains NaN or Inf")
-            self._fac = BandedSPD.from_ldl(lower, diag, rel)
+            self._fac = BandedSPD.from_ldl(lower, diag, rel) if keep_factor else _PivotsOnly(rel, (B, w_, T, D))
             self._c = c
             return
 
-        vp = torch.nn.functional.pad(self.valid, (0, 0, h, h)).unfold(1, J, 1)  # (B, T, D, J): valid[t+j-h]
-        self.ok = torch.stack([vp[..., h - w.left : h + w.right + 1].all(-1) for w in windows], dim=2)
         if check_finite:
             self._check(mean_name, precision_name)
-        # R[u, u+o] = sum_k sum_s w_k[s] w_k[s+o] pe_k[u-s]   (pair[k, j, o] with s = h - j)
-        pair = torch.zeros(K, J, w_, dtype=f64, device=dev)
-        for o in range(w_):
-            for j in range(J):
-                s = h - j
-                if h + s + o < J:
-                    pair[:, j, o] = coef[:, h + s] * coef[:, h + s + o]
-        unf = torch.nn.functional.pad(self.pe, (0, 0, 0, 0, h, h)).unfold(1, J, 1)  # (B, T, K, D, J)
-        band = torch.einsum("btkdj,kjo->botd", unf, pair)
-        # Frames that do not exist become identity rows: they decouple and solve to zero.
-        band[:, 0] += (~self.valid).to(f64)
-        self.band = band
-        self.rdiag = band[:, 0]
-        self.rhs = self.WT(self.pe * self.mu)
+
+    @property
+    def ok(self) -> torch.Tensor:
+        """``(B, T, K, D)`` bool: rows used, i.e. whose window support lies inside existing frames."""
+        if self._ok is None:
+            h, J = self.h, 2 * self.h + 1
+            vp = torch.nn.functional.pad(self.valid, (0, 0, h, h)).unfold(1, J, 1)  # (B, T, D, J): valid[t+j-h]
+            self._ok = torch.stack([vp[..., h - w.left : h + w.right + 1].all(-1) for w in self.inp.windows], dim=2)
+        return self._ok
+
+    @property
+    def band(self) -> torch.Tensor:
+        """Band of ``R`` by diagonals, ``(B, p+1, T, D)``, identity rows for frames that do not exist."""
+        if self._band is None:
+            h, J, K, w_ = self.h, 2 * self.h + 1, self.K, self.p + 1
+            coef = self.coef
+            # R[u, u+o] = sum_k sum_s w_k[s] w_k[s+o] pe_k[u-s]   (pair[k, j, o] with s = h - j)
+            pair = torch.zeros(K, J, w_, dtype=torch.float64, device=coef.device)
+            for o in range(w_):
+                for j in range(J):
+                    s = h - j
+                    if h + s + o < J:
+                        pair[:, j, o] = coef[:, h + s] * coef[:, h + s + o]
+            unf = torch.nn.functional.pad(self.pe, (0, 0, 0, 0, h, h)).unfold(1, J, 1)  # (B, T, K, D, J)
+            band = torch.einsum("btkdj,kjo->botd", unf, pair)
+            band[:, 0] += (~self.valid).to(torch.float64)  # frames that do not exist: identity rows
+            self._band = band
+        return self._band
+
+    @property
+    def rdiag(self) -> torch.Tensor:
+        """Diagonal of ``R``, ``(B, T, D)``."""
+        return self.band[:, 0]
+
+    @property
+    def rhs(self) -> torch.Tensor:
+        """``r = W^T P mu``, ``(B, T, D)``."""
+        if self._rhs is None:
+            self._rhs = self.WT(self.pe * self.mu)
+        return self._rhs
 
     @property
     def valid(self) -> torch.Tensor:
@@ -332,7 +363,7 @@ class _MLPGFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, mean, precision, inp):
-        sys_ = _System(inp)
+        sys_ = _System(inp, keep_factor=any(ctx.needs_input_grad[:2]))
         ctx.sys = sys_
         return sys_.solution().to(inp.dtype)
 
@@ -349,7 +380,7 @@ class _MLPGFunction(torch.autograd.Function):
             gm = torch.empty(sys_.mean.shape, dtype=torch.float64)
             gp = torch.empty(sys_.mean.shape, dtype=torch.float64)
             _ldl_sweep.mlpg_gradients(
-                sys_.mean.numpy(), sys_.ok.numpy(), sys_.precision.numpy(), sys_._lengths.numpy(),
+                sys_.mean.numpy(), sys_.precision.numpy(), sys_._lengths.numpy(),
                 sys_._mask.numpy(), sys_.coef.numpy(), sys_.left.numpy(), sys_.right.numpy(),
                 sys_.fac._lower.numpy(), sys_.fac._diag.numpy(), c.numpy(), g.numpy(), gm.numpy(), gp.numpy(),
                 work=sys_.B * sys_.T * sys_.D, groups=sys_.B,
