@@ -471,3 +471,11 @@ def test_serial_and_parallel_kernels_agree(monkeypatch):
         results.append((c.detach(), m.grad, p.grad, var))
     for a, b in zip(*results):
         torch.testing.assert_close(a, b, atol=0, rtol=0)
+
+
+def test_window_objects_are_validated_too():
+    from torchlip.windows import Window
+
+    mean, prec = random_problem(1, 10, 2, 1)
+    with pytest.raises(ValueError, match="windows"):
+        mlpg(mean, prec, windows=(Window(0, 0, (1.0,)), Window(1, 1, (1.0, 2.0))))

@@ -15,6 +15,7 @@ be a difference operator: a constant signal would have a non-zero "acceleration"
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple, Sequence
 
 import torch
@@ -38,6 +39,20 @@ DELTA_WINDOWS: tuple[Window, ...] = (
 
 def as_windows(windows: Sequence) -> tuple[Window, ...]:
     """Validate and normalise a window set given as ``(left, right, coefficients)`` triples."""
+    if isinstance(windows, tuple) and windows and all(type(w) is Window for w in windows):
+        try:
+            return _as_windows_cached(windows)  # each distinct (hashable) set is validated once
+        except TypeError:  # unhashable coefficients inside a Window
+            pass
+    return _as_windows(windows)
+
+
+@functools.lru_cache(maxsize=64)
+def _as_windows_cached(windows: tuple) -> tuple[Window, ...]:
+    return _as_windows(windows)
+
+
+def _as_windows(windows: Sequence) -> tuple[Window, ...]:
     if isinstance(windows, (str, bytes)) or len(windows) == 0:
         raise ValueError("windows: expected a non-empty sequence of (left, right, coefficients)")
     out = []

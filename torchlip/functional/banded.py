@@ -384,6 +384,8 @@ class BandedSPD:
         B, _, T, L = self.shape
         if tolerance is None:
             tolerance = max(1e-13, 16 * T * torch.finfo(torch.float64).eps)
+        if self.relative_pivot.device.type == "cpu" and bool((self.relative_pivot.numpy() > tolerance).all()):
+            return  # the common case, without a round of tensor ops
         bad = ~(self.relative_pivot > tolerance)
         if bool(bad.any()):
             idx = bad.nonzero().cpu()

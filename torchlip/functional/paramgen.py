@@ -211,7 +211,7 @@ class _System:
                 c.numpy(), status.numpy(), work=B * T * D, groups=B,
             )
             self._lengths, self._mask = lengths, mask
-            flags = int(status.max()) if check_finite else 0
+            flags = int(status.numpy().max()) if check_finite else 0
             if flags & 1:
                 raise ValueError(f"{precision_name}: contains NaN or Inf")
             if flags & 2:
