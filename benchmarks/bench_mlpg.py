@@ -11,16 +11,22 @@ calls, measured in interleaved rounds (see ``round_robin``).
 
 from __future__ import annotations
 
-import argparse
-import platform
-import statistics
-import time
+import os
 
-import numpy as np
-import torch
+# The LAPACK peer makes one small call per system; an OpenBLAS thread pool would not speed those calls up,
+# but its spinning workers would take cores from whatever runs next in the interleaved rounds.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from torchlip.functional import mlpg
-from torchlip.windows import DELTA_WINDOWS
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from torchlip.functional import mlpg  # noqa: E402
+from torchlip.windows import DELTA_WINDOWS  # noqa: E402
 
 
 CLOCK = time.perf_counter
