@@ -182,7 +182,7 @@ def _scan(x):
 
 
 @njit(cache=True)
-def _rows_lanewise(mean, prec, missing, complete, lk, rk, k, t0, t1, ok, pu, pm):
+def _rows_lanewise(mean, prec, missing, complete, lk, rk, k, t0, t1, pu, pm):
     """The row pass of :func:`_assemble_block` for few lanes: one lane at a time, along time."""
     T, K, L = mean.shape
     for l in range(L):
@@ -191,7 +191,6 @@ def _rows_lanewise(mean, prec, missing, complete, lk, rk, k, t0, t1, ok, pu, pm)
             a0 = t - lk
             b1 = t + rk + 1
             use = a0 >= 0 and b1 <= T and (complete or missing[b1, l] == missing[a0, l])
-            ok[t, k, l] = use
             if use:
                 p = prec[t, k, l]
                 pu[i, l] = p
@@ -210,11 +209,13 @@ def _assemble_start(length, mask, band, rhs, missing):
     w, T, L = band.shape
     band[:] = 0.0
     rhs[:] = 0.0
+    count = missing.shape[0] == T + 1  # a (1, L) placeholder when every frame is known to exist
     complete = True
     for t in range(T):
         for l in range(L):
             there = t < length and mask[t, l]
-            missing[t + 1, l] = missing[t, l] + (0 if there else 1)
+            if count:
+                missing[t + 1, l] = missing[t, l] + (0 if there else 1)
             if not there:
                 band[0, t, l] = 1.0
                 complete = False
@@ -222,10 +223,10 @@ def _assemble_start(length, mask, band, rhs, missing):
 
 
 @njit(cache=True)
-def _assemble_block(mean, prec, missing, complete, coef, left, right, band, rhs, ok, pu, pm, t0, t1):
+def _assemble_block(mean, prec, missing, complete, coef, left, right, band, rhs, pu, pm, t0, t1):
     """Add the rows ``t0 .. t1-1`` of every window to the MLPG normal equations of one group:
     ``band (w, T, L) += W^T P W`` and ``rhs (T, L) += W^T P mu`` over the used rows (a row is used when its
-    whole support exists), ``ok[t, k, l]`` = row used. ``pu, pm (>= t1-t0, L)`` are work planes. Unused rows
+    whole support exists). ``pu, pm (>= t1-t0, L)`` are work planes. Unused rows
     are never read. Returns flags of bad used rows: 1 = non-finite precision, 2 = negative precision,
     4 = non-finite mean."""
     T, K, L = mean.shape
@@ -235,7 +236,7 @@ def _assemble_block(mean, prec, missing, complete, coef, left, right, band, rhs,
     for k in range(K):
         # Used precision and precision x mean of window k's rows (zero on unused rows).
         if L < 4:
-            _rows_lanewise(mean, prec, missing, complete, left[k], right[k], k, t0, t1, ok, pu, pm)
+            _rows_lanewise(mean, prec, missing, complete, left[k], right[k], k, t0, t1, pu, pm)
         else:
             for t in range(t0, t1):
                 i = t - t0
@@ -243,19 +244,16 @@ def _assemble_block(mean, prec, missing, complete, coef, left, right, band, rhs,
                 b1 = t + right[k] + 1
                 if a0 < 0 or b1 > T:
                     for l in range(L):
-                        ok[t, k, l] = False
                         pu[i, l] = 0.0
                         pm[i, l] = 0.0
                 elif complete:
                     for l in range(L):
-                        ok[t, k, l] = True
                         p = prec[t, k, l]
                         pu[i, l] = p
                         pm[i, l] = p * mean[t, k, l]
                 else:
                     for l in range(L):
                         use = missing[b1, l] == missing[a0, l]
-                        ok[t, k, l] = use
                         pu[i, l] = prec[t, k, l] if use else 0.0
                         pm[i, l] = prec[t, k, l] * mean[t, k, l] if use else 0.0
         n = (t1 - t0) * L
@@ -350,10 +348,13 @@ def mlpg_forward(mean, prec, lengths, mask, coef, left, right, keep, lower, diag
         TB = min(T, _BLOCK)
         pu = np.empty((TB, L))
         pm = np.empty((TB, L))
-        missing = np.zeros((T + 1, L), dtype=np.int32)
+        everything = lengths[g] >= T
+        for t in range(T):
+            for l in range(L):
+                everything = everything and mask[g, t, l]
+        missing = np.zeros((1 if everything else T + 1, L), dtype=np.int32)
         rdiag = np.empty((T, L))
         rhs = np.empty((T, L))
-        ok = np.empty((T, K, L), dtype=np.bool_)
         if keep:
             a = lower[g]
             dg = diag[g]
@@ -371,7 +372,7 @@ def mlpg_forward(mean, prec, lengths, mask, coef, left, right, keep, lower, diag
         factored = 0  # rows factored and forward-substituted
         for t0 in range(0, T, TB):
             t1 = min(T, t0 + TB)
-            flag |= _assemble_block(mean[g], prec[g], missing, complete, coef, left, right, a, rhs, ok, pu, pm,
+            flag |= _assemble_block(mean[g], prec[g], missing, complete, coef, left, right, a, rhs, pu, pm,
                                     t0, t1)
             # Rows below `ready` have all their entries; a row can be factored once the p rows its Schur
             # update reaches are ready too (their diagonals recorded before any update lands).
