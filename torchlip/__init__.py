@@ -32,3 +32,7 @@ __all__ += [
     "LipFeatureExtractor", "MeanVarianceNorm", "PitchTracker", "SpeechFeatures",
     "Corpus", "FeatureCache", "FeatureConfig", "Utterance", "open_corpus", "MotionUnits",
 ]
+
+from torchlip.synthesis import LipSynthesizer, Synthesis
+
+__all__ += ["LipSynthesizer", "Synthesis"]

@@ -22,7 +22,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Union
+from typing import NamedTuple, Optional, Union
 
 import torch
 
@@ -35,7 +35,7 @@ from torchlip.features.speech import mel_cepstrum
 from torchlip.windows import DELTA_WINDOWS, apply_windows
 from torchlip.io import atomic_path
 
-__all__ = ["FeatureConfig", "UtteranceFeatures", "extract_features", "FeatureCache", "CACHE_VERSION"]
+__all__ = ["FeatureConfig", "UtteranceFeatures", "SpeechStreams", "waveform_features", "extract_features", "FeatureCache", "CACHE_VERSION"]
 
 CACHE_VERSION = 1
 
@@ -87,19 +87,42 @@ class UtteranceFeatures:
         return out
 
 
-def extract_features(utt: Utterance, config: FeatureConfig = FeatureConfig()) -> UtteranceFeatures:
-    """Compute :class:`UtteranceFeatures` for one utterance (see the module docstring)."""
-    audio = utt.load_audio()
-    x = resample(audio.waveform.mean(0), audio.sample_rate, config.model_rate)
+class SpeechStreams(NamedTuple):
+    """The speech-side streams of one waveform on the feature frame grid (``T`` frames)."""
+
+    speech: torch.Tensor  # (T, 39) float32
+    lf0: torch.Tensor  # (T, 3) float32 (0 where unvoiced)
+    lf0_voiced: torch.Tensor  # (T, 3) bool
+
+
+def waveform_features(waveform: torch.Tensor, sample_rate: int, config: FeatureConfig = FeatureConfig()) -> SpeechStreams:
+    """Speech streams of a mono waveform ``(samples,)`` (any rate: resampled to ``config.model_rate``).
+
+    This is the whole speech front end: training (:func:`extract_features`) and synthesis call it, so a
+    model always sees the features it was trained on.
+    """
+    if waveform.dim() != 1:
+        raise ValueError(f"waveform: expected shape (samples,), got {tuple(waveform.shape)}")
+    x = resample(waveform.float(), int(sample_rate), config.model_rate)
     ceps = mel_cepstrum(x, config.model_rate, n_ceps=config.n_ceps, n_mels=config.n_mels,
                         frame_shift=config.frame_shift, frame_length=config.frame_length,
                         preemphasis=config.preemphasis, lifter=config.lifter)
     speech = apply_windows(ceps, config.windows)
-    T = speech.shape[0]
     p = track_pitch(x, config.model_rate, frame_shift=config.frame_shift, f_min=config.f_min, f_max=config.f_max,
                     **config.pitch)
     msd = f0_msd_streams(p.f0, p.voiced, config.windows)
-    feats = UtteranceFeatures(utt.id, speech.float(), msd.values.float(), msd.voiced, frame_shift=config.frame_shift)
+    T = speech.shape[0]
+    if msd.values.shape[0] != T:
+        raise AssertionError(f"F0 frames {msd.values.shape[0]} != speech frames {T}")
+    return SpeechStreams(speech.float(), msd.values.float(), msd.voiced)
+
+
+def extract_features(utt: Utterance, config: FeatureConfig = FeatureConfig()) -> UtteranceFeatures:
+    """Compute :class:`UtteranceFeatures` for one utterance (see the module docstring)."""
+    audio = utt.load_audio()
+    sp = waveform_features(audio.waveform.mean(0), audio.sample_rate, config)
+    T = sp.speech.shape[0]
+    feats = UtteranceFeatures(utt.id, sp.speech, sp.lf0, sp.lf0_voiced, frame_shift=config.frame_shift)
     if utt.has_motion:
         m = utt.load_motion()
         lf = lip_features(**m.lip_markers(), capture_rate=m.rate, frame_rate=1.0 / config.frame_shift, n_frames=T,

@@ -419,7 +419,14 @@ LAYOUTS = {"stem-e2va": read_stem_e2va, "mocha": read_mocha, "haskins": read_has
 
 
 def open_corpus(root, layout: Optional[str] = None) -> Corpus:
-    """Open ``root`` with the reader for ``layout``, or guess the layout from the files present."""
+    """Open ``root`` with the reader for ``layout``, or guess the layout from the files present.
+
+    ``root = "demo"`` opens the shipped VocalTractLab demo corpus (:func:`torchlip.corpus.open_demo_corpus`).
+    """
+    if str(root) == "demo" and not Path("demo").exists():
+        from torchlip.corpus.vtl import open_demo_corpus
+
+        return open_demo_corpus()
     root = _require_dir(root, layout or "corpus")
     if layout is None:
         if (root / "wavfiles").is_dir() and (root / "matfiles").is_dir():

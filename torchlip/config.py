@@ -1,0 +1,319 @@
+"""System configuration: TOML files read with :mod:`tomllib` into typed, validated sections.
+
+A config file has the sections below; every key is optional (defaults shown by the dataclasses) and an
+unknown section or key is an error that names it. ``include = "other.toml"`` at the top level reads another
+file first (relative to this one) and overrides it key by key, so per-inventory configs stay three lines.
+
+``[corpus]``   where the data is and how to split it: ``root`` (a directory, or ``"demo"`` for the shipped
+               VocalTractLab corpus), ``layout`` (reader; empty = guess), ``test_glob`` (held-out utterance ids).
+``[features]`` the front end (:class:`torchlip.corpus.FeatureConfig` fields) and ``motion``: which static motion
+               features form the generated stream (names from the lip extractor, e.g. opening, protrusion).
+``[units]``    the unit inventory (2vis, sVis, pbVis, eVis, phone; or ``motion`` for data-driven units with
+               ``motion_units = K``), the phone set of the labels, the silence unit, the context.
+``[model]``    ``kind`` (hmm | neural), states per unit, skips, mixtures per stream.
+``[training]`` the HTS-style recipe's iteration counts, floors, batch size, seed.
+``[clustering]`` decision-tree state clustering per stream: MDL or a likelihood-gain threshold.
+``[recognition]`` bigram discount, LM scale, insertion penalty.
+``[generation]`` MLPG: mixture handling, global variance.
+``[refine]``   optional MGE / trajectory-likelihood refinement of the lip stream.
+``[neural]``   the neural lip model (:mod:`torchlip.nn.config`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional, Union
+
+__all__ = ["ConfigError", "Config", "load_config", "config_from_dict", "SECTIONS"]
+
+
+class ConfigError(ValueError):
+    """A config that cannot be used: unknown keys, wrong types, values out of range (named in the message)."""
+
+
+@dataclass
+class CorpusSection:
+    root: str = "demo"
+    layout: str = ""
+    test_glob: list = field(default_factory=list)
+    max_utterances: int = 0  # 0: all
+
+
+@dataclass
+class FeaturesSection:
+    model_rate: int = 16000
+    frame_shift: float = 0.01
+    frame_length: float = 0.025
+    n_ceps: int = 12
+    n_mels: int = 26
+    preemphasis: float = 0.97
+    lifter: float = 22.0
+    f_min: float = 60.0
+    f_max: float = 600.0
+    max_gap: float = 0.1
+    tolerance: float = 0.1
+    motion: list = field(default_factory=lambda: ["opening", "protrusion"])
+    cache: str = "out/cache"
+
+    def feature_config(self):
+        from torchlip.corpus.cache import FeatureConfig
+
+        names = {f.name for f in dataclasses.fields(FeatureConfig)}
+        return FeatureConfig(**{k: v for k, v in dataclasses.asdict(self).items() if k in names})
+
+
+@dataclass
+class UnitsSection:
+    inventory: str = "eVis"
+    phone_set: str = ""  # empty: the corpus's own (corpus.json phone_set), else arpabet
+    silence: str = "sil"  # silence phones become this unit ("" keeps the inventory's own mapping)
+    context: str = "triphone"  # triphone | none
+    motion_units: int = 0  # K for inventory = "motion"
+
+
+@dataclass
+class ModelSection:
+    kind: str = "hmm"
+    states: int = 5
+    max_skip: int = 0
+    mixtures: dict = field(default_factory=lambda: {"speech": 2, "lf0": 1, "lips": 1})
+    recognition_mixtures: dict = field(default_factory=lambda: {"speech": 4, "lf0": 1})
+
+
+@dataclass
+class TrainingSection:
+    init_iterations: int = 4
+    embedded_iterations: int = 4
+    mixup_iterations: int = 2
+    tied_iterations: int = 3
+    variance_floor: float = 0.01
+    batch_frames: int = 12000
+    seed: int = 0
+    lip_stream_weight: float = 1.0
+
+
+@dataclass
+class ClusteringSection:
+    criterion: str = "mdl"  # mdl | threshold
+    mdl_factor: float = 1.0
+    threshold: float = 0.0
+    min_occupancy: float = 10.0
+
+
+@dataclass
+class RecognitionSection:
+    discount: float = -1.0  # < 0: estimated (n1 / (n1 + 2 n2))
+    lm_scale: float = 5.0
+    insertion_penalty: float = 0.0
+    streams: list = field(default_factory=lambda: ["speech", "lf0"])
+
+
+@dataclass
+class GenerationSection:
+    mixture: str = "em"  # em | best
+    em_iterations: int = 5
+    global_variance: bool = True
+    gv_weight: float = 1.0
+    gv_iterations: int = 20
+    max_chunk_seconds: float = 30.0
+
+
+@dataclass
+class RefineSection:
+    method: str = "none"  # none | mge | trajectory
+    iterations: int = 50
+    learning_rate: float = 0.01
+    variances: bool = True
+
+
+SECTIONS = {
+    "corpus": CorpusSection,
+    "features": FeaturesSection,
+    "units": UnitsSection,
+    "model": ModelSection,
+    "training": TrainingSection,
+    "clustering": ClusteringSection,
+    "recognition": RecognitionSection,
+    "generation": GenerationSection,
+    "refine": RefineSection,
+    "neural": "torchlip.nn.config:NeuralConfig",
+}
+
+_CHOICES = {
+    ("units", "inventory"): ("2vis", "sVis", "pbVis", "eVis", "phone", "motion"),
+    ("units", "context"): ("triphone", "none"),
+    ("model", "kind"): ("hmm", "neural"),
+    ("clustering", "criterion"): ("mdl", "threshold"),
+    ("generation", "mixture"): ("em", "best"),
+    ("refine", "method"): ("none", "mge", "trajectory"),
+}
+
+
+def _section_class(name: str):
+    target = SECTIONS[name]
+    if isinstance(target, str):
+        mod, _, cls = target.partition(":")
+        target = getattr(importlib.import_module(mod), cls)
+    return target
+
+
+def _check_type(where: str, default: Any, value: Any) -> Any:
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    elif isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+    elif isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        value = float(value)
+    elif isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+    elif isinstance(default, list):
+        if isinstance(value, str):
+            value = [value]
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+    elif isinstance(default, dict):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {value!r}")
+    return value
+
+
+@dataclass
+class Config:
+    """A validated configuration; ``cfg.corpus.root``, ``cfg.model.states``, ... (see the module docstring)."""
+
+    corpus: CorpusSection = field(default_factory=CorpusSection)
+    features: FeaturesSection = field(default_factory=FeaturesSection)
+    units: UnitsSection = field(default_factory=UnitsSection)
+    model: ModelSection = field(default_factory=ModelSection)
+    training: TrainingSection = field(default_factory=TrainingSection)
+    clustering: ClusteringSection = field(default_factory=ClusteringSection)
+    recognition: RecognitionSection = field(default_factory=RecognitionSection)
+    generation: GenerationSection = field(default_factory=GenerationSection)
+    refine: RefineSection = field(default_factory=RefineSection)
+    neural: Any = None
+    source: str = ""
+
+    def to_dict(self) -> dict:
+        out = {}
+        for name in SECTIONS:
+            sec = getattr(self, name)
+            if sec is not None:
+                out[name] = dataclasses.asdict(sec)
+        return out
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict) and k in SECTIONS:
+            out[k] = {**out[k], **v}
+        else:
+            out[k] = v
+    return out
+
+
+def _read(path: Path, seen: tuple = ()) -> dict:
+    if path in seen:
+        raise ConfigError(f"{path}: include cycle")
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        data = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    inc = data.pop("include", None)
+    if inc is not None:
+        if not isinstance(inc, str):
+            raise ConfigError(f"{path}: include: expected a file name")
+        data = _merge(_read((path.parent / inc).resolve(), seen + (path,)), data)
+    return data
+
+
+def config_from_dict(data: dict, source: str = "<dict>") -> Config:
+    """Validate a plain dict (TOML-shaped) into a :class:`Config`; errors name ``source`` and the key."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a table of sections")
+    unknown = sorted(set(data) - set(SECTIONS))
+    if unknown:
+        raise ConfigError(f"{source}: unknown section(s) {unknown}; known sections are {sorted(SECTIONS)}")
+    cfg = Config(source=source)
+    for name in SECTIONS:
+        raw = data.get(name)
+        if raw is None and name == "neural" and (data.get("model") or {}).get("kind") != "neural":
+            continue
+        raw = {} if raw is None else raw
+        if not isinstance(raw, dict):
+            raise ConfigError(f"{source}: [{name}] must be a table")
+        cls = _section_class(name)
+        defaults = cls()
+        fields = {f.name for f in dataclasses.fields(cls)}
+        bad = sorted(set(raw) - fields)
+        if bad:
+            raise ConfigError(f"{source}: unknown key(s) {bad} in [{name}]; known keys are {sorted(fields)}")
+        values = {}
+        for k, v in raw.items():
+            values[k] = _check_type(f"{source}: [{name}] {k}", getattr(defaults, k), v)
+            choices = _CHOICES.get((name, k))
+            if choices is not None and values[k] not in choices:
+                raise ConfigError(f"{source}: [{name}] {k} = {values[k]!r}; expected one of {list(choices)}")
+        if isinstance(getattr(defaults, "mixtures", None), dict) and "mixtures" in values:
+            values["mixtures"] = {**defaults.mixtures, **values["mixtures"]}
+        sec = cls(**values)
+        check = getattr(sec, "validate", None)
+        if callable(check):
+            try:
+                check()
+            except ValueError as e:
+                raise ConfigError(f"{source}: [{name}] {e}") from None
+        setattr(cfg, name, sec)
+    _validate(cfg, source)
+    return cfg
+
+
+def _validate(cfg: Config, source: str) -> None:
+    def need(cond, msg):
+        if not cond:
+            raise ConfigError(f"{source}: {msg}")
+
+    need(cfg.model.states >= 1, "[model] states must be >= 1")
+    need(cfg.model.max_skip >= 0, "[model] max_skip must be >= 0")
+    for key in ("mixtures", "recognition_mixtures"):
+        for s, m in getattr(cfg.model, key).items():
+            need(s in ("speech", "lf0", "lips"), f"[model] {key}: unknown stream {s!r} (speech, lf0, lips)")
+            need(isinstance(m, int) and not isinstance(m, bool) and m >= 1, f"[model] {key}.{s} must be an integer >= 1")
+    need(len(cfg.features.motion) >= 1, "[features] motion: name at least one motion feature")
+    need(cfg.features.frame_shift > 0, "[features] frame_shift must be > 0")
+    t = cfg.training
+    for k in ("init_iterations", "embedded_iterations", "mixup_iterations", "tied_iterations"):
+        need(getattr(t, k) >= 0, f"[training] {k} must be >= 0")
+    need(0 < t.variance_floor < 1, "[training] variance_floor must be in (0, 1)")
+    need(t.batch_frames >= 100, "[training] batch_frames must be >= 100")
+    need(cfg.clustering.mdl_factor > 0, "[clustering] mdl_factor must be > 0")
+    need(cfg.clustering.min_occupancy >= 0, "[clustering] min_occupancy must be >= 0")
+    need(cfg.recognition.lm_scale >= 0, "[recognition] lm_scale must be >= 0")
+    need(cfg.recognition.discount < 1, "[recognition] discount must be < 1 (negative: estimate it)")
+    need(all(s in ("speech", "lf0") for s in cfg.recognition.streams) and cfg.recognition.streams,
+         "[recognition] streams: a non-empty subset of ['speech', 'lf0']")
+    need(cfg.generation.gv_iterations >= 0 and cfg.generation.em_iterations >= 0, "[generation] iterations must be >= 0")
+    need(cfg.generation.max_chunk_seconds >= 1, "[generation] max_chunk_seconds must be >= 1")
+    if cfg.units.inventory == "motion":
+        need(cfg.units.motion_units >= 2, "[units] inventory = 'motion' needs motion_units >= 2")
+    need(cfg.refine.iterations >= 0 and cfg.refine.learning_rate > 0, "[refine] iterations >= 0, learning_rate > 0")
+
+
+def load_config(path: Union[str, os.PathLike, None] = None) -> Config:
+    """Read and validate a TOML config (``None``: the built-in defaults, i.e. ``configs/default.toml``'s)."""
+    if path is None:
+        return config_from_dict({}, "<defaults>")
+    path = Path(path).resolve()
+    return config_from_dict(_read(path), str(path))

@@ -1,0 +1,166 @@
+"""The one entry point from speech to lip motion: :class:`LipSynthesizer` and its result, :class:`Synthesis`.
+
+Every trained model lives in a *model directory*::
+
+    MODEL_DIR/model.json          {"format": "torchlip.model", "version": 1, "kind": "hmm" | "neural", ...}
+    MODEL_DIR/*.safetensors       plain tensors (never pickles)
+
+``LipSynthesizer.load(MODEL_DIR)`` reads ``model.json``, refuses anything it did not write, and hands the
+directory to the class registered for its ``kind``. All kinds share one interface::
+
+    synth = LipSynthesizer.load("models/default")
+    out = synth.synth(waveform, sample_rate)              # waveform (samples,) or (channels, samples)
+    outs = synth.synth([w1, w2], sample_rate)             # a batch: a list of results
+    out.trajectory                                        # (T, D) static lip features at out.frame_rate
+    out.units                                             # recognised units with times (Segment list)
+
+No file I/O is needed; :meth:`LipSynthesizer.synthesize_file` is the convenience that reads audio.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional, Sequence, Union
+
+import torch
+from torch import Tensor
+
+from torchlip.corpus.labels import Segment
+
+__all__ = ["Synthesis", "LipSynthesizer", "ModelFormatError", "MODEL_FORMAT", "MODEL_VERSION", "read_model_json",
+           "register_kind"]
+
+MODEL_FORMAT = "torchlip.model"
+MODEL_VERSION = 1
+
+_KINDS = {
+    "hmm": "torchlip.system.synthesizer:HMMLipSynthesizer",
+    "neural": "torchlip.nn.model:NeuralLipSynthesizer",
+}
+
+
+class ModelFormatError(ValueError):
+    """A model directory that torchlip did not write (or a newer, unknown version)."""
+
+
+def register_kind(kind: str, target: str) -> None:
+    """Register ``"module:Class"`` as the loader of model directories of ``kind``."""
+    _KINDS[kind] = target
+
+
+@dataclass
+class Synthesis:
+    """The lip motion generated for one utterance.
+
+    ``trajectory (T, D)``: static lip features (named ``lip_names``, in the training data's units: mm for
+    EMA and VocalTractLab corpora) at ``frame_rate`` frames/s; frame ``t`` is centred at ``t / frame_rate`` s.
+    ``units``: the recognised unit sequence with start/end times in seconds (empty for models without units).
+    ``states (T,)``: the state alignment used for generation (HMM models), else ``None``.
+    ``variance (T, D)``: per-frame variance of the generated trajectory where the model provides it.
+    """
+
+    trajectory: Tensor
+    lip_names: tuple
+    frame_rate: float
+    units: List[Segment] = field(default_factory=list)
+    states: Optional[Tensor] = None
+    variance: Optional[Tensor] = None
+    log_likelihood: Optional[float] = None
+
+    @property
+    def feature_names(self) -> tuple:
+        return self.lip_names
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.trajectory.shape[0])
+
+
+def read_model_json(model_dir: Union[str, os.PathLike]) -> dict:
+    """``model.json`` of a model directory, checked: a torchlip model of a version this code reads."""
+    model_dir = Path(model_dir)
+    path = model_dir / "model.json"
+    if not model_dir.is_dir():
+        raise FileNotFoundError(f"{model_dir}: no such model directory")
+    if not path.is_file():
+        raise ModelFormatError(f"{model_dir}: not a torchlip model directory (no model.json)")
+    try:
+        meta = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ModelFormatError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(meta, dict) or meta.get("format") != MODEL_FORMAT:
+        raise ModelFormatError(f"{path}: not a torchlip model (format is {meta.get('format') if isinstance(meta, dict) else None!r})")
+    if meta.get("version") != MODEL_VERSION:
+        raise ModelFormatError(f"{path}: model version {meta.get('version')!r}; this torchlip reads version {MODEL_VERSION}")
+    if meta.get("kind") not in _KINDS:
+        raise ModelFormatError(f"{path}: unknown model kind {meta.get('kind')!r}; known kinds {sorted(_KINDS)}")
+    return meta
+
+
+def _as_waveform(w, i: int) -> Tensor:
+    w = torch.as_tensor(w)
+    if not w.dtype.is_floating_point:
+        raise ValueError(f"waveform[{i}]: expected floating-point samples, got {w.dtype}")
+    if w.dim() == 2:
+        w = w.mean(0)
+    if w.dim() != 1:
+        raise ValueError(f"waveform[{i}]: expected shape (samples,) or (channels, samples), got {tuple(w.shape)}")
+    if not bool(torch.isfinite(w).all()):
+        raise ValueError(f"waveform[{i}]: contains NaN or inf")
+    return w.float()
+
+
+class LipSynthesizer:
+    """Base class of trained speech → lip-motion models (see the module docstring).
+
+    Subclasses implement :meth:`_load` (from a checked model directory) and :meth:`_synth_batch` (a list of
+    mono float waveforms at one sample rate → a list of :class:`Synthesis`).
+    """
+
+    kind: str = ""
+    lip_names: tuple = ()
+    frame_rate: float = 100.0
+
+    @classmethod
+    def load(cls, model_dir: Union[str, os.PathLike], **kwargs) -> "LipSynthesizer":
+        meta = read_model_json(model_dir)
+        mod, _, name = _KINDS[meta["kind"]].partition(":")
+        target = getattr(importlib.import_module(mod), name)
+        if cls is not LipSynthesizer and not issubclass(target, cls):
+            raise ModelFormatError(f"{model_dir}: a {meta['kind']!r} model, not a {cls.__name__}")
+        return target._load(Path(model_dir), meta, **kwargs)
+
+    @classmethod
+    def _load(cls, model_dir: Path, meta: dict, **kwargs) -> "LipSynthesizer":  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _synth_batch(self, waveforms: List[Tensor], sample_rate: int) -> List[Synthesis]:  # pragma: no cover
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def synth(self, waveform: Union[Tensor, Sequence[Tensor]], sample_rate: int) -> Union[Synthesis, List[Synthesis]]:
+        """Lip motion for one waveform (→ :class:`Synthesis`) or a list of them (→ a list)."""
+        single = isinstance(waveform, Tensor) or (hasattr(waveform, "shape") and not isinstance(waveform, (list, tuple)))
+        items = [waveform] if single else list(waveform)
+        if not items:
+            raise ValueError("waveform: empty list")
+        if not isinstance(sample_rate, int) or sample_rate <= 0:
+            raise ValueError(f"sample_rate: expected a positive integer, got {sample_rate!r}")
+        waves = [_as_waveform(w, i) for i, w in enumerate(items)]
+        out = self._synth_batch(waves, sample_rate)
+        return out[0] if single else out
+
+    __call__ = synth
+
+    def synthesize_file(self, path: Union[str, os.PathLike]) -> Synthesis:
+        """Read ``path`` (any format soundfile reads) and synthesise it."""
+        from torchlip.features.audio import load_audio
+
+        audio = load_audio(path)
+        return self.synth(audio.waveform, audio.sample_rate)
+
+    synthesize = synthesize_file
