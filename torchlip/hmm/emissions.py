@@ -2,6 +2,10 @@
 
 A pool holds ``S`` states (after decision-tree tying: the distinct leaves of the stream's tree); it is
 evaluated once per batch, ``(B, T, D) -> (B, T, S)``, and composite HMMs index into it.
+
+Missing observations: a frame whose values are all NaN (e.g. a lip-sensor dropout) is not observed in this
+stream; it is marginalised out, ``log b_j = 0`` for every state (so the other streams alone decide the
+alignment there), and it adds nothing to the statistics. A partially NaN frame is an error.
 """
 
 from __future__ import annotations
@@ -52,24 +56,48 @@ class GaussianMixturePool(nn.Module):
         return self.means.shape[2]
 
     def check_observations(self, name: str, x: Tensor) -> Tensor:
-        """Validate ``x (B, T, D)``: a floating tensor with this pool's ``D``; no NaN or inf."""
+        """Validate ``x (B, T, D)``: a floating tensor with this pool's ``D``; no inf, NaN only as whole missing frames."""
         if not isinstance(x, Tensor) or x.dim() != 3:
             raise ValueError(f"{name}: expected a tensor of shape (B, T, {self.dim})")
         if x.shape[-1] != self.dim:
             raise ValueError(f"{name}: expected feature dimension {self.dim}, got {x.shape[-1]}")
         if not x.dtype.is_floating_point:
             raise ValueError(f"{name}: expected a floating dtype, got {x.dtype}")
-        if not bool(torch.isfinite(x.sum())) and not bool(torch.isfinite(x).all()):
-            raise ValueError(f"{name}: contains NaN or inf")
+        if not bool(torch.isfinite(x.sum())):
+            nan = torch.isnan(x)
+            if bool(torch.isinf(x).any()):
+                raise ValueError(f"{name}: contains inf")
+            if bool((nan.any(-1) & ~nan.all(-1)).any()):
+                raise ValueError(f"{name}: frame partially NaN (a missing frame must be NaN in every dimension)")
         return x
 
+    @staticmethod
+    def missing(observations: Tensor) -> Optional[Tensor]:
+        """``(...)`` bool: frames that are not observed (all NaN), or ``None`` when every frame is."""
+        if bool(torch.isfinite(observations.sum())):
+            return None
+        return torch.isnan(observations).all(-1)
+
     def forward(self, observations: Tensor, *, return_components: bool = False):
-        """``observations (..., D) -> log b_j(o) (..., S)`` (and ``(..., S, M)`` component terms if asked)."""
+        """``observations (..., D) -> log b_j(o) (..., S)`` (and ``(..., S, M)`` component terms if asked).
+
+        Missing frames (all NaN) give ``log b_j = 0``, and component terms equal to the log mixture weights.
+        """
         if observations.shape[-1] != self.dim:
             raise ValueError(f"observations: expected feature dimension {self.dim}, got {observations.shape[-1]}")
-        return diag_gmm_log_likelihood(
-            observations, self.means, self.log_variances, self.log_weights, return_components=return_components
+        miss = self.missing(observations)
+        x = observations if miss is None else torch.where(miss[..., None], observations.new_zeros(()), observations)
+        out = diag_gmm_log_likelihood(
+            x, self.means, self.log_variances, self.log_weights, return_components=return_components
         )
+        if miss is None:
+            return out
+        if return_components:
+            ll, comp = out
+            lw = torch.log_softmax(self.log_weights, -1).to(comp.dtype)
+            return (torch.where(miss[..., None], ll.new_zeros(()), ll),
+                    torch.where(miss[..., None, None], lw, comp))
+        return torch.where(miss[..., None], out.new_zeros(()), out)
 
     @torch.no_grad()
     def set_variance_floor(self, global_variance: Tensor, fraction: float = 0.01) -> None:

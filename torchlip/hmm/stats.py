@@ -146,6 +146,11 @@ def _collect(model, features, comp, graph, lengths, gamma, xi, log_likelihood, o
             st.space[:, 0] = (gp * v).sum((0, 1)).to(acc_dtype)
             st.space[:, 1] = (gp * (1 - v)).sum((0, 1)).to(acc_dtype)
             x = torch.where(voiced[..., None], x, x.new_zeros(()))
+        else:
+            miss = pool.missing(x)  # frames not observed in this stream add nothing
+            if miss is not None:
+                gp = gp * (~miss)[..., None].to(gp.dtype)
+                x = torch.where(miss[..., None], x.new_zeros(()), x)
         occ = resp.mul_(gp[..., None, :]).reshape(B * T, M * P)  # L_jm(t), component-major
         xf = x.reshape(B * T, D)
         moments = (occ.t() @ torch.cat([xf, xf * xf], 1)).reshape(M, P, 2 * D).transpose(0, 1)  # one product
