@@ -159,3 +159,131 @@ def test_recognition_alignment_is_minimum_cost(seed):
     assert (s.hits, s.insertions) == (h, i)
     assert s.hits + s.deletions + s.substitutions == len(ref)
     assert s.hits + s.substitutions + s.insertions == len(rec)
+
+
+# --- the detector and the score, exactly -------------------------------------------------------------------
+
+from torchlip.metrics import TOLERANCES, ClosureScore, closure_scores, wilson_interval
+
+
+def square(closures, T=120, closed=5.0, open_=15.0, width=6):
+    """Noise-free opening: open, closed for ``width`` frames from each start in ``closures``."""
+    x = torch.full((T,), open_, dtype=torch.float64)
+    for c in closures:
+        x[c : c + width] = closed
+    return x
+
+
+def test_thresholds_are_the_documented_percentiles():
+    g = torch.Generator().manual_seed(3)
+    x = 4.0 + 10.0 * torch.rand(500, generator=g, dtype=torch.float64)
+    th = closure_thresholds(x)
+    low, high = np.percentile(x.numpy(), [5, 95])  # numpy's default is the same linear interpolation
+    assert th.close == pytest.approx(low + 0.15 * (high - low), rel=1e-12)
+    assert th.open == pytest.approx(low + 0.30 * (high - low), rel=1e-12)
+    # only valid frames count: a dropout at 0 mm would otherwise drag 'low' down
+    y = x.clone()
+    y[:100] = 0.0
+    valid = torch.ones(500, dtype=torch.bool)
+    valid[:100] = False
+    th_v = closure_thresholds(y, valid=valid)
+    low, high = np.percentile(x[100:].numpy(), [5, 95])
+    assert th_v.close == pytest.approx(low + 0.15 * (high - low), rel=1e-12)
+    with pytest.raises(ValueError, match="valid"):
+        closure_thresholds(y, valid=valid[:10])
+
+
+def test_exact_counts_at_each_tolerance():
+    # original closings at 10, 40, 70, 100; synthesised ones shifted by +1, -2, +4, +9 frames
+    ref = square([10, 40, 70, 100])
+    syn = square([11, 38, 74, 109], T=120)
+    assert closure_events(ref, closure_thresholds(ref)).tolist() == [10, 40, 70, 100]
+    scores = closure_scores(ref, syn, tolerances=(0, 1, 2, 4, 8, 9))
+    assert {t: s.matched for t, s in scores.items()} == {0: 0, 1: 1, 2: 2, 4: 3, 8: 3, 9: 4}
+    for t, s in scores.items():
+        assert (s.reference_events, s.synthesised_events, s.tolerance) == (4, 4, t)
+    assert scores[2].score == 50.0 and scores[2].precision == 0.5 and scores[2].f1 == 0.5
+    assert closure_score(ref, syn, tolerance=4).score == 75.0
+    assert TOLERANCES == (1, 2, 4, 8) and set(closure_scores(ref, syn)) == {1, 2, 4, 8}
+    # extra synthesised closings lower precision and F1, never the score
+    busy = square([11, 25, 38, 55, 74, 90, 109])
+    s = closure_score(ref, busy, tolerance=2)
+    assert (s.matched, s.synthesised_events, s.score) == (2, 7, 50.0)
+    assert s.precision == pytest.approx(2 / 7) and s.f1 == pytest.approx(2 * 2 / (4 + 7))
+
+
+def test_one_to_one_matching_of_closings():
+    # two original closings 3 frames apart and a single synthesised one between them: one point, not two
+    ref = square([20, 27], width=2, T=60)
+    syn = square([23], width=2, T=60)
+    th = closure_thresholds(ref)
+    assert closure_events(ref, th).tolist() == [20, 27]
+    s = closure_score(ref, syn, tolerance=4)
+    assert (s.reference_events, s.synthesised_events, s.matched) == (2, 1, 1)
+    assert s.score == 50.0 and s.precision == 1.0
+    # and a synthesised closing that could serve either original goes where it leaves the other one matchable
+    assert match_events(torch.tensor([10, 14]), torch.tensor([12, 17]), tolerance=3) == 2
+
+
+def test_thresholds_come_from_the_reference_only():
+    ref = square([20, 60])
+    # the same shape 6 mm higher never reaches the reference's closed level: no synthesised closings,
+    # although a detector with the synthesis's own thresholds would find both
+    lifted = ref + 6.0
+    s = closure_score(ref, lifted)
+    assert (s.reference_events, s.synthesised_events, s.matched) == (2, 0, 0)
+    assert closure_events(lifted, closure_thresholds(lifted)).tolist() == [20, 60]
+    # changing the synthesis does not change the reference's events or thresholds
+    a = closure_score(ref, square([21, 61]))
+    b = closure_score(ref, square([21, 61], closed=-50.0, open_=500.0))
+    assert a.reference_events == b.reference_events == 2 and a.matched == b.matched == 2
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_millimetres_and_centimetres_give_the_same_score(seed):
+    ref = mouth([25, 80, 130], seed=seed)
+    syn = mouth([27, 83, 160], seed=seed + 10, closed=7.0)
+    mm = closure_scores(ref, syn, tolerances=(0, 1, 2, 4, 8))
+    cm = closure_scores(ref / 10.0, syn / 10.0, tolerances=(0, 1, 2, 4, 8))
+    shifted = closure_scores(ref - 4.0, syn - 4.0, tolerances=(0, 1, 2, 4, 8))  # another sensor offset
+    assert mm == cm == shifted
+    assert mm[2].reference_events == 3
+
+
+def test_starting_closed_is_not_a_closing_and_invalid_frames_drop_events():
+    ref = square([0, 50], T=100, width=8)  # closed from the first frame, then one closing at 50
+    assert closure_events(ref, closure_thresholds(ref)).tolist() == [50]
+    valid = torch.ones(100, dtype=torch.bool)
+    valid[45:60] = False
+    s = closure_score(ref, square([52], T=100), valid=valid)
+    assert (s.reference_events, s.synthesised_events, s.matched) == (0, 0, 0) and math.isnan(s.score)
+    # a synthesised closing after the reference ends is not counted either
+    s = closure_score(ref, square([50, 110], T=120), valid=torch.ones(100, dtype=torch.bool))
+    assert (s.reference_events, s.synthesised_events, s.matched) == (1, 1, 1)
+
+
+def test_pooled_scores_sum_the_counts():
+    a = ClosureScore(4, 2, 2, 2)
+    b = ClosureScore(1, 3, 1, 2)
+    p = a + b
+    assert (p.reference_events, p.synthesised_events, p.matched) == (5, 5, 3)
+    assert p.score == 60.0  # 100 * 3 / 5, not the mean of 50 and 100
+    assert sum([a, b], ClosureScore(0, 0, 0, 2)) == p
+    with pytest.raises(ValueError, match="tolerances"):
+        a + ClosureScore(1, 1, 1, 4)
+
+
+def test_wilson_interval_against_hand_computed_values():
+    # k = 8, n = 10, z = 1.959964, z^2 = 3.841459: centre = (0.8 + 0.192073) / 1.384146 = 0.716741,
+    # half = 1.959964 / 1.384146 * sqrt(0.016 + 0.0096036) = 1.416009 * 0.160011 = 0.226578
+    lo, hi = wilson_interval(8, 10)
+    assert lo == pytest.approx(0.490163, abs=2e-6) and hi == pytest.approx(0.943319, abs=2e-6)
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.277533, abs=2e-6)
+    lo, hi = wilson_interval(10, 10)
+    assert hi == 1.0 and lo == pytest.approx(1 - 0.277533, abs=2e-6)
+    lo, hi = wilson_interval(50, 100)
+    assert (lo, hi) == pytest.approx((0.403832, 0.596168), abs=1e-6)
+    assert all(math.isnan(v) for v in wilson_interval(0, 0))
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)

@@ -1,4 +1,5 @@
-"""Evaluation metrics: lip-closure events and scores, trajectory errors, unit recognition accuracy.
+"""Evaluation metrics: lip-closure events and scores, trajectory errors, unit recognition accuracy,
+binomial confidence intervals.
 
 Every metric is a pure function with its definition in the docstring, so a score in a report can be
 recomputed by hand.
@@ -7,21 +8,38 @@ Lip closures (the seed's §6)
 ----------------------------
 The seed scores a synthesised mouth-opening trajectory by its closures: an original closing earns a point
 when a synthesised closing lies within ±2 frames. Lip sensors sit on the vermilion border, so a closed
-mouth is not a zero distance; the detector therefore works relative to the *reference* trajectory:
+mouth is not a zero distance (EMA: several mm; VocalTractLab: the lip distance of its closed lips); the
+one detector used for both trajectories therefore takes its thresholds from the *reference* (original)
+opening ``r`` alone (:func:`closure_thresholds`), over its valid frames:
 
-* ``low = P5(ref)``, ``high = P95(ref)`` (percentiles of the original opening), ``range = high - low``;
-* a frame is *closed* when the opening falls to ``low + close_fraction * range`` or below, and the mouth
-  counts as open again only once it rises above ``low + open_fraction * range`` (hysteresis, so noise
-  around one threshold does not make a burst of events);
-* a closing event is the first frame of a closed run lasting at least ``min_frames`` frames.
+* ``low = P5(r)``, ``high = P95(r)`` (linearly interpolated percentiles), ``span = high - low > 0``;
+* ``close = low + 0.15 * span``, ``open = low + 0.30 * span``.
 
-The same thresholds (from the reference) are applied to the reference and to the synthesised trajectory.
-Events are matched one-to-one within ``±tolerance`` frames (:func:`match_events`); then
+Both are affine in ``r``, so the events do not change when the reference and the synthesis are rescaled
+or shifted together (mm vs cm, a sensor glued higher on the lip).
 
-* ``recall = matched / reference events`` — the seed's score (×100),
-* ``precision = matched / synthesised events``, ``F1 = 2 P R / (P + R)``,
+:func:`closure_events` runs a two-state machine over an opening trajectory ``x``:
 
-because the seed's score alone rewards a trajectory that closes all the time.
+* the state starts *closed* if ``x[0] <= close`` (a mouth that is closed at the first frame has not
+  closed: no event), else *open*;
+* *open* → *closed* at the first frame ``t`` with ``x[t] <= close``; that run starts at ``t``;
+* *closed* → *open* at the first frame with ``x[t] > open`` (hysteresis: chatter between the two
+  thresholds is one closure);
+* a closing event is the start frame of a closed run entered from *open* that lasts at least
+  ``min_frames`` (default 2) frames; a run still closed at the last frame counts to the end.
+
+:func:`closure_score` detects the events of the reference and of the synthesis with the reference's
+thresholds, drops events that start on frames where the reference is invalid (sensor dropout), and
+matches them one-to-one within ``±tolerance`` frames (:func:`match_events`: a maximum matching, so a
+synthesised closing serves at most one original closing). With ``M`` matched pairs, ``R`` original and
+``S`` synthesised closings:
+
+* ``score = 100 * M / R`` — the seed's lip-closure score; ``recall = M / R``,
+* ``precision = M / S``, ``F1 = 2 M / (R + S)`` (= ``2 P R / (P + R)``),
+
+because the seed's score alone rewards a trajectory that closes all the time. Over a test set the counts
+are pooled (``M``, ``R``, ``S`` summed over utterances, then the ratios; ``ClosureScore`` objects add).
+:func:`closure_scores` gives the scores at several tolerances (the reports use ±0…±8 frames).
 """
 
 from __future__ import annotations
@@ -38,12 +56,17 @@ __all__ = [
     "match_events",
     "ClosureScore",
     "closure_score",
+    "closure_scores",
+    "TOLERANCES",
     "rmse",
     "correlation",
     "dynamic_range_ratio",
     "RecognitionScore",
     "recognition_accuracy",
+    "wilson_interval",
 ]
+
+TOLERANCES = (1, 2, 4, 8)  # the tolerances (frames) a report always lists
 
 
 @dataclass(frozen=True)
@@ -53,10 +76,18 @@ class ClosureThresholds:
 
 
 def closure_thresholds(reference: torch.Tensor, close_fraction: float = 0.15, open_fraction: float = 0.3,
-                       ) -> ClosureThresholds:
-    """Thresholds from a reference opening trajectory ``(T,)`` (see the module docstring)."""
+                       valid: torch.Tensor | None = None) -> ClosureThresholds:
+    """Thresholds from a reference opening trajectory ``(T,)``: with ``low = P5``, ``high = P95`` of its
+    finite (and, if ``valid (T,)`` is given, valid) frames, ``close = low + close_fraction (high - low)`` and
+    ``open = low + open_fraction (high - low)``. Raises ``ValueError`` for a constant reference."""
     ref = torch.as_tensor(reference, dtype=torch.float64).flatten()
-    ref = ref[torch.isfinite(ref)]
+    keep = torch.isfinite(ref)
+    if valid is not None:
+        valid = torch.as_tensor(valid, dtype=torch.bool).flatten()
+        if valid.shape != ref.shape:
+            raise ValueError(f"valid: shape {tuple(valid.shape)} does not match the reference {tuple(ref.shape)}")
+        keep = keep & valid
+    ref = ref[keep]
     if ref.numel() < 2:
         raise ValueError("reference: needs at least two finite frames to derive closure thresholds")
     if not 0 < close_fraction < open_fraction < 1:
@@ -69,23 +100,27 @@ def closure_thresholds(reference: torch.Tensor, close_fraction: float = 0.15, op
 
 
 def closure_events(opening: torch.Tensor, thresholds: ClosureThresholds, min_frames: int = 2) -> torch.Tensor:
-    """Frame indices of closing events in an opening trajectory ``(T,)``: onsets of closed runs (with
-    hysteresis) of at least ``min_frames`` frames. Returns a sorted ``(E,)`` int64 tensor."""
+    """Frame indices of closing events in an opening trajectory ``(T,)``: start frames of closed runs that
+    are entered from the open state (with hysteresis, see the module docstring) and last at least
+    ``min_frames`` frames. Returns a sorted ``(E,)`` int64 tensor."""
     x = torch.as_tensor(opening, dtype=torch.float64).flatten()
     if not bool(torch.isfinite(x).all()):
         raise ValueError("opening: contains NaN or Inf")
     if min_frames < 1:
         raise ValueError(f"min_frames: must be >= 1, got {min_frames}")
     events = []
-    closed = False
-    start = 0
     values = x.tolist()
-    for t, v in enumerate(values + [float("inf")]):  # a sentinel closes a final run
+    if not values:
+        return torch.zeros(0, dtype=torch.int64)
+    closed = values[0] <= thresholds.close
+    counts = False  # whether the current closed run was entered from the open state
+    start = 0
+    for t, v in enumerate(values + [float("inf")]):  # a sentinel ends a final run
         if not closed and v <= thresholds.close:
-            closed, start = True, t
+            closed, counts, start = True, True, t
         elif closed and v > thresholds.open:
             closed = False
-            if t - start >= min_frames:
+            if counts and t - start >= min_frames:
                 events.append(start)
     return torch.tensor(events, dtype=torch.int64)
 
@@ -140,20 +175,59 @@ class ClosureScore:
         """``100 x recall``, as the seed reports it."""
         return 100.0 * self.recall
 
+    def __add__(self, other: "ClosureScore") -> "ClosureScore":
+        """Pooled counts of two scores at the same tolerance."""
+        if not isinstance(other, ClosureScore):
+            return NotImplemented
+        if other.tolerance != self.tolerance:
+            raise ValueError(f"cannot pool closure scores at tolerances {self.tolerance} and {other.tolerance}")
+        return ClosureScore(self.reference_events + other.reference_events,
+                            self.synthesised_events + other.synthesised_events,
+                            self.matched + other.matched, self.tolerance)
+
     def as_dict(self) -> dict:
         d = asdict(self)
         d.update(score=self.score, recall=self.recall, precision=self.precision, f1=self.f1)
         return d
 
 
-def closure_score(reference: torch.Tensor, synthesised: torch.Tensor, tolerance: int = 2, min_frames: int = 2,
-                  close_fraction: float = 0.15, open_fraction: float = 0.3) -> ClosureScore:
-    """Closure events of both opening trajectories ``(T,)`` with the reference's thresholds, matched within
-    ``±tolerance`` frames. The trajectories must share the frame rate (their lengths may differ)."""
-    th = closure_thresholds(reference, close_fraction, open_fraction)
-    ev_r = closure_events(reference, th, min_frames)
+def _closure_event_pair(reference, synthesised, min_frames, close_fraction, open_fraction, valid):
+    ref = torch.as_tensor(reference, dtype=torch.float64).flatten()
+    th = closure_thresholds(ref, close_fraction, open_fraction, valid)
+    ev_r = closure_events(ref, th, min_frames)
     ev_s = closure_events(synthesised, th, min_frames)
-    return ClosureScore(int(ev_r.numel()), int(ev_s.numel()), match_events(ev_r, ev_s, tolerance), tolerance)
+    if valid is not None:
+        ok = torch.as_tensor(valid, dtype=torch.bool).flatten()
+        ev_r = ev_r[ok[ev_r]]
+        inside = ev_s < ok.numel()
+        ev_s = ev_s[inside]
+        ev_s = ev_s[ok[ev_s]]
+    return th, ev_r, ev_s
+
+
+def closure_score(reference: torch.Tensor, synthesised: torch.Tensor, tolerance: int = 2, min_frames: int = 2,
+                  close_fraction: float = 0.15, open_fraction: float = 0.3, valid: torch.Tensor | None = None,
+                  ) -> ClosureScore:
+    """Closure events of both opening trajectories ``(T,)`` with the reference's thresholds, matched one-to-one
+    within ``±tolerance`` frames (see the module docstring). The trajectories must share the frame rate.
+    ``valid (T,)`` marks the reference's valid frames: thresholds use only those, and events starting on an
+    invalid frame (or past the reference's end) are dropped from both sides."""
+    return closure_scores(reference, synthesised, (tolerance,), min_frames, close_fraction, open_fraction,
+                          valid)[int(tolerance)]
+
+
+def closure_scores(reference: torch.Tensor, synthesised: torch.Tensor, tolerances=TOLERANCES, min_frames: int = 2,
+                   close_fraction: float = 0.15, open_fraction: float = 0.3, valid: torch.Tensor | None = None,
+                   ) -> dict:
+    """:func:`closure_score` at each of ``tolerances`` (events detected once): ``{tolerance: ClosureScore}``."""
+    _, ev_r, ev_s = _closure_event_pair(reference, synthesised, min_frames, close_fraction, open_fraction, valid)
+    out = {}
+    for tol in tolerances:
+        if int(tol) != tol:
+            raise ValueError(f"tolerance: must be a whole number of frames, got {tol}")
+        tol = int(tol)
+        out[tol] = ClosureScore(int(ev_r.numel()), int(ev_s.numel()), match_events(ev_r, ev_s, tol), tol)
+    return out
 
 
 def _pair(reference, synthesised):
@@ -251,3 +325,30 @@ def recognition_accuracy(reference: Sequence[str], recognised: Sequence[str], su
                     best[i][j + 1] = cand
     _, neg_hits, ins, dels, subs = best[n][m]
     return RecognitionScore(-neg_hits, dels, subs, ins)
+
+
+def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple:
+    """Wilson score interval ``(low, high)`` (fractions) for a binomial proportion ``p = k / n``:
+
+    ``centre = (p + z²/2n) / (1 + z²/n)``, ``half = z / (1 + z²/n) * sqrt(p (1 - p) / n + z² / 4n²)``,
+
+    with ``z`` the standard normal quantile at ``1 - (1 - confidence) / 2`` (1.959964 for 95 %).
+    The interval is ``[centre - half, centre + half]``; ``low = 0`` at ``k = 0`` and ``high = 1`` at ``k = n``.
+    ``(nan, nan)`` when ``n = 0``.
+    """
+    from statistics import NormalDist
+
+    k, n = int(successes), int(trials)
+    if n < 0 or k < 0 or k > n:
+        raise ValueError(f"need 0 <= successes <= trials, got {successes}, {trials}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence: must be in (0, 1), got {confidence}")
+    if n == 0:
+        return float("nan"), float("nan")
+    z = NormalDist().inv_cdf(1 - (1 - confidence) / 2)
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z / den * (p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5
+    # the bounds are exactly 0 at k = 0 and 1 at k = n (centre and half-width are equal there)
+    return (0.0 if k == 0 else max(0.0, centre - half)), (1.0 if k == n else min(1.0, centre + half))
