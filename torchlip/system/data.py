@@ -1,0 +1,201 @@
+"""Training data of the HMM system: streams per utterance, unit labels, contexts and batches.
+
+Streams (the seed's five, with F0 as three MSD streams as HTS models it)::
+
+    speech  (T, 39)    12 mel-cepstra + energy, Δ, Δ²                       Gaussian mixtures
+    lf0     (T, 1)     log F0            NaN where unvoiced                  MSD
+    dlf0    (T, 1)     Δ log F0          NaN where its window is unvoiced    MSD
+    ddlf0   (T, 1)     Δ² log F0                                             MSD
+    lips    (T, 3 D)   [static D | Δ D | Δ² D] of the configured motion features; all-NaN rows where the
+                       sensors dropped out (marginalised by the Gaussian pool)
+
+Units come from the utterance's phone labels through the configured inventory (silence phones become the
+silence unit, consecutive identical units merge into one segment), or from data-driven motion units fitted
+on the training lip trajectories. Contexts are triphones ``(L, C, R)`` with the silence unit at the edges.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import torch
+from torch import Tensor
+
+from torchlip.corpus.labels import Segment
+from torchlip.units import get_inventory, get_phone_set
+
+__all__ = ["STREAMS", "SPEECH_STREAMS", "Item", "stream_dims", "make_streams", "motion_columns", "corpus_phone_set",
+           "phone_units", "merge_segments", "contexts", "context_label", "make_batches", "unit_frames"]
+
+STREAMS = ("speech", "lf0", "dlf0", "ddlf0", "lips")
+SPEECH_STREAMS = ("speech", "lf0", "dlf0", "ddlf0")
+MSD_STREAMS = ("lf0", "dlf0", "ddlf0")
+
+
+def stream_dims(n_motion: int) -> Dict[str, int]:
+    return {"speech": 39, "lf0": 1, "dlf0": 1, "ddlf0": 1, "lips": 3 * n_motion}
+
+
+@dataclass
+class Item:
+    """One training utterance: ``features`` name → ``(T, D)``, units with frame spans."""
+
+    id: str
+    features: Dict[str, Tensor]
+    units: List[str] = field(default_factory=list)
+    spans: List[tuple] = field(default_factory=list)  # (first frame, end frame) per unit
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.features["speech"].shape[0])
+
+
+def motion_columns(lip_names: Sequence[str], motion: Sequence[str], source: str = "") -> List[int]:
+    """Columns of ``lips`` (``[static | Δ | Δ²]`` of ``D_all`` features) holding ``motion``'s statics + deltas."""
+    names = list(lip_names)
+    D_all = len(names) // 3
+    statics = names[:D_all]
+    cols = []
+    for m in motion:
+        if m not in statics:
+            raise ValueError(f"{source}: motion feature {m!r} not available; the corpus gives {statics}")
+    for k in range(3):
+        cols += [k * D_all + statics.index(m) for m in motion]
+    return cols
+
+
+def make_streams(speech: Tensor, lf0: Tensor, lf0_voiced: Tensor, lips: Optional[Tensor] = None,
+                 lips_valid: Optional[Tensor] = None) -> Dict[str, Tensor]:
+    """HMM streams from front-end features (see the module docstring); ``lips`` already column-selected."""
+    nan = torch.tensor(float("nan"))
+    out = {"speech": speech.float()}
+    for k, name in enumerate(MSD_STREAMS):
+        out[name] = torch.where(lf0_voiced[:, k : k + 1], lf0[:, k : k + 1].float(), nan)
+    if lips is not None:
+        x = lips.float()
+        if lips_valid is not None:
+            x = torch.where(lips_valid[:, None], x, nan)
+        out["lips"] = x
+    return out
+
+
+def corpus_phone_set(root, configured: str = "") -> str:
+    """The phone set of the labels: the config's, else the corpus's ``corpus.json`` ``phone_set``, else arpabet."""
+    if configured:
+        return configured
+    try:
+        meta = json.loads((Path(root) / "corpus.json").read_text())
+        return str(meta.get("phone_set", "arpabet"))
+    except (OSError, ValueError):
+        return "arpabet"
+
+
+def merge_segments(segments: Sequence[Segment]) -> List[Segment]:
+    """Join consecutive segments with the same label."""
+    out: List[Segment] = []
+    for s in segments:
+        if out and out[-1].label == s.label:
+            out[-1] = Segment(out[-1].start, s.end, s.label)
+        else:
+            out.append(Segment(s.start, s.end, s.label))
+    return out
+
+
+def phone_units(segments: Sequence[Segment], inventory: str, phone_set: str, silence: str = "sil",
+                source: str = "") -> List[Segment]:
+    """Phone segments → merged unit segments of ``inventory`` (unknown phones raise, naming ``source``)."""
+    from torchlip.units import UnknownPhoneError
+
+    inv = get_inventory(inventory, phone_set)
+    ps = get_phone_set(phone_set)
+    out = []
+    for s in segments:
+        try:
+            p = ps.lookup(s.label)
+        except UnknownPhoneError as e:
+            raise ValueError(f"{source}: label {s.label!r} at {s.start:.3f} s is not a phone of {ps.name} ({e})") from None
+        u = silence if (silence and p.is_silence) else inv.unit(p)
+        out.append(Segment(s.start, s.end, u))
+    return merge_segments(out)
+
+
+def unit_names(inventory: str, phone_set: str, silence: str = "sil", motion_units: int = 0) -> List[str]:
+    """The unit inventory of the system, silence unit last (when separate)."""
+    if inventory == "motion":
+        names = [f"mu{k}" for k in range(motion_units)]
+    else:
+        inv = get_inventory(inventory, phone_set)
+        names = list(inv.classes)
+        if silence:
+            ps = get_phone_set(phone_set)
+            used = {inv.unit(p) for p in ps if not p.is_silence}
+            names = [n for n in names if n in used]
+    if silence and silence not in names:
+        names.append(silence)
+    return names
+
+
+def unit_frames(segments: Sequence[Segment], n_frames: int, frame_shift: float) -> List[tuple]:
+    """Frame spans ``[a, b)`` of consecutive segments on the feature grid (frame t at ``t * shift``).
+
+    Boundaries are rounded to the nearest frame; the first span starts at 0 and the last ends at ``n_frames``.
+    """
+    spans = []
+    for i, s in enumerate(segments):
+        a = 0 if i == 0 else int(round(s.start / frame_shift))
+        b = n_frames if i == len(segments) - 1 else int(round(s.end / frame_shift))
+        spans.append((min(a, n_frames), min(max(b, a), n_frames)))
+    return spans
+
+
+def contexts(units: Sequence[str], boundary: str = "sil") -> List[tuple]:
+    """Triphone contexts ``(L, C, R)`` of a unit sequence; the utterance edges read as ``boundary``."""
+    u = list(units)
+    return [(u[i - 1] if i > 0 else boundary, c, u[i + 1] if i + 1 < len(u) else boundary) for i, c in enumerate(u)]
+
+
+def context_label(ctx: tuple) -> str:
+    return f"{ctx[0]}-{ctx[1]}+{ctx[2]}"
+
+
+def make_batches(items: Sequence[Item], unit_ids: Sequence[Sequence[int]], batch_frames: int,
+                 streams: Sequence[str] = STREAMS) -> List[dict]:
+    """Length-sorted batches of at most ``batch_frames`` padded frames: dicts with ``features``, ``units``,
+    ``lengths``, ``unit_lengths`` and ``index`` (positions in ``items``)."""
+    order = sorted(range(len(items)), key=lambda i: (items[i].n_frames, items[i].id))
+    batches, cur = [], []
+    for i in order:
+        T = items[i].n_frames
+        if cur and (len(cur) + 1) * T > batch_frames:
+            batches.append(cur)
+            cur = []
+        cur.append(i)
+    if cur:
+        batches.append(cur)
+    out = []
+    for idx in batches:
+        T = max(items[i].n_frames for i in idx)
+        L = max(len(unit_ids[i]) for i in idx)
+        feats = {}
+        for s in streams:
+            D = items[idx[0]].features[s].shape[1]
+            x = torch.zeros(len(idx), T, D)
+            for b, i in enumerate(idx):
+                f = items[i].features[s]
+                x[b, : f.shape[0]] = f
+            feats[s] = x
+        units = torch.zeros(len(idx), L, dtype=torch.long)
+        for b, i in enumerate(idx):
+            units[b, : len(unit_ids[i])] = torch.as_tensor(list(unit_ids[i]), dtype=torch.long)
+        out.append({
+            "features": feats,
+            "units": units,
+            "lengths": torch.tensor([items[i].n_frames for i in idx]),
+            "unit_lengths": torch.tensor([len(unit_ids[i]) for i in idx]),
+            "index": list(idx),
+        })
+    return out
