@@ -1,12 +1,7 @@
-"""Evaluate a trained torchlip model: lip-closure scores, RMSE, correlation (see README)."""
+"""Evaluate trained torchlip models: lip-closure scores, RMSE, correlation, unit recognition; compare
+reports; build and analyse the perceptual A/B test (see ``python evaluate.py --help``)."""
 
-import sys
-
-
-def main() -> int:
-    print("evaluate.py: evaluation is not yet available in this version of torchlip.", file=sys.stderr)
-    return 2
-
+from torchlip.evaluation.cli import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

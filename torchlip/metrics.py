@@ -54,6 +54,7 @@ __all__ = [
     "closure_thresholds",
     "closure_events",
     "match_events",
+    "matched_pairs",
     "ClosureScore",
     "closure_score",
     "closure_scores",
@@ -125,8 +126,9 @@ def closure_events(opening: torch.Tensor, thresholds: ClosureThresholds, min_fra
     return torch.tensor(events, dtype=torch.int64)
 
 
-def match_events(reference: torch.Tensor, synthesised: torch.Tensor, tolerance: int) -> int:
-    """Size of a maximum one-to-one matching between event times with ``|r - s| <= tolerance``.
+def matched_pairs(reference: torch.Tensor, synthesised: torch.Tensor, tolerance: int) -> list:
+    """A maximum one-to-one matching between event times with ``|r - s| <= tolerance``, as a list of
+    ``(reference time, synthesised time)`` pairs.
 
     For points on a line with a symmetric window, scanning both sorted lists and matching each reference
     event to the earliest unmatched synthesised event within reach is optimal (an exchange argument: any
@@ -136,17 +138,24 @@ def match_events(reference: torch.Tensor, synthesised: torch.Tensor, tolerance: 
     s = sorted(int(v) for v in torch.as_tensor(synthesised).flatten().tolist())
     if tolerance < 0:
         raise ValueError(f"tolerance: must be >= 0, got {tolerance}")
-    i = j = matched = 0
+    i = j = 0
+    pairs = []
     while i < len(r) and j < len(s):
         if s[j] < r[i] - tolerance:
             j += 1
         elif s[j] > r[i] + tolerance:
             i += 1
         else:
-            matched += 1
+            pairs.append((r[i], s[j]))
             i += 1
             j += 1
-    return matched
+    return pairs
+
+
+def match_events(reference: torch.Tensor, synthesised: torch.Tensor, tolerance: int) -> int:
+    """Size of a maximum one-to-one matching between event times with ``|r - s| <= tolerance``
+    (:func:`matched_pairs`)."""
+    return len(matched_pairs(reference, synthesised, tolerance))
 
 
 @dataclass(frozen=True)

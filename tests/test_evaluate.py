@@ -1,0 +1,339 @@
+"""evaluate.py: reports from (reference, synthesis) pairs, the --model path with a model that replays the
+recorded motion (exact scores known), --data, errors, --compare."""
+
+import csv
+import dataclasses
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torchlip.corpus import FeatureCache, FeatureConfig, open_corpus
+from torchlip.corpus.labels import Segment
+from torchlip.evaluation import EvaluationError, UtterancePair, align_pair, compare_reports, evaluate_pairs, write_report
+from torchlip.evaluation.cli import main
+from torchlip.metrics import closure_events, closure_thresholds
+from torchlip.synthesis import LipSynthesizer, Synthesis, register_kind
+
+REPO = Path(__file__).resolve().parents[1]
+TEST_IDS = ["vtl0130", "vtl0131", "vtl0140"]
+REPORT_KEYS = {"closure_score", "closure_precision", "closure_recall", "closure_f1", "rmse", "correlation",
+               "dynamic_range_ratio", "n_utterances", "closure_by_tolerance", "recognition", "model"}
+
+
+# --- a model that replays the recorded motion ----------------------------------------------------------------
+
+
+class ReplaySynthesizer(LipSynthesizer):
+    """Returns the reference lip features of the utterance whose audio it is given, delayed by
+    ``model.json``'s ``shift`` frames (edge-padded), with the reference units as its recognised units."""
+
+    kind = "test-replay"
+
+    @classmethod
+    def _load(cls, model_dir, meta, **kwargs):
+        self = cls()
+        self.shift = int(meta.get("shift", 0))
+        cfg = meta["features"]
+        fc = FeatureConfig(**{**cfg, "windows": tuple((l, r, tuple(c)) for l, r, c in cfg["windows"])})
+        cache = FeatureCache(meta["config"]["features"]["cache"], fc)
+        corpus = open_corpus(meta["corpus"]["root"])
+        self.by_audio = {}
+        for utt in corpus.select(meta["corpus"]["test_ids"] + meta.get("extra_ids", [])):
+            f = cache.get(utt)
+            D = len(f.lip_names) // 3
+            self.by_audio[utt.load_audio().waveform.shape[-1]] = (f.lips[:, :D].clone(), f.lip_names[:D], f.labels)
+        self.frame_rate = 1.0 / fc.frame_shift
+        return self
+
+    def _synth_batch(self, waveforms, sample_rate):
+        out = []
+        for w in waveforms:
+            traj, names, labels = self.by_audio[w.shape[-1]]
+            if self.shift:
+                traj = torch.cat([traj[:1].expand(self.shift, -1), traj[: -self.shift]])
+            units = [Segment(s.start, s.end, "sil" if s.label == "_" else "open") for s in labels or []]
+            out.append(Synthesis(traj, tuple(names), self.frame_rate, units))
+        return out
+
+
+register_kind("test-replay", "test_evaluate:ReplaySynthesizer")
+
+
+def make_model(path: Path, cache: Path, shift: int = 0, test_ids=TEST_IDS, inventory="2vis"):
+    fc = FeatureConfig()
+    features = dataclasses.asdict(fc)
+    features["windows"] = [[l, r, list(c)] for l, r, c in fc.windows]
+    path.mkdir(parents=True, exist_ok=True)
+    meta = {"format": "torchlip.model", "version": 1, "kind": "test-replay", "shift": shift,
+            "corpus": {"root": "demo", "layout": "", "test_glob": [], "test_ids": list(test_ids), "train_ids": []},
+            "features": features, "lip_names": ["opening", "protrusion"],
+            "config": {"units": {"inventory": inventory, "phone_set": "", "silence": "sil"},
+                       "features": {"cache": str(cache)}}}
+    (path / "model.json").write_text(json.dumps(meta))
+    return path
+
+
+@pytest.fixture(scope="session")
+def feature_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("evaluate-cache")
+
+
+@pytest.fixture(scope="session")
+def references(feature_cache):
+    corpus = open_corpus("demo")
+    cache = FeatureCache(feature_cache, FeatureConfig())
+    return {u: cache.get(corpus[u]) for u in TEST_IDS}
+
+
+# --- pure report computation -----------------------------------------------------------------------------
+
+
+def square(closures, T=100, closed=5.0, open_=15.0, width=6):
+    x = torch.full((T,), open_, dtype=torch.float64)
+    for c in closures:
+        x[c : c + width] = closed
+    return x
+
+
+def pair(uid, ref_closures, syn_closures, T=100, seed=0, **kw):
+    g = torch.Generator().manual_seed(seed)
+    ref = torch.stack([square(ref_closures, T), 10 + torch.randn(T, generator=g, dtype=torch.float64)], 1)
+    syn = torch.stack([square(syn_closures, T), 10 + torch.randn(T, generator=g, dtype=torch.float64)], 1)
+    return UtterancePair(uid, ref, syn, ("opening", "protrusion"), 100.0, **kw)
+
+
+def test_closure_counts_are_pooled_over_utterances():
+    a = pair("a", [10, 40, 70], [11, 43, 90])  # ±2: 1 of 3 matched; 3 synthesised
+    b = pair("b", [20], [21, 60], seed=1)  # ±2: 1 of 1; 2 synthesised
+    ev = evaluate_pairs([a, b], tolerance=2)
+    s = ev["summary"]
+    assert s["closure_counts"] == {"reference_closings": 4, "synthesised_closings": 5, "matched": 2}
+    assert s["closure_score"] == 50.0  # 100 * 2 / 4, not the mean of 33.3 and 100
+    assert s["closure_recall"] == 0.5 and s["closure_precision"] == pytest.approx(0.4)
+    assert s["closure_f1"] == pytest.approx(2 * 2 / 9)
+    by = s["closure_by_tolerance"]
+    assert sorted(map(int, by)) == list(range(9))
+    assert [by[str(t)]["matched"] for t in range(9)] == [0, 2, 2, 3, 3, 3, 3, 3, 3]
+    assert by["3"]["score"] == 75.0
+    rows = {r["utterance"]: r for r in ev["utterances"]}
+    assert (rows["a"]["matched"], rows["a"]["closure_score"]) == (1, pytest.approx(100 / 3))
+    assert (rows["b"]["matched"], rows["b"]["closure_score"]) == (1, 100.0)
+    # another tolerance: the main keys follow it
+    assert evaluate_pairs([a, b], tolerance=3)["summary"]["closure_score"] == 75.0
+
+
+def test_trajectory_measures_pool_all_valid_frames():
+    a = pair("a", [10, 40], [12, 40], seed=2)
+    valid = torch.ones(100, dtype=torch.bool)
+    valid[80:] = False
+    b = pair("b", [30], [31], seed=3, valid=valid)
+    s = evaluate_pairs([a, b])["summary"]
+    R = np.concatenate([a.reference.numpy(), b.reference[:80].numpy()])
+    S = np.concatenate([a.synthesised.numpy(), b.synthesised[:80].numpy()])
+    for k, n in enumerate(("opening", "protrusion")):
+        assert s["rmse"][n] == pytest.approx(np.sqrt(((R[:, k] - S[:, k]) ** 2).mean()))
+        assert s["correlation"][n] == pytest.approx(np.corrcoef(R[:, k], S[:, k])[0, 1])
+        assert s["dynamic_range_ratio"][n] == pytest.approx(S[:, k].std(ddof=1) / R[:, k].std(ddof=1))
+        per = [np.sqrt(((x.reference[: m, k] - x.synthesised[: m, k]) ** 2).mean().item()) for x, m in ((a, 100), (b, 80))]
+        assert s["per_utterance_mean"]["rmse"][n] == pytest.approx(np.mean(per))
+    assert (s["n_frames"], s["n_valid_frames"]) == (200, 180)
+
+
+def test_recognition_is_pooled_and_absent_without_units():
+    u = lambda *labels: [Segment(i * 0.1, (i + 1) * 0.1, l) for i, l in enumerate(labels)]
+    a = pair("a", [10], [10], reference_units=u("sil", "closed", "open"), recognised_units=u("sil", "open"))
+    b = pair("b", [10], [10], reference_units=u("open"), recognised_units=u("open", "closed"))
+    rec = evaluate_pairs([a, b])["summary"]["recognition"]
+    # a: H=2, D=1; b: H=1, I=1 -> N=4, %Corr = 75, %Acc = 50
+    assert (rec["hits"], rec["deletions"], rec["substitutions"], rec["insertions"], rec["n"]) == (3, 1, 0, 1, 4)
+    assert (rec["correct"], rec["accuracy"]) == (75.0, 50.0)
+    s = evaluate_pairs([pair("c", [10], [10])])["summary"]
+    assert s["recognition"] is None and s["recognition_unavailable"] == "the reference has no unit labels"
+
+
+def test_align_pair_truncates_one_frame_and_refuses_more():
+    ref = torch.arange(30.0).reshape(10, 3)
+    names = ("opening", "width", "protrusion")
+    p = align_pair("u", ref, names, torch.zeros(9, 2), ("protrusion", "opening"), 100.0)
+    assert p.names == ("protrusion", "opening") and p.n_frames == 9
+    assert torch.equal(p.reference, ref[:9, [2, 0]].double())
+    with pytest.raises(EvaluationError, match="u: the synthesis has 8 frames, the reference 10"):
+        align_pair("u", ref, names, torch.zeros(8, 2), ("protrusion", "opening"), 100.0)
+    with pytest.raises(EvaluationError, match="lip features"):
+        align_pair("u", ref, names, torch.zeros(10, 1), ("rounding",), 100.0)
+
+
+def test_write_report_files_and_keys(tmp_path):
+    pairs = [pair("a", [10, 40, 70], [11, 43, 90],
+                  reference_units=[Segment(0, 0.5, "closed"), Segment(0.5, 1.0, "open")],
+                  recognised_units=[Segment(0, 1.0, "open")]),
+             pair("b", [20], [21, 60], seed=1)]
+    ev = evaluate_pairs(pairs)
+    out = write_report(tmp_path / "rep", ev, pairs, {"name": "m", "kind": "hmm"}, "hand-made", n_figures=1)
+    files = sorted(p.name for p in out.iterdir())
+    assert files == ["closure_vs_tolerance.png", "report.json", "report.md", "utterance_a.png", "utterances.csv"]
+    report = json.loads((out / "report.json").read_text())
+    assert REPORT_KEYS <= set(report)
+    assert report["n_utterances"] == 2 and report["closure_score"] == 50.0
+    assert set(report["rmse"]) == {"opening", "protrusion"}
+    assert report["figures"] == ["closure_vs_tolerance.png", "utterance_a.png"]
+    rows = list(csv.DictReader((out / "utterances.csv").open()))
+    assert [r["utterance"] for r in rows] == ["a", "b"] and rows[1]["matched"] == "1"
+    assert rows[1]["units_corr"] == ""  # no units for b: an empty cell, not 'nan'
+    md = (out / "report.md").read_text()
+    assert "| 50.0 | 0.400 | 0.500 |" in md and "![utterance_a](utterance_a.png)" in md and "| ±8 |" in md
+    from PIL import Image
+
+    for f in ("closure_vs_tolerance.png", "utterance_a.png"):
+        with Image.open(out / f) as im:
+            assert im.format == "PNG" and im.size[0] >= 400
+            assert np.asarray(im.convert("L")).std() > 5  # something is drawn
+
+
+def test_a_failed_report_leaves_the_old_one(tmp_path, monkeypatch):
+    pairs = [pair("a", [10], [10])]
+    ev = evaluate_pairs(pairs)
+    out = write_report(tmp_path / "rep", ev, pairs)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    import torchlip.evaluation.figures as figures
+
+    def boom(*a, **k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(figures, "plot_utterance", boom)
+    with pytest.raises(RuntimeError, match="disk full"):
+        write_report(tmp_path / "rep", ev, pairs)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rep"]  # no temporary folder left behind
+
+
+# --- the --model path ------------------------------------------------------------------------------------
+
+
+def test_replayed_motion_scores_perfectly(tmp_path, feature_cache, references):
+    model = make_model(tmp_path / "replay", feature_cache)
+    out = tmp_path / "report"
+    assert main(["--model", str(model), "--out", str(out), "--no-progress"]) == 0
+    r = json.loads((out / "report.json").read_text())
+    assert r["n_utterances"] == 3 and r["model"]["name"] == "replay" and r["model"]["kind"] == "test-replay"
+    n_closings = 0
+    for f in references.values():
+        op = f.lips[:, 0].double()
+        n_closings += len(closure_events(op, closure_thresholds(op, valid=f.lips_valid)))
+    assert n_closings > 0
+    assert r["closure_counts"] == {"reference_closings": n_closings, "synthesised_closings": n_closings,
+                                   "matched": n_closings}
+    assert r["closure_score"] == 100.0 and r["closure_f1"] == 1.0
+    assert r["rmse"] == {"opening": 0.0, "protrusion": 0.0}
+    assert r["correlation"]["opening"] == pytest.approx(1.0) and r["dynamic_range_ratio"]["opening"] == pytest.approx(1.0)
+    # the replayed units: '_' -> sil, every other phone -> open; the 2vis reference maps bilabials to closed
+    rec = r["recognition"]
+    assert rec["n_utterances"] == 3 and 0 < rec["correct"] < 100
+    assert len(list(csv.DictReader((out / "utterances.csv").open()))) == 3
+    assert len([f for f in r["figures"] if f.startswith("utterance_")]) == 3
+
+
+def test_delayed_motion_scores_by_tolerance(tmp_path, feature_cache, references):
+    model = make_model(tmp_path / "late", feature_cache, shift=3)
+    out = tmp_path / "report"
+    assert main(["--model", str(model), "--out", str(out), "--tolerance", "4", "--figures", "0", "--no-progress"]) == 0
+    r = json.loads((out / "report.json").read_text())
+    R = M = 0
+    for f in references.values():
+        op = f.lips[:, 0].double()
+        ev = closure_events(op, closure_thresholds(op, valid=f.lips_valid)).tolist()
+        R += len(ev)
+        M += sum(e + 3 < len(op) for e in ev)
+    by = r["closure_by_tolerance"]
+    assert [by[str(t)]["matched"] for t in (0, 1, 2)] == [0, 0, 0]
+    assert [by[str(t)]["matched"] for t in (3, 4, 8)] == [M, M, M]
+    assert r["tolerance"] == 4 and r["closure_score"] == pytest.approx(100 * M / R)
+    assert r["rmse"]["opening"] > 0 and r["figures"] == ["closure_vs_tolerance.png"]
+
+
+def test_data_folder_and_default_report_dir(tmp_path, feature_cache, monkeypatch):
+    demo = open_corpus("demo").root
+    data = tmp_path / "mydata"
+    for sub, ext in (("audio", "wav"), ("motion", "npy"), ("labels", "lab")):
+        (data / sub).mkdir(parents=True)
+        for u in ("vtl0042", "vtl0043"):
+            shutil.copy(demo / sub / f"{u}.{ext}", data / sub)
+    shutil.copy(demo / "corpus.json", data)
+    model = make_model(tmp_path / "models" / "replay", feature_cache, test_ids=TEST_IDS)
+    meta = json.loads((model / "model.json").read_text())
+    meta["extra_ids"] = ["vtl0042", "vtl0043"]
+    (model / "model.json").write_text(json.dumps(meta))
+    monkeypatch.chdir(tmp_path)
+    assert main(["--model", str(model), "--data", str(data), "--no-progress", "--figures", "1"]) == 0
+    r = json.loads((tmp_path / "out/reports/replay/report.json").read_text())
+    assert r["n_utterances"] == 2 and r["closure_score"] == 100.0 and r["data"] == str(data)
+
+
+def test_errors_exit_2_and_write_nothing(tmp_path, feature_cache, capsys):
+    out = tmp_path / "report"
+    assert main(["--model", str(tmp_path / "nope"), "--out", str(out)]) == 2
+    assert "nope: no such model directory" in capsys.readouterr().err
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "model.json").write_text(json.dumps({"format": "something-else"}))
+    assert main(["--model", str(foreign), "--out", str(out)]) == 2
+    assert "not a torchlip model" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert main(["--model", str(tmp_path / "empty"), "--out", str(out)]) == 2
+    assert "no model.json" in capsys.readouterr().err
+    # a corpus folder without motion
+    model = make_model(tmp_path / "replay", feature_cache)
+    silent = tmp_path / "silent"
+    (silent / "audio").mkdir(parents=True)
+    shutil.copy(open_corpus("demo").root / "audio" / "vtl0130.wav", silent / "audio")
+    assert main(["--model", str(model), "--data", str(silent), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"{silent}: none of its 1 utterances has lip motion" in err
+    assert main(["--model", str(model), "--data", str(tmp_path / "nodata"), "--out", str(out)]) == 2
+    assert "nodata: no such data folder" in capsys.readouterr().err
+    # an unknown test utterance
+    bad = make_model(tmp_path / "bad", feature_cache, test_ids=["vtl9999"])
+    assert main(["--model", str(bad), "--out", str(out), "--no-progress"]) == 2
+    assert "vtl9999" in capsys.readouterr().err
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad", "empty", "foreign", "replay", "silent"]
+
+
+def test_subprocess_refuses_a_missing_model(tmp_path):
+    r = subprocess.run([sys.executable, str(REPO / "evaluate.py"), "--model", str(tmp_path / "none"),
+                        "--out", str(tmp_path / "rep")], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 2 and "evaluate.py: " in r.stderr and "no such model directory" in r.stderr
+    assert not (tmp_path / "rep").exists()
+
+
+# --- --compare -------------------------------------------------------------------------------------------
+
+
+def test_compare_side_by_side(tmp_path, capsys):
+    p1 = [pair("a", [10, 40], [10, 40])]
+    p2 = [pair("a", [10, 40], [11, 60])]
+    write_report(tmp_path / "good", evaluate_pairs(p1), p1, {"name": "good", "kind": "hmm", "inventory": "eVis"})
+    write_report(tmp_path / "bad", evaluate_pairs(p2), p2, {"name": "bad", "kind": "neural"})
+    assert main(["--compare", str(tmp_path / "good"), str(tmp_path / "bad"), "--out", str(tmp_path / "cmp.md")]) == 0
+    table = capsys.readouterr().out
+    assert (tmp_path / "cmp.md").read_text() == table
+    lines = table.splitlines()
+    assert lines[0] == "| measure | good | bad |"
+    rows = {l.split(" | ")[0].lstrip("| "): l for l in lines[2:]}
+    assert rows["closure score (%)"] == "| closure score (%) | 100.0 | 50.0 |"
+    assert rows["kind"] == "| kind | hmm | neural |"
+    assert rows["score at ±8 (%)"].endswith("| 100.0 | 50.0 |")
+    assert rows["%Corr"] == "| %Corr | – | – |"
+    assert "RMSE opening" in rows and "r protrusion" in rows
+    assert main(["--compare", str(tmp_path / "good"), str(tmp_path / "missing")]) == 2
+    assert "missing: no report.json" in capsys.readouterr().err
+    write_report(tmp_path / "again", evaluate_pairs(p2), p2, {"name": "good"})
+    head = compare_reports([str(tmp_path / "good"), str(tmp_path / "again")]).splitlines()[0]
+    assert head == f"| measure | good ({tmp_path / 'good'}) | good ({tmp_path / 'again'}) |"

@@ -1,0 +1,126 @@
+"""``python evaluate.py``: evaluate a model, compare reports, build and analyse the perceptual A/B test.
+
+    python evaluate.py --model MODEL_DIR [--data DIR] [--out REPORT_DIR] [--tolerance 2] [--figures 3]
+    python evaluate.py --compare REPORT_DIR... [--out FILE.md]
+    python evaluate.py --ab-kit OUT_DIR --models A B [--original] [--inputs 6] [--seed 0] [--fps 25] [--size 320x280]
+    python evaluate.py --ab-results answers.json... [--kit OUT_DIR] [--out results.json]
+
+``--model`` writes REPORT_DIR (default ``out/reports/<model dir name>``) as one directory: report.json,
+utterances.csv, report.md and PNG figures. Errors print ``evaluate.py: message`` and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from torchlip.evaluation.report import EvaluationError
+
+PROG = "evaluate.py"
+
+
+def _size(text: str):
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 320x280, got {text!r}") from None
+    return w, h
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    mode = p.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--model", help="trained model directory to evaluate on its test split")
+    mode.add_argument("--compare", nargs="+", metavar="REPORT_DIR", help="report directories to put side by side")
+    mode.add_argument("--ab-kit", metavar="OUT_DIR", help="write a perceptual A/B test kit into OUT_DIR")
+    mode.add_argument("--ab-results", nargs="+", metavar="ANSWERS", help="answers.json file(s) from the test page")
+    p.add_argument("--data", help="evaluate every utterance (with motion) of this corpus folder instead")
+    p.add_argument("--out", help="report directory (--model), markdown file (--compare), results JSON (--ab-results)")
+    p.add_argument("--tolerance", type=int, default=2, help="closure matching tolerance in frames (default %(default)s)")
+    p.add_argument("--figures", type=int, default=3, help="utterance figures in the report (default %(default)s)")
+    p.add_argument("--cache", help="feature cache folder (default: the model's features.cache)")
+    p.add_argument("--models", nargs="+", help="model directories of the A/B conditions")
+    p.add_argument("--original", action="store_true", help="add the recorded motion as a condition")
+    p.add_argument("--inputs", type=int, default=6, help="test utterances in the kit (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the input choice and trial order (default %(default)s)")
+    p.add_argument("--fps", type=float, default=25.0, help="video frame rate (default %(default)s)")
+    p.add_argument("--size", type=_size, default=(320, 280), help="video WIDTHxHEIGHT, multiples of 8 (default 320x280)")
+    p.add_argument("--kit", help="the kit directory (names the conditions, checks the answers belong to it)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def run_model(args) -> int:
+    from torchlip.evaluation.data import load_synthesizer, model_info, synthesise_pairs, test_corpus
+    from torchlip.evaluation.report import evaluate_pairs, write_report
+
+    if args.tolerance < 0:
+        raise EvaluationError(f"--tolerance must be >= 0, got {args.tolerance}")
+    model_dir = Path(args.model)
+    synth, meta = load_synthesizer(model_dir)
+    info = model_info(model_dir)
+    corpus = test_corpus(meta, args.data, model_dir)
+    pairs = list(synthesise_pairs(synth, meta, corpus, args.cache, progress=not args.no_progress))
+    evaluation = evaluate_pairs(pairs, args.tolerance)
+    out = Path(args.out) if args.out else Path("out/reports") / model_dir.resolve().name
+    data = str(args.data) if args.data else f"{corpus.root} ({len(corpus)} test utterances)"
+    write_report(out, evaluation, pairs, info, data, args.figures)
+    s = evaluation["summary"]
+    score = "–" if s["closure_score"] != s["closure_score"] else f"{s['closure_score']:.1f} %"
+    print(f"wrote {out}: {s['n_utterances']} utterances, closure score {score} at ±{s['tolerance']} frames")
+    return 0
+
+
+def run_compare(args) -> int:
+    from torchlip.evaluation.compare import compare_reports
+    from torchlip.io import atomic_write_text
+
+    table = compare_reports(args.compare)
+    sys.stdout.write(table)
+    if args.out:
+        atomic_write_text(args.out, table)
+    return 0
+
+
+def run_ab_kit(args) -> int:
+    from torchlip.evaluation.abkit import build_kit
+
+    if not args.models:
+        raise EvaluationError("--ab-kit needs --models MODEL_DIR... (one condition per model)")
+    if len(args.models) + args.original < 2:
+        raise EvaluationError("an A/B test needs two conditions: two --models, or one with --original")
+    kit = build_kit(args.ab_kit, args.models, args.original, args.inputs, args.seed, args.data, args.fps,
+                    args.size, progress=not args.no_progress)
+    print(f"wrote {args.ab_kit}: {len(kit['conditions'])} conditions, {len(kit['inputs'])} inputs, "
+          f"{len(kit['trials'])} trials; open {Path(args.ab_kit) / 'index.html'}")
+    return 0
+
+
+def run_ab_results(args) -> int:
+    from torchlip.evaluation.abkit import ab_results, read_answers, read_kit, results_markdown
+    from torchlip.evaluation.report import to_json
+    from torchlip.io import atomic_write_text
+
+    kit = read_kit(args.kit) if args.kit else None
+    res = ab_results([read_answers(a) for a in args.ab_results], kit)
+    sys.stdout.write(results_markdown(res))
+    if args.out:
+        atomic_write_text(args.out, json.dumps(to_json(res), indent=1, allow_nan=False) + "\n")
+    return 0
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.model:
+            return run_model(args)
+        if args.compare:
+            return run_compare(args)
+        if args.ab_kit:
+            return run_ab_kit(args)
+        return run_ab_results(args)
+    except EvaluationError as e:
+        print(f"{PROG}: {e}", file=sys.stderr)
+        return 2

@@ -1,0 +1,190 @@
+"""From a model directory to evaluation pairs: the test utterances, their reference features and units,
+and the model's synthesis of their audio.
+
+* Test set: ``model.json``'s ``corpus.test_ids`` in ``corpus.root`` (``"demo"``: the built-in corpus), or
+  every utterance with motion of another corpus folder (``data``).
+* Reference: the static lip features of :class:`torchlip.corpus.FeatureCache` with the model's feature
+  configuration (the synthesis runs the same front end, so frame ``t`` of both is the same time).
+* Reference units: the phone labels mapped with :func:`torchlip.units.to_units` (phone set: the config's
+  ``units.phone_set``, else the corpus's ``corpus.json`` ``phone_set``, else ARPAbet); silence phones
+  become ``units.silence`` when it is non-empty; consecutive identical units are merged. Recognised
+  units: the model's segments with triphone context stripped (``a-b+c`` → ``b``), merged the same way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Iterator, Optional
+
+from torchlip.corpus.labels import Segment
+from torchlip.evaluation.report import EvaluationError, UtterancePair, align_pair
+
+__all__ = ["model_info", "load_synthesizer", "feature_config", "test_corpus", "phone_set_of", "reference_units",
+           "recognised_units", "merge_units", "synthesise_pairs"]
+
+
+def _meta(model_dir) -> dict:
+    from torchlip.synthesis import read_model_json
+
+    try:
+        return read_model_json(model_dir)
+    except (FileNotFoundError, ValueError) as e:
+        raise EvaluationError(str(e)) from None
+
+
+def model_info(model_dir) -> dict:
+    """``{"dir", "name", "kind", "lip_names", "inventory", "corpus"}`` of a checked model directory."""
+    meta = _meta(model_dir)
+    cfg = meta.get("config") or {}
+    return {"dir": str(model_dir), "name": Path(model_dir).resolve().name, "kind": meta.get("kind"),
+            "lip_names": list(meta.get("lip_names") or []),
+            "inventory": (cfg.get("units") or {}).get("inventory"),
+            "corpus": (meta.get("corpus") or {}).get("root")}
+
+
+def load_synthesizer(model_dir):
+    """``(LipSynthesizer, meta)``; a missing or foreign directory raises :class:`EvaluationError`."""
+    from torchlip.synthesis import LipSynthesizer
+
+    meta = _meta(model_dir)
+    try:
+        return LipSynthesizer.load(model_dir), meta
+    except ImportError as e:
+        raise EvaluationError(f"{model_dir}: a {meta.get('kind')!r} model, which this torchlip cannot load ({e})") from None
+    except (FileNotFoundError, ValueError, KeyError) as e:
+        raise EvaluationError(f"{model_dir}: cannot load the model ({e})") from None
+
+
+def feature_config(meta: dict):
+    """The model's :class:`FeatureConfig` (``windows`` lists back to tuples)."""
+    from torchlip.corpus.cache import FeatureConfig
+
+    names = {f.name for f in dataclasses.fields(FeatureConfig)}
+    d = {k: v for k, v in (meta.get("features") or {}).items() if k in names}
+    if "windows" in d:
+        d["windows"] = tuple((int(l), int(r), tuple(float(c) for c in cs)) for l, r, cs in d["windows"])
+    return FeatureConfig(**d)
+
+
+def test_corpus(meta: dict, data: Optional[str] = None, model_dir=None):
+    """The utterances to evaluate (see the module docstring)."""
+    from torchlip.corpus import Corpus, CorpusError, open_corpus
+
+    where = data if data is not None else f"{model_dir}/model.json corpus.root"
+    c = meta.get("corpus") or {}
+    try:
+        if data is not None:
+            if not Path(data).is_dir():
+                raise EvaluationError(f"{data}: no such data folder")
+            corpus = open_corpus(data)
+        else:
+            if not c.get("root"):
+                raise EvaluationError(f"{model_dir}: model.json names no corpus; pass --data DIR")
+            corpus = open_corpus(c["root"], c.get("layout") or None)
+    except CorpusError as e:
+        raise EvaluationError(f"{where}: {e}") from None
+    if data is None:
+        ids = list(c.get("test_ids") or [])
+        if not ids:
+            raise EvaluationError(f"{model_dir}: model.json lists no test utterances (corpus.test_ids); pass --data DIR")
+        missing = [i for i in ids if i not in corpus.ids]
+        if missing:
+            raise EvaluationError(f"{where}: test utterances {missing[:5]} are not in the corpus {corpus.root}")
+        corpus = Corpus(corpus.name, corpus.root, [corpus[i] for i in ids], corpus.layout)
+    with_motion = [u for u in corpus if u.has_motion]
+    if not with_motion:
+        raise EvaluationError(f"{where}: none of its {len(corpus)} utterances has lip motion; the evaluation "
+                              "compares the synthesis with recorded motion")
+    if len(with_motion) < len(corpus):
+        print(f"evaluate.py: {len(corpus) - len(with_motion)} of {len(corpus)} utterances in {where} have no "
+              "lip motion and are left out", file=sys.stderr)
+    return Corpus(corpus.name, corpus.root, with_motion, corpus.layout)
+
+
+def phone_set_of(meta: dict, corpus) -> str:
+    units = (meta.get("config") or {}).get("units") or {}
+    if units.get("phone_set"):
+        return units["phone_set"]
+    f = Path(corpus.root) / "corpus.json"
+    if f.is_file():
+        try:
+            ps = json.loads(f.read_text()).get("phone_set")
+        except (UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+            ps = None
+        if ps:
+            return ps
+    return "arpabet"
+
+
+def merge_units(segments) -> list:
+    """Consecutive segments with one label merged into one (start of the first, end of the last)."""
+    out = []
+    for s in segments:
+        if out and out[-1].label == s.label:
+            out[-1] = Segment(out[-1].start, s.end, s.label)
+        else:
+            out.append(Segment(float(s.start), float(s.end), str(s.label)))
+    return out
+
+
+def reference_units(labels, inventory: str, phone_set: str, silence: str = "sil") -> list:
+    """Phone segments → merged unit segments (see the module docstring)."""
+    from torchlip.units import get_phone_set, to_units
+
+    ps = get_phone_set(phone_set)
+    out = []
+    for seg in labels:
+        if silence and ps.lookup(seg.label).is_silence:
+            unit = silence
+        else:
+            unit = to_units([seg.label], inventory, phone_set)[0]
+        out.append(Segment(seg.start, seg.end, unit))
+    return merge_units(out)
+
+
+def recognised_units(segments) -> list:
+    from torchlip.units import parse_triphone
+
+    return merge_units([Segment(s.start, s.end, parse_triphone(s.label)[1]) for s in segments])
+
+
+def synthesise_pairs(synth, meta: dict, corpus, cache_dir=None, progress: bool = True) -> Iterator[UtterancePair]:
+    """:class:`UtterancePair` for every utterance of ``corpus`` (a tqdm bar on stderr when ``progress``)."""
+    from tqdm import tqdm
+
+    from torchlip.corpus import FeatureCache
+    from torchlip.units import UnknownPhoneError
+
+    cfg = meta.get("config") or {}
+    units_cfg = cfg.get("units") or {}
+    inventory = units_cfg.get("inventory")
+    silence = units_cfg.get("silence", "sil")
+    fc = feature_config(meta)
+    cache = FeatureCache(cache_dir or (cfg.get("features") or {}).get("cache") or "out/cache", fc)
+    phone_set = phone_set_of(meta, corpus)
+    frame_rate = 1.0 / fc.frame_shift
+    warned = False
+    for utt in tqdm(corpus, desc="evaluate", unit="utt", disable=not progress, file=sys.stderr):
+        feats = cache.get(utt)
+        if feats.lips is None:
+            raise EvaluationError(f"{utt.id}: no lip features")
+        D = len(feats.lip_names) // 3
+        audio = utt.load_audio()
+        out = synth.synth(audio.waveform, audio.sample_rate)
+        if abs(float(out.frame_rate) - frame_rate) > 1e-6 * frame_rate:
+            raise EvaluationError(f"{utt.id}: the model synthesises at {out.frame_rate} frames/s, the features are at "
+                                  f"{frame_rate:g}")
+        ref_units = None
+        if feats.labels and inventory and inventory != "motion":
+            try:
+                ref_units = reference_units(feats.labels, inventory, phone_set, silence)
+            except (UnknownPhoneError, KeyError, ValueError) as e:
+                if not warned:
+                    print(f"evaluate.py: {utt.id}: no reference units ({e}); %Corr/%Acc left out", file=sys.stderr)
+                    warned = True
+        rec_units = recognised_units(out.units) if out.units else None
+        yield align_pair(utt.id, feats.lips[:, :D], feats.lip_names[:D], out.trajectory.detach().cpu(),
+                         out.lip_names, frame_rate, feats.lips_valid, ref_units, rec_units)
