@@ -337,3 +337,63 @@ def test_compare_side_by_side(tmp_path, capsys):
     write_report(tmp_path / "again", evaluate_pairs(p2), p2, {"name": "good"})
     head = compare_reports([str(tmp_path / "good"), str(tmp_path / "again")]).splitlines()[0]
     assert head == f"| measure | good ({tmp_path / 'good'}) | good ({tmp_path / 'again'}) |"
+
+
+# --- end to end: a real (tiny) HMM system trained by train.py, evaluated by evaluate.py ---------------------
+
+TINY_HMM = """
+[corpus]
+root = "demo"
+test_glob = ["vtl014[01]"]
+max_utterances = 8
+[features]
+cache = "{cache}"
+[training]
+init_iterations = 1
+embedded_iterations = 1
+tied_iterations = 1
+mixup_iterations = 1
+[model]
+mixtures = {{ speech = 1, lf0 = 1, lips = 1 }}
+recognition_mixtures = {{ speech = 1, lf0 = 1 }}
+"""
+
+
+@pytest.fixture(scope="session")
+def hmm_model(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("hmm")
+    toml = tmp / "tiny.toml"
+    toml.write_text(TINY_HMM.format(cache=tmp / "cache"))
+    r = subprocess.run([sys.executable, str(REPO / "train.py"), "--config", str(toml), "--out", str(tmp / "tiny-hmm"),
+                        "--quiet", "--no-eval"], capture_output=True, text=True, cwd=tmp, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return tmp / "tiny-hmm"
+
+
+def test_end_to_end_hmm_model(hmm_model, tmp_path):
+    out = tmp_path / "report"
+    r = subprocess.run([sys.executable, str(REPO / "evaluate.py"), "--model", str(hmm_model), "--out", str(out),
+                        "--figures", "2"], capture_output=True, text=True, cwd=tmp_path, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "evaluate: 100%" in r.stderr  # the progress bar
+    assert f"wrote {out}: 2 utterances" in r.stdout
+    assert sorted(p.name for p in out.iterdir()) == ["closure_vs_tolerance.png", "report.json", "report.md",
+                                                     "utterance_vtl0140.png", "utterance_vtl0141.png",
+                                                     "utterances.csv"]
+    rep = json.loads((out / "report.json").read_text())
+    assert REPORT_KEYS <= set(rep)
+    assert rep["n_utterances"] == 2 and rep["model"]["kind"] == "hmm" and rep["model"]["name"] == "tiny-hmm"
+    assert set(rep["rmse"]) == set(rep["correlation"]) == set(rep["dynamic_range_ratio"]) == {"opening", "protrusion"}
+    assert all(v > 0 for v in rep["rmse"].values())
+    assert rep["closure_counts"]["reference_closings"] > 0
+    assert 0 <= rep["closure_score"] <= 100 and {"1", "2", "4", "8"} <= set(rep["closure_by_tolerance"])
+    scores = [rep["closure_by_tolerance"][str(t)]["score"] for t in range(9)]
+    assert scores == sorted(scores)  # a wider window never matches fewer closings
+    rec = rep["recognition"]  # the HMM system recognises units; the demo has phone labels
+    assert rec["n_utterances"] == 2 and rec["n"] > 0 and rec["correct"] >= rec["accuracy"]
+    rows = list(csv.DictReader((out / "utterances.csv").open()))
+    assert [r["utterance"] for r in rows] == ["vtl0140", "vtl0141"]
+    assert sum(int(r["reference_closings"]) for r in rows) == rep["closure_counts"]["reference_closings"]
+    cmp = subprocess.run([sys.executable, str(REPO / "evaluate.py"), "--compare", str(out)], capture_output=True,
+                         text=True, cwd=tmp_path, timeout=300)
+    assert cmp.returncode == 0 and "| kind | hmm |" in cmp.stdout
