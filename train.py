@@ -60,7 +60,7 @@ def held_out_score(model_dir: Path, log=print) -> dict | None:
     f["windows"] = tuple((l, r, tuple(c)) for l, r, c in f["windows"])
     cache = FeatureCache(meta["config"]["features"]["cache"], FeatureConfig(**f))
     name = meta["lip_names"][0]
-    refs, syns = [], []
+    refs, syns, scores = [], [], []
     t0 = time.perf_counter()
     audio_s = 0.0
     for uid in ids:
@@ -75,9 +75,12 @@ def held_out_score(model_dir: Path, log=print) -> dict | None:
         ref = feats.lips[:, col]
         n = min(len(ref), out.n_frames)
         ok = feats.lips_valid[:n]
+        scores.append(metrics.closure_score(ref[:n], out.trajectory[:n, 0], valid=ok))
         refs.append(ref[:n][ok])
         syns.append(out.trajectory[:n, 0][ok])
-    score = metrics.closure_score(torch.cat(refs), torch.cat(syns)) if refs else None
+    score = None
+    for s in scores:
+        score = s if score is None else score + s
     r = float(metrics.correlation(torch.cat(refs), torch.cat(syns))) if refs else float("nan")
     res = {"utterances": len(refs), "closure": score.as_dict() if score else None, "correlation": r,
            "synthesis_rtf": (time.perf_counter() - t0) / max(audio_s, 1e-9)}
@@ -125,7 +128,7 @@ def main(argv=None) -> int:
         else:
             c = res["closure"]
             print(f"held-out ({res['utterances']} utterances): closure score {c['score']:.1f} "
-                  f"(precision {c['precision']:.1f}, F1 {c['f1']:.1f}), opening r = {res['correlation']:.3f}, "
+                  f"(precision {100 * c['precision']:.1f}, F1 {100 * c['f1']:.1f}), opening r = {res['correlation']:.3f}, "
                   f"synthesis RTF {res['synthesis_rtf']:.4f}")
     return 0
 

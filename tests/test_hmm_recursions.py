@@ -279,3 +279,34 @@ def test_log_partition_gradients(banded):
         torch.testing.assert_close(a, b)
     assert torch.autograd.gradcheck(lambda e, a, i, f: log_partition(e, a, i, lengths, log_final=f, banded=banded),
                                     (em, A, init, final))
+
+
+@pytest.mark.parametrize("banded", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_viterbi_compiled_equals_tensor_recursion(banded, dtype):
+    from torchlip.functional import viterbi
+
+    g = torch.Generator().manual_seed(7)
+    B, T, S, K = 4, 40, 9, 3
+    em = torch.randn(B, T, S, generator=g, dtype=dtype) * 3
+    if banded:
+        A = torch.log_softmax(torch.randn(B, S, K, generator=g, dtype=dtype), -1)
+        A[:, -1, 1:] = float("-inf")
+        A[:, -2, 2:] = float("-inf")
+    else:
+        A = torch.log_softmax(torch.randn(B, S, S, generator=g, dtype=dtype), -1)
+    init = torch.full((S,), float("-inf"), dtype=dtype)
+    init[:2] = -0.7
+    final = torch.full((S,), float("-inf"), dtype=dtype)
+    final[-1] = 0.0
+    lengths = torch.tensor([40, 31, 1, 17])
+    a = viterbi(em, A, init, lengths, log_final=final, banded=banded, engine="compiled")
+    b = viterbi(em, A, init, lengths, log_final=final, banded=banded, engine="tensor")
+    assert torch.equal(a.paths, b.paths)
+    ok = torch.isfinite(b.best_log_likelihood)
+    assert torch.equal(ok, torch.isfinite(a.best_log_likelihood))
+    tol = 1e-4 if dtype == torch.float32 else 1e-10
+    assert torch.allclose(a.best_log_likelihood[ok], b.best_log_likelihood[ok], rtol=tol, atol=tol)
+    assert a.paths.dtype == torch.long and bool((a.paths[2, 1:] == -1).all())
+    with pytest.raises(ValueError, match="engine"):
+        viterbi(em, A, init, lengths, log_final=final, banded=banded, engine="fast")

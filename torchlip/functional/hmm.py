@@ -587,16 +587,26 @@ def viterbi(
     *,
     log_final: Optional[Tensor] = None,
     banded: bool = False,
+    engine: Optional[str] = None,
 ) -> Viterbi:
     """Most likely state sequence: the forward recursion in the ``(max, +)`` semiring plus backtracking.
 
     Shapes as :func:`forward_backward`. Returns :class:`Viterbi` ``(best_log_likelihood (B,), paths (B, T))``
     with ``best = max_q log p(O, q)``; ``paths`` is long, ``-1`` on padding frames and for sequences with no
     path (``best = -inf``). Ties go to the lowest-numbered predecessor.
+
+    ``engine``: ``None`` (compiled recursion on CPU tensors, tensor ops elsewhere), ``"compiled"`` or
+    ``"tensor"``; both give the same paths.
     """
+    if engine not in (None, "compiled", "tensor"):
+        raise ValueError(f"engine: expected None, 'compiled' or 'tensor', got {engine!r}")
     chain = _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
     T, B, S = chain.emissions.shape
     W, pad = _forward_weights(chain)
+    if engine == "compiled" and chain.emissions.device.type != "cpu":
+        raise ValueError("engine: 'compiled' runs on CPU tensors only")
+    if engine == "compiled" or (engine is None and chain.emissions.device.type == "cpu"):
+        return _viterbi_compiled(chain, W.detach(), pad)
     with torch.no_grad():
         with _flush_subnormals():
             delta, _, arg, shift = _scan(chain.emissions, chain.initial, W.detach(), pad, use_max=True)
@@ -617,6 +627,27 @@ def viterbi(
                 prev = src[t - 1].gather(1, cur[:, None])[:, 0]
                 cur = torch.where(active, prev, cur)
     return Viterbi(best, paths)
+
+
+def _viterbi_compiled(chain: _Chain, W: Tensor, pad) -> Viterbi:
+    """The CPU path of :func:`viterbi`: the same recursion, compiled (see ``_viterbi_kernel``)."""
+    import numpy as np
+
+    from torchlip.functional._viterbi_kernel import viterbi_paths
+
+    T, B, S = chain.emissions.shape
+    f64 = torch.float64
+    em = chain.emissions.detach().to(f64).contiguous().numpy()
+    init = chain.initial.detach().to(f64).contiguous().numpy()
+    final = chain.final.detach().to(f64).contiguous().numpy()
+    Wn = W.to(f64).contiguous().numpy()
+    lengths = chain.lengths.to(torch.int64).contiguous().numpy()
+    paths = np.full((B, T), -1, dtype=np.int64)
+    best = np.empty(B, dtype=np.float64)
+    left = 0 if pad is None else int(pad[0])
+    viterbi_paths(em, init, Wn, final, lengths, left, pad is not None, paths, best)
+    best_t = torch.from_numpy(best).to(chain.emissions.dtype) + chain.offset
+    return Viterbi(best_t, torch.from_numpy(paths))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -75,11 +75,16 @@ class HMMSystem:
 
     def tree_leaves(self, ctxs: Sequence[tuple]) -> Dict[str, Tensor]:
         """``stream -> (C, E)`` pool ids of the tied states of each context (through the trees)."""
-        out = {}
-        for s, trees in self.trees.items():
-            offsets = self.meta["pool_offsets"][s]
-            out[s] = torch.stack([t.leaves(ctxs) + off for t, off in zip(trees, offsets)], 1)
-        return out
+        cache = self.__dict__.setdefault("_leaf_cache", {})
+        todo = sorted({tuple(c) for c in ctxs if tuple(c) not in cache})
+        if todo:  # trees are walked once per distinct context, then remembered
+            walked = {}
+            for s, trees in self.trees.items():
+                offsets = self.meta["pool_offsets"][s]
+                walked[s] = torch.stack([t.leaves(todo) + off for t, off in zip(trees, offsets)], 1)
+            for i, c in enumerate(todo):
+                cache[c] = {s: v[i] for s, v in walked.items()}
+        return {s: torch.stack([cache[tuple(c)][s] for c in ctxs]) for s in self.trees}
 
     def cd_model(self, ctxs: Sequence[tuple]) -> MultiStreamHMM:
         """A :class:`MultiStreamHMM` with one unit per context ``(L, C, R)`` (order kept), sharing the tied pools."""
