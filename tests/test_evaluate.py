@@ -397,3 +397,19 @@ def test_end_to_end_hmm_model(hmm_model, tmp_path):
     cmp = subprocess.run([sys.executable, str(REPO / "evaluate.py"), "--compare", str(out)], capture_output=True,
                          text=True, cwd=tmp_path, timeout=300)
     assert cmp.returncode == 0 and "| kind | hmm |" in cmp.stdout
+
+
+def test_reference_units_follow_the_system_mapping():
+    from torchlip.evaluation.data import recognised_units, reference_units
+    from torchlip.system.data import phone_units
+
+    labels = open_corpus("demo")["vtl0131"].load_labels()
+    for inv in ("eVis", "2vis", "phone"):
+        ours = reference_units(labels, inv, "sampa-de", "sil")
+        assert ours == phone_units(labels, inv, "sampa-de", "sil")
+        assert all(a.label != b.label and a.end == b.start for a, b in zip(ours, ours[1:]))  # merged, contiguous
+    assert reference_units(labels, "2vis", "sampa-de", "sil")[0].label == "sil"
+    assert reference_units(labels, "2vis", "sampa-de", "")[0].label == "closed"  # the inventory's own silence
+    segs = [Segment(0, 0.1, "sil"), Segment(0.1, 0.2, "sil-C_bilabial+V_open"), Segment(0.2, 0.3, "C_bilabial"),
+            Segment(0.3, 0.4, "V_open")]
+    assert recognised_units(segs) == [Segment(0, 0.1, "sil"), Segment(0.1, 0.3, "C_bilabial"), Segment(0.3, 0.4, "V_open")]

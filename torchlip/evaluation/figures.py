@@ -27,10 +27,12 @@ def _save(fig, path):
     fig.savefig(str(path), format="png")
 
 
-def _segments(ax, units, y, colour):
+def _segments(ax, units, y, colour, duration):
     for seg in units or ():
         ax.add_patch(_rect(seg.start, y, seg.end - seg.start, colour))
-        ax.text((seg.start + seg.end) / 2, y + 0.4, seg.label, ha="center", va="center", fontsize=6, clip_on=True)
+        if (seg.end - seg.start) >= 0.0065 * len(seg.label) * duration:  # label only where it fits
+            ax.text((seg.start + seg.end) / 2, y + 0.4, seg.label, ha="center", va="center", fontsize=6,
+                    clip_on=True)
 
 
 def _rect(x, y, w, colour):
@@ -78,8 +80,9 @@ def plot_utterance(path, pair, detail: dict, tolerance: int) -> None:
                  f"{len(ev_s)} synthesised", fontsize=9)
     ax.legend(fontsize=7, loc="upper right")
     if ux is not None:
-        _segments(ux, pair.reference_units, 1.0, "C0")
-        _segments(ux, pair.recognised_units, 0.0, "C1")
+        duration = max(t[-1], 1e-3)
+        _segments(ux, pair.reference_units, 1.0, "C0", duration)
+        _segments(ux, pair.recognised_units, 0.0, "C1", duration)
         ux.set_ylim(0, 1.8)
         ux.set_yticks([0.4, 1.4])
         ux.set_yticklabels(["recognised", "reference"], fontsize=7)
