@@ -367,7 +367,7 @@ def _check_positions(positions) -> Tuple[str, ...]:
 
 
 def _check_context(context, length: int, name: str) -> Tuple[str, ...]:
-    if isinstance(context, str) or not isinstance(context, Sequence):
+    if not isinstance(context, (tuple, list)) and (isinstance(context, str) or not isinstance(context, Sequence)):
         raise ValueError(f"{name}: expected a tuple of {length} unit names, got {context!r}")
     context = tuple(context)
     if len(context) != length or not all(isinstance(u, str) for u in context):
@@ -420,18 +420,15 @@ def question_membership(questions: Sequence[Question], contexts: Sequence[Sequen
     return enc.answers.gather(1, codes[:, enc.pos].T)  # (Q, N)
 
 
-def _gains(m: Tensor, members: Tensor, dim: int, msd: bool, floor: Tensor, min_occupancy: float) -> Tensor:
+def _gains(yes: Tensor, node: Tensor, dim: int, msd: bool, floor: Tensor, min_occupancy: float) -> Tensor:
     """Gains of every question at ``B`` nodes at once.
 
-    ``m (B, n, C)``: rows ``[1, occupancy, first, second, space]`` of each node's states (zero rows pad a
-    node with fewer states); ``members (B, n, Q)`` float64 answers. Returns ``gains (B, Q)`` float64,
-    ``-inf`` where a child has no state or an occupancy under ``min_occupancy``::
+    ``yes (B, Q, C)``: summed rows ``[1, occupancy, first, second, space]`` of the states answering "yes",
+    ``node (B, C)``: of all the node's states. Returns ``gains (B, Q)`` float64, ``-inf`` where a child has
+    no state or an occupancy under ``min_occupancy``::
 
-        yes[b] = members[b]^T m[b]   (Q, C)      no[b] = sum_n m[b, n] - yes[b]
-        gain[b, q] = L(yes[b, q]) + L(no[b, q]) - L(sum_n m[b, n])
+        gain[b, q] = L(yes[b, q]) + L(node[b] - yes[b, q]) - L(node[b])
     """
-    node = m.sum(1)  # (B, C)
-    yes = members.transpose(1, 2) @ m  # (B, Q, C)
     occ_col = slice(1, 2) if not msd else slice(2 + 2 * dim, 4 + 2 * dim)
     yes_occ = yes[..., occ_col].sum(-1)  # (B, Q)
     no_occ = node[:, None, occ_col].sum(-1) - yes_occ
@@ -451,15 +448,21 @@ def _gains(m: Tensor, members: Tensor, dim: int, msd: bool, floor: Tensor, min_o
 _BATCH_ELEMENTS = 1 << 22
 
 
-def _best_questions(groups: Sequence[Tensor], rows: Tensor, members: Tensor, dim: int, msd: bool, floor: Tensor,
-                    min_occupancy: float) -> Tuple[Tensor, Tensor]:
+def _best_questions(groups: Sequence[Tensor], rows: Tensor, members: Tensor, keys: Tensor, answers: Tensor,
+                    dim: int, msd: bool, floor: Tensor, min_occupancy: float) -> Tuple[Tensor, Tensor]:
     """Best question and its gain for each group of state indices: ``(G,)`` float64 gains, ``(G,)`` long.
 
-    ``rows (N + 1, C)``, ``members (N + 1, Q)``: the last row is zero (padding). Groups are batched by
-    size (padded to the next power of two) in chunks of at most ``_BATCH_ELEMENTS`` yes-side sums.
+    ``rows (N + 1, C)``, ``members (N + 1, Q)``: the last row is zero (padding); ``keys (N, P)``: the
+    (position, unit) slot ``p (V + 1) + unit`` of each state's units, ``answers (Q, P (V + 1))`` float64
+    the answer of each question for each slot. Groups are batched by size (padded to the next power of
+    two) in chunks of at most ``_BATCH_ELEMENTS`` yes-side sums, which are, for ``n`` states::
+
+        n <= P (V + 1):  yes[b] = members[b]^T rows[b]                       (Q, n) @ (n, C)
+        otherwise:       yes[b] = answers @ U[b],  U[b, slot] = sum of the rows whose unit is in slot
     """
     pad = rows.shape[0] - 1
     q, c = members.shape[1], rows.shape[1]
+    slots = answers.shape[1]
     best_gain = torch.full((len(groups),), -math.inf, dtype=torch.float64)
     best_q = torch.zeros(len(groups), dtype=torch.long)
     sizes = torch.tensor([g.numel() for g in groups], dtype=torch.long)
@@ -471,15 +474,28 @@ def _best_questions(groups: Sequence[Tensor], rows: Tensor, members: Tensor, dim
         chunk = max(1, _BATCH_ELEMENTS // max(q * c, w * q))
         for s in range(0, len(which), chunk):
             part = which[s:s + chunk]
+            flat = torch.cat([groups[i] for i in part])
             lengths = sizes[part]
             row = torch.repeat_interleave(torch.arange(len(part)), lengths)
-            col = torch.arange(row.numel()) - torch.repeat_interleave(lengths.cumsum(0) - lengths, lengths)
-            idx = torch.full((len(part), w), pad, dtype=torch.long)
-            idx[row, col] = torch.cat([groups[i] for i in part])
-            g = _gains(rows[idx], members[idx], dim, msd, floor, min_occupancy)  # (B, Q)
+            if w > slots:
+                r = rows[flat]  # (K, C)
+                base = row * slots
+                k = keys[flat]  # (K, P)
+                u = torch.zeros(len(part) * slots, c, dtype=torch.float64)
+                for j in range(k.shape[1]):
+                    u.index_add_(0, base + k[:, j], r)
+                node = torch.zeros(len(part), c, dtype=torch.float64).index_add_(0, row, r)
+                yes = answers @ u.view(len(part), slots, c)  # (B, Q, C)
+            else:
+                col = torch.arange(row.numel()) - torch.repeat_interleave(lengths.cumsum(0) - lengths, lengths)
+                idx = torch.full((len(part), w), pad, dtype=torch.long)
+                idx[row, col] = flat
+                m = rows[idx]  # (B, w, C)
+                node = m.sum(1)
+                yes = members[idx].transpose(1, 2) @ m  # (B, Q, C)
+            g = _gains(yes, node, dim, msd, floor, min_occupancy)  # (B, Q)
             qb = g.argmax(1)  # the first of equal maxima
-            gb = g.gather(1, qb[:, None])[:, 0]
-            best_gain[part] = gb
+            best_gain[part] = g.gather(1, qb[:, None])[:, 0]
             best_q[part] = qb
     return best_gain, best_q
 
@@ -503,7 +519,8 @@ def split_gains(stats: ClusterStats, membership: Tensor, states: Optional[Tensor
         if states.dim() != 1 or states.numel() == 0:
             raise ValueError("states: expected a non-empty (n,) index tensor")
         m, members = m[states], members[states]
-    return _gains(m[None], members[None], stats.dim, stats.space is not None, floor, float(min_occupancy))[0]
+    return _gains((members.T @ m)[None], m.sum(0)[None], stats.dim, stats.space is not None, floor,
+                  float(min_occupancy))[0]
 
 
 def _check_stats(stats) -> None:
@@ -747,7 +764,8 @@ def build_tree(
     * ``criterion="threshold"``: ``dL > threshold`` (HHEd ``TB``).
 
     The yes-side statistics of all ``Q`` questions at a node of ``n`` states are one ``(Q, n) @ (n, 2 D + 2)``
-    float64 product; the nodes of a round are batched by size (:func:`torch.bmm`).
+    float64 product, or for large nodes the product of the ``(Q, P (V + 1))`` answers with the statistics
+    summed per (position, unit); the nodes of a round are batched by size.
 
     Args:
         stats: :class:`ClusterStats` of the ``N`` states.
@@ -776,7 +794,16 @@ def build_tree(
 
     dim, msd = stats.dim, stats.space is not None
     floor = _floor(stats, variance_floor)
-    membership = question_membership(questions, contexts, positions)  # (Q, N)
+    enc = _Encoder(questions, positions)
+    codes = enc.encode(contexts)  # (N, P) unit indices, V = unknown
+    slot = enc.unknown + 1
+    keys = codes + slot * torch.arange(len(positions))  # (N, P) (position, unit) slots
+    answers = torch.zeros(len(questions), len(positions) * slot, dtype=torch.float64)  # (Q, P (V + 1))
+    for i in range(len(questions)):
+        p = int(enc.pos[i])
+        answers[i, p * slot:(p + 1) * slot] = enc.answers[i].to(torch.float64)
+    membership = (answers.gather(1, keys[:, enc.pos].T) > 0.5 if questions
+                  else torch.zeros(0, len(codes), dtype=torch.bool))  # (Q, N)
     members = membership.T.to(torch.float64).contiguous()  # (N, Q)
     rows = _rows(stats)  # (N, C)
     total = stats.total.to(torch.float64)
@@ -799,8 +826,8 @@ def build_tree(
     pending = {0: torch.arange(stats.num_states)}  # leaf -> its state indices
     while pending and questions:
         ids = [i for i in pending if pending[i].numel() >= 2]
-        gains, best = _best_questions([pending[i] for i in ids], pad_rows, pad_members, dim, msd, floor,
-                                      float(min_occupancy))
+        gains, best = _best_questions([pending[i] for i in ids], pad_rows, pad_members, keys, answers, dim, msd,
+                                      floor, float(min_occupancy))
         nxt: Dict[int, Tensor] = {}
         for i, g, q in zip(ids, gains.tolist(), best.tolist()):
             if not g > stop:
