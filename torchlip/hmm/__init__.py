@@ -22,6 +22,7 @@ from torchlip.hmm.emissions import GaussianMixturePool
 from torchlip.hmm.msd import MSDPool, split_voicing
 from torchlip.hmm.topology import Composite, HMMSet
 from torchlip.hmm.model import MultiStreamHMM
+from torchlip.hmm.tree import ClusterStats, Question, Tree, articulatory_questions, build_tree
 from torchlip.hmm.stats import HMMStats, StreamStats, accumulate, accumulate_alignment, zero_stats
 from torchlip.hmm.training import (
     flat_start,
@@ -54,4 +55,9 @@ __all__ = [
     "split_mixtures",
     "uniform_segmentation",
     "update",
+    "ClusterStats",
+    "Question",
+    "Tree",
+    "articulatory_questions",
+    "build_tree",
 ]

@@ -357,7 +357,7 @@ class Trainer:
         self._m_step(model, stats, f"init:{i}")
 
     def _cd_contexts(self):
-        boundary = self.cfg.units.silence or self.units[-1]
+        boundary = self.cfg.units.silence or "#"
         if self.cfg.units.context == "none":
             per_item = [[(u, u, u) for u in it.units] for it in self.items]  # context-free: one "context" per unit
         else:
@@ -417,7 +417,20 @@ class Trainer:
 
         cfg = self.cfg
         if cfg.units.inventory == "motion":
-            return articulatory_questions(None, None, silence=cfg.units.silence, units=self.units)
+            # data-driven units have no articulatory features: ask about their mouth opening instead, with
+            # nested groups "the k most closed units" (mean static opening of the frames of each unit)
+            total = torch.zeros(len(self.units), dtype=torch.float64)
+            count = torch.zeros(len(self.units), dtype=torch.float64)
+            for it, ids in zip(self.items, self.unit_ids):
+                x = it.features["lips"][:, 0].double()
+                for (a, b), u in zip(it.spans, ids):
+                    seg = x[a:b]
+                    seg = seg[~torch.isnan(seg)]
+                    total[u] += seg.sum()
+                    count[u] += seg.numel()
+            order = torch.argsort(total / count.clamp(min=1)).tolist()
+            groups = {f"Closest_{k}": [self.units[i] for i in order[:k]] for k in range(2, len(order) - 1)}
+            return articulatory_questions(None, None, silence=cfg.units.silence, units=self.units, groups=groups)
         inv = get_inventory(cfg.units.inventory, self.phone_set)
         return articulatory_questions(inv, self.phone_set, silence=cfg.units.silence, units=self.units)
 
@@ -551,6 +564,8 @@ class Trainer:
                 prog["cd_contexts"] = [list(c) for c in self.cd_stats["contexts"]]
                 save_file({f"{s}.{k}": v.contiguous() for s, a in self.cd_stats["stats"].items() for k, v in a.items()},
                           str(tmp / "cd_stats.safetensors"))
+            if getattr(self, "refine_state", None):
+                save_file({k: v.contiguous() for k, v in self.refine_state.items()}, str(tmp / "refine_state.safetensors"))
             (tmp / "progress.json").write_text(json.dumps(prog, indent=1))
 
     def _load_checkpoint(self) -> bool:
@@ -574,6 +589,8 @@ class Trainer:
                 s, _, name = k.partition(".")
                 stats.setdefault(s, {})[name] = v
             self.cd_stats = {"contexts": [tuple(c) for c in prog["cd_contexts"]], "stats": stats}
+        if (self.ckpt / "refine_state.safetensors").exists():
+            self.refine_state = load_file(str(self.ckpt / "refine_state.safetensors"))
         return True
 
     # -- run --------------------------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ in its length), so there is no seam in the trajectory.
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
@@ -143,7 +144,7 @@ class HMMLipSynthesizer(LipSynthesizer):
     def align(self, streams: Dict[str, Tensor], unit_ids: Sequence[int]) -> Tensor:
         """State alignment ``(T,)`` (lip-pool ids) of the context-dependent models of ``unit_ids`` (speech only)."""
         names = [self.system.units[u] for u in unit_ids]
-        boundary = self.system.silence or self.system.units[-1]
+        boundary = self.system.silence or "#"
         ctx_mode = self.system.meta["config"]["units"]["context"]
         ctxs = [(n, n, n) for n in names] if ctx_mode == "none" else contexts(names, boundary)
         model = self.system.cd_model(ctxs)
@@ -159,7 +160,11 @@ class HMMLipSynthesizer(LipSynthesizer):
     def _synth_one(self, waveform: Tensor, sample_rate: int) -> Synthesis:
         from torchlip.corpus.cache import waveform_features
 
+        clock = time.perf_counter
+        times = {"features": 0.0, "recognition": 0.0, "alignment": 0.0, "generation": 0.0}
+        t0 = clock()
         sp = waveform_features(waveform, sample_rate, self.feature_config)
+        times["features"] += clock() - t0
         streams = make_streams(sp.speech, sp.lf0, sp.lf0_voiced)
         T = sp.speech.shape[0]
         if T < 1:
@@ -170,12 +175,17 @@ class HMMLipSynthesizer(LipSynthesizer):
         shift = 1.0 / self.frame_rate
         for a, b in bounds:
             chunk = {s: x[a:b] for s, x in streams.items()}
+            t0 = clock()
             rec = self.recognise(chunk)
+            t1 = clock()
             ids = self.align(chunk, [u for u, _, _ in rec])
             if ids is None:
                 ids = self._segment_states(rec)
+            times["recognition"] += t1 - t0
+            times["alignment"] += clock() - t1
             pool_ids.append(ids)
             segments += [Segment((a + s) * shift, (a + e) * shift, self.system.units[u]) for u, s, e in rec]
+        t0 = clock()
         pid = torch.cat(pool_ids)
         pool = self.system.pools["lips"]
         means = pool.means.detach()[pid].float()
@@ -185,12 +195,14 @@ class HMMLipSynthesizer(LipSynthesizer):
         c, var = generate_lips(log_w, means, variances, mixture=g["mixture"], em_iterations=g["em_iterations"],
                                gv=self.gv, gv_weight=g["gv_weight"], gv_iterations=g["gv_iterations"],
                                windows=self.feature_config.windows)
+        times["generation"] += clock() - t0
+        self.last_timings = times
         return Synthesis(c, self.lip_names, self.frame_rate, units=segments, states=pid, variance=var)
 
     def _segment_states(self, rec) -> Tensor:
         """Lip-pool ids from the decoder's unit spans alone: states spread evenly over each span."""
         names = [self.system.units[u] for u, _, _ in rec]
-        boundary = self.system.silence or self.system.units[-1]
+        boundary = self.system.silence or "#"
         leaves = self.system.tree_leaves(contexts(names, boundary))["lips"]  # (L, E)
         E = leaves.shape[1]
         out = []
