@@ -413,3 +413,14 @@ def test_reference_units_follow_the_system_mapping():
     segs = [Segment(0, 0.1, "sil"), Segment(0.1, 0.2, "sil-C_bilabial+V_open"), Segment(0.2, 0.3, "C_bilabial"),
             Segment(0.3, 0.4, "V_open")]
     assert recognised_units(segs) == [Segment(0, 0.1, "sil"), Segment(0.1, 0.3, "C_bilabial"), Segment(0.3, 0.4, "V_open")]
+
+
+def test_a_damaged_model_directory_exits_2(hmm_model, tmp_path, capsys):
+    broken = tmp_path / "broken"
+    shutil.copytree(hmm_model, broken)
+    for f in broken.glob("*.safetensors"):
+        f.unlink()
+    out = tmp_path / "report"
+    assert main(["--model", str(broken), "--out", str(out), "--no-progress"]) == 2
+    assert f"{broken}: cannot load the model" in capsys.readouterr().err
+    assert not out.exists()

@@ -54,8 +54,8 @@ def load_synthesizer(model_dir):
         return LipSynthesizer.load(model_dir), meta
     except ImportError as e:
         raise EvaluationError(f"{model_dir}: a {meta.get('kind')!r} model, which this torchlip cannot load ({e})") from None
-    except (FileNotFoundError, ValueError, KeyError) as e:
-        raise EvaluationError(f"{model_dir}: cannot load the model ({e})") from None
+    except (OSError, ValueError, KeyError, RuntimeError) as e:  # missing or damaged weight files
+        raise EvaluationError(f"{model_dir}: cannot load the model ({type(e).__name__}: {e})") from None
 
 
 def feature_config(meta: dict):
