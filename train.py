@@ -28,6 +28,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--data", help="corpus directory, overriding [corpus] root")
     p.add_argument("--out", help="model directory (default: models/<config name>)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint of this --out")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one config value (TOML syntax), e.g. --set units.motion_units=9; repeatable")
     p.add_argument("--no-eval", action="store_true", help="skip the held-out closure score at the end")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
@@ -92,7 +94,7 @@ def main(argv=None) -> int:
     from torchlip.config import ConfigError, load_config
 
     try:
-        cfg = load_config(args.config)
+        cfg = load_config(args.config, overrides=args.set)
     except ConfigError as e:
         print(f"train.py: {e}", file=sys.stderr)
         return 2

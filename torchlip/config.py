@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Union
 
-__all__ = ["ConfigError", "Config", "load_config", "config_from_dict", "SECTIONS"]
+__all__ = ["ConfigError", "Config", "load_config", "config_from_dict", "apply_overrides", "SECTIONS"]
 
 
 class ConfigError(ValueError):
@@ -311,9 +311,34 @@ def _validate(cfg: Config, source: str) -> None:
     need(cfg.refine.iterations >= 0 and cfg.refine.learning_rate > 0, "[refine] iterations >= 0, learning_rate > 0")
 
 
-def load_config(path: Union[str, os.PathLike, None] = None) -> Config:
-    """Read and validate a TOML config (``None``: the built-in defaults, i.e. ``configs/default.toml``'s)."""
+def apply_overrides(data: dict, overrides, source: str = "--set") -> dict:
+    """Apply ``"section.key=value"`` strings (value in TOML syntax; ``section.key.sub=value`` for tables)."""
+    data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
+    for item in overrides or ():
+        path, eq, text = str(item).partition("=")
+        keys = path.strip().split(".")
+        if not eq or len(keys) < 2 or not all(keys):
+            raise ConfigError(f"{source} {item!r}: expected SECTION.KEY=VALUE")
+        try:
+            value = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text.strip()  # a bare word: a string
+        node = data.setdefault(keys[0], {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"{source} {item!r}: [{keys[0]}] is not a table")
+        for k in keys[1:-1]:
+            node[k] = dict(node.get(k) or {})
+            node = node[k]
+        node[keys[-1]] = value
+    return data
+
+
+def load_config(path: Union[str, os.PathLike, None] = None, overrides=()) -> Config:
+    """Read and validate a TOML config (``None``: the built-in defaults, i.e. ``configs/default.toml``'s).
+
+    ``overrides``: ``"section.key=value"`` strings applied on top (see :func:`apply_overrides`).
+    """
     if path is None:
-        return config_from_dict({}, "<defaults>")
+        return config_from_dict(apply_overrides({}, overrides), "<defaults>")
     path = Path(path).resolve()
-    return config_from_dict(_read(path), str(path))
+    return config_from_dict(apply_overrides(_read(path), overrides), str(path))
