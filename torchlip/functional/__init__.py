@@ -74,3 +74,7 @@ __all__ += [
     "fill_gaps", "lip_features", "lip_geometry", "resample_motion", "window_mask",
     "mean_variance_normalise",
 ]
+
+from torchlip.functional.decode import Decoded, bigram_matrix, unit_loop_viterbi
+
+__all__ += ["Decoded", "bigram_matrix", "unit_loop_viterbi"]
