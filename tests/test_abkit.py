@@ -173,6 +173,12 @@ def test_kit_files(kit_dir):
     kit = read_kit(kit_dir)
     assert {c: v["name"] for c, v in kit["conditions"].items()} == {"c1": "replay", "c2": "late", "c3": "original"}
     assert len(kit["inputs"]) == 2 and len(kit["trials"]) == 12
+    import csv
+
+    rows = list(csv.DictReader((kit_dir / "trials.csv").open()))
+    assert [(int(r["trial"]), r["input"], r["left"], r["right"]) for r in rows] == [
+        (t["trial"], t["input"], t["left"], t["right"]) for t in kit["trials"]]
+    assert {r["left_name"] for r in rows} == {"replay", "late", "original"}
     assert kit["inputs"] == choose_inputs(["vtl0130", "vtl0131", "vtl0140"], 2, 5)
     page = (kit_dir / "index.html").read_text()
     import imageio_ffmpeg
@@ -200,11 +206,16 @@ def test_ab_results_cli(kit_dir, tmp_path, capsys):
     ans = answers_for(kit["trials"], lambda t: min(t["left"], t["right"], key=rank.get), kit_id=kit["kit_id"])
     f = tmp_path / "answers.json"
     f.write_text(json.dumps(ans))
-    assert main(["--ab-results", str(f), "--kit", str(kit_dir), "--out", str(tmp_path / "res.json")]) == 0
+    assert main(["--ab-results", str(f), "--kit", str(kit_dir), "--out", str(tmp_path / "res.json"),
+                 "--plot", str(tmp_path / "fig6.png")]) == 0
     out = capsys.readouterr().out
     assert "| original (c3) | 8 | 8 | 100.0 |" in out and "| late (c2) | 0 | 8 | 0.0 |" in out
     res = json.loads((tmp_path / "res.json").read_text())
     assert res["consistency"] == 100.0 and res["conditions"]["c1"]["percent"] == 50.0
+    from PIL import Image
+
+    with Image.open(tmp_path / "fig6.png") as im:
+        assert im.format == "PNG"
     assert main(["--ab-results", str(f)]) == 0  # without the kit: condition codes
     assert "| c3 | 8 | 8 | 100.0 |" in capsys.readouterr().out
     assert main(["--ab-results", str(tmp_path / "none.json")]) == 2

@@ -6,10 +6,12 @@ Kit (:func:`build_kit`, one directory written atomically)::
     OUT_DIR/index.html    self-contained page: plays each pair side by side, records the choices,
                           saves them as a downloadable answers.json
     OUT_DIR/kit.json      conditions (code → model or the original motion), inputs, videos, trials
+    OUT_DIR/trials.csv    the trial list for the experimenter (trial, input, left, right, with names)
     OUT_DIR/videos/*.mp4  one clip per (input, condition), all with the input's audio
 
 Conditions are coded ``c1, c2, …`` in the page and in the answers, so the page does not tell a
-participant which model made which clip; ``kit.json`` holds the key.
+participant which model made which clip; ``kit.json`` and ``trials.csv`` hold the key: give participants
+``index.html`` and ``videos/`` only.
 
 Trials (:func:`trial_list`): for every input every ordered pair ``(a, b)`` of distinct conditions, ``a``
 on the left and ``b`` on the right, so every unordered pair is shown twice per input, once in each order;
@@ -39,7 +41,7 @@ from typing import Optional, Sequence
 from torchlip.evaluation.report import EvaluationError
 
 __all__ = ["KIT_FORMAT", "ANSWERS_FORMAT", "condition_codes", "choose_inputs", "trial_list", "kit_page",
-           "read_kit", "read_answers", "ab_results", "results_markdown", "build_kit", "render_clip"]
+           "read_kit", "read_answers", "ab_results", "results_markdown", "plot_results", "build_kit", "render_clip"]
 
 KIT_FORMAT = "torchlip.ab-kit"
 ANSWERS_FORMAT = "torchlip.ab-answers"
@@ -308,6 +310,35 @@ def results_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _csv_cell(text: str) -> str:
+    text = str(text)
+    return '"' + text.replace('"', '""') + '"' if any(c in text for c in ',"\n') else text
+
+
+def plot_results(path, res: dict) -> None:
+    """The seed's Fig. 6: positive score (%) per condition with its Wilson interval, as a PNG."""
+    from torchlip.evaluation.figures import _figure
+    from torchlip.io import atomic_path
+
+    items = list(res["conditions"].values())
+    fig = _figure(max(3.5, 1.2 * len(items) + 1.5), 3.4)
+    ax = fig.add_axes([0.14, 0.16, 0.82, 0.72])
+    x = list(range(len(items)))
+    pct = [v["percent"] for v in items]
+    err = [[p - v["ci_low"] for p, v in zip(pct, items)], [v["ci_high"] - p for p, v in zip(pct, items)]]
+    ax.bar(x, pct, color="0.7", edgecolor="k", yerr=err, capsize=4)
+    ax.axhline(50, color="0.4", lw=0.7, ls=":")
+    ax.set_xticks(x)
+    ax.set_xticklabels([v["name"] for v in items], fontsize=8)
+    ax.set_ylim(0, 100)
+    ax.set_ylabel("positive scores (%)", fontsize=8)
+    ax.tick_params(labelsize=7)
+    pc = int(round(100 * res["confidence"]))
+    ax.set_title(f"Preference ({res['n_answers']} answers, {pc} % Wilson intervals)", fontsize=9)
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(str(tmp), format="png")
+
+
 # --- rendering -----------------------------------------------------------------------------------------------
 
 
@@ -430,5 +461,9 @@ def build_kit(out_dir, model_dirs: Sequence[str], original: bool = False, n_inpu
                "size": list(size), "conditions": conditions, "inputs": inputs, "videos": videos, "trials": trials,
                "models": infos}
         (tmp / "kit.json").write_text(json.dumps(kit, indent=1) + "\n")
+        rows = ["trial,input,left,right,left_name,right_name"]
+        rows += [f"{t['trial']},{t['input']},{t['left']},{t['right']},{_csv_cell(conditions[t['left']]['name'])},"
+                 f"{_csv_cell(conditions[t['right']]['name'])}" for t in trials]
+        (tmp / "trials.csv").write_text("\n".join(rows) + "\n")
         (tmp / "index.html").write_text(kit_page(kit_id, trials, videos))
     return kit

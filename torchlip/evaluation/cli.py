@@ -3,7 +3,7 @@
     python evaluate.py --model MODEL_DIR [--data DIR] [--out REPORT_DIR] [--tolerance 2] [--figures 3]
     python evaluate.py --compare REPORT_DIR... [--out FILE.md]
     python evaluate.py --ab-kit OUT_DIR --models A B [--original] [--inputs 6] [--seed 0] [--fps 25] [--size 320x280]
-    python evaluate.py --ab-results answers.json... [--kit OUT_DIR] [--out results.json]
+    python evaluate.py --ab-results answers.json... [--kit OUT_DIR] [--out results.json] [--plot results.png]
 
 ``--model`` writes REPORT_DIR (default ``out/reports/<model dir name>``) as one directory: report.json,
 utterances.csv, report.md and PNG figures. Errors print ``evaluate.py: message`` and exit with status 2.
@@ -47,6 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the input choice and trial order (default %(default)s)")
     p.add_argument("--fps", type=float, default=25.0, help="video frame rate (default %(default)s)")
     p.add_argument("--size", type=_size, default=(320, 280), help="video WIDTHxHEIGHT, multiples of 8 (default 320x280)")
+    p.add_argument("--plot", help="--ab-results: PNG of the positive scores with their intervals (the seed's Fig. 6)")
     p.add_argument("--kit", help="the kit directory (names the conditions, checks the answers belong to it)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -94,12 +95,13 @@ def run_ab_kit(args) -> int:
     kit = build_kit(args.ab_kit, args.models, args.original, args.inputs, args.seed, args.data, args.fps,
                     args.size, progress=not args.no_progress)
     print(f"wrote {args.ab_kit}: {len(kit['conditions'])} conditions, {len(kit['inputs'])} inputs, "
-          f"{len(kit['trials'])} trials; open {Path(args.ab_kit) / 'index.html'}")
+          f"{len(kit['trials'])} trials; participants get index.html and videos/ (kit.json and trials.csv "
+          "name the conditions)")
     return 0
 
 
 def run_ab_results(args) -> int:
-    from torchlip.evaluation.abkit import ab_results, read_answers, read_kit, results_markdown
+    from torchlip.evaluation.abkit import ab_results, plot_results, read_answers, read_kit, results_markdown
     from torchlip.evaluation.report import to_json
     from torchlip.io import atomic_write_text
 
@@ -108,6 +110,8 @@ def run_ab_results(args) -> int:
     sys.stdout.write(results_markdown(res))
     if args.out:
         atomic_write_text(args.out, json.dumps(to_json(res), indent=1, allow_nan=False) + "\n")
+    if args.plot:
+        plot_results(args.plot, res)
     return 0
 
 
