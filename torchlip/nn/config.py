@@ -1,0 +1,104 @@
+"""``[neural]``: the neural lip model and its training (read by :func:`torchlip.config.load_config`).
+
+Every key has a default; ``configs/neural.toml`` documents each one. The config loader checks the types
+against the defaults and rejects unknown keys; :meth:`NeuralConfig.validate` checks the values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+__all__ = ["NeuralConfig", "ENCODERS", "HEADS", "LOSSES"]
+
+ENCODERS = ("bigru", "bilstm", "conformer")
+HEADS = ("mlpg", "regression")
+LOSSES = ("mge", "trajectory")
+
+
+@dataclass
+class NeuralConfig:
+    # network
+    encoder: str = "bilstm"  # bilstm | bigru | conformer
+    hidden: int = 64  # recurrent units per direction; the conformer's model width
+    layers: int = 2  # recurrent layers / conformer blocks
+    dropout: float = 0.1
+    conformer_heads: int = 4  # attention heads (hidden must be divisible by it)
+    conformer_kernel: int = 15  # depthwise convolution kernel, frames (odd)
+    conformer_ff: int = 2  # feed-forward expansion factor
+    head: str = "mlpg"  # mlpg | regression
+    loss: str = "mge"  # mge | trajectory (mlpg head only; the regression head uses MSE)
+    max_log_precision: float = 6.0  # predicted log-precisions (normalised units) are bounded to +-this
+    # inference
+    global_variance: bool = False  # MLPG head: generate with global-variance compensation (mlpg_gv)
+    gv_weight: float = 1.0
+    gv_iterations: int = 20
+    # training
+    epochs: int = 40
+    batch_size: int = 8  # utterances per batch
+    buckets: int = 4  # length buckets: batches are drawn within a bucket, bucket batches shuffled
+    learning_rate: float = 0.003
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0  # max gradient norm (0: no clipping)
+    validation_fraction: float = 0.1  # of the training split, for early stopping (never the test split)
+    patience: int = 8  # epochs without a validation improvement before stopping (0: never stop early)
+    seed: int = 0
+    threads: int = 0  # torch intra-op threads during training (0: leave as set)
+    progress: bool = True  # tqdm progress bar per epoch
+
+    def validate(self) -> None:
+        def need(cond: bool, key: str, msg: str) -> None:
+            if not cond:
+                raise ValueError(f"{key} = {getattr(self, key)!r}: {msg}")
+
+        need(self.encoder in ENCODERS, "encoder", f"expected one of {list(ENCODERS)}")
+        need(self.head in HEADS, "head", f"expected one of {list(HEADS)}")
+        need(self.loss in LOSSES, "loss", f"expected one of {list(LOSSES)}")
+        need(self.hidden >= 1, "hidden", "must be >= 1")
+        need(self.layers >= 1, "layers", "must be >= 1")
+        need(0.0 <= self.dropout < 1.0, "dropout", "must be in [0, 1)")
+        need(self.conformer_heads >= 1, "conformer_heads", "must be >= 1")
+        if self.encoder == "conformer":
+            need(self.hidden % self.conformer_heads == 0, "hidden",
+                 f"must be divisible by conformer_heads = {self.conformer_heads}")
+        need(self.conformer_kernel >= 1 and self.conformer_kernel % 2 == 1, "conformer_kernel", "must be odd and >= 1")
+        need(self.conformer_ff >= 1, "conformer_ff", "must be >= 1")
+        need(0.0 < self.max_log_precision <= 20.0, "max_log_precision", "must be in (0, 20]")
+        need(self.gv_weight >= 0.0, "gv_weight", "must be >= 0")
+        need(self.gv_iterations >= 0, "gv_iterations", "must be >= 0")
+        need(self.epochs >= 1, "epochs", "must be >= 1")
+        need(self.batch_size >= 1, "batch_size", "must be >= 1")
+        need(self.buckets >= 1, "buckets", "must be >= 1")
+        need(self.learning_rate > 0.0, "learning_rate", "must be > 0")
+        need(self.weight_decay >= 0.0, "weight_decay", "must be >= 0")
+        need(self.grad_clip >= 0.0, "grad_clip", "must be >= 0 (0: no clipping)")
+        need(0.0 <= self.validation_fraction < 1.0, "validation_fraction", "must be in [0, 1)")
+        need(self.patience >= 0, "patience", "must be >= 0 (0: no early stopping)")
+        need(self.threads >= 0, "threads", "must be >= 0")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "neural config") -> "NeuralConfig":
+        """Rebuild from :meth:`to_dict` output (e.g. a model's ``model.json``), checked like the loader does."""
+        if not isinstance(d, dict):
+            raise ValueError(f"{source}: expected a table, got {type(d).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        bad = sorted(set(d) - names)
+        if bad:
+            raise ValueError(f"{source}: unknown key(s) {bad}")
+        defaults = cls()
+        for k, v in d.items():
+            dv = getattr(defaults, k)
+            ok = isinstance(v, bool) if isinstance(dv, bool) else (
+                isinstance(v, (int, float)) and not isinstance(v, bool) if isinstance(dv, float) else
+                isinstance(v, int) and not isinstance(v, bool) if isinstance(dv, int) else isinstance(v, type(dv)))
+            if not ok:
+                raise ValueError(f"{source}: {k} = {v!r}: expected a {type(dv).__name__}")
+        cfg = cls(**{k: (float(v) if isinstance(getattr(defaults, k), float) else v) for k, v in d.items()})
+        try:
+            cfg.validate()
+        except ValueError as e:
+            raise ValueError(f"{source}: {e}") from None
+        return cfg

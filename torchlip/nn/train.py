@@ -1,0 +1,459 @@
+"""Training of the neural lip model: :func:`train_neural` (``[model] kind = "neural"``).
+
+Recipe (all settings in ``[neural]``, :class:`~torchlip.nn.config.NeuralConfig`):
+
+1. open ``[corpus]``, split it with ``test_glob`` (the test split is only scored at the end), keep at most
+   ``max_utterances`` training utterances, compute/cache their features (:class:`~torchlip.corpus.FeatureCache`);
+2. hold out ``validation_fraction`` of the training utterances (seeded) for early stopping;
+3. fit the input/output normalisation and the GV statistics on the remaining (fitting) utterances;
+4. train with Adam and gradient clipping on length-bucketed batches (:class:`LengthBucketSampler`) for up to
+   ``epochs`` epochs; stop after ``patience`` epochs without a validation improvement and keep the best weights;
+5. after every epoch write ``OUT/checkpoint/state.safetensors`` atomically: weights, best weights, Adam state,
+   the torch RNG state and the epoch as plain tensors, the rest as JSON metadata. ``resume=True`` continues
+   from it and ends with the same model as an uninterrupted run;
+6. score the test split (RMSE and correlation per motion feature) and write the model directory ``OUT``
+   (``model.json`` + ``model.safetensors``, the checkpoint kept beside them) atomically.
+
+The same seed gives the same weights (shuffling uses generators seeded from ``seed`` and the epoch; the global
+torch RNG, used by dropout and initialisation, is seeded at the start and restored for the caller).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import shutil
+import time
+from pathlib import Path
+from typing import Callable, Iterator, List, Optional, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from torchlip.nn.config import NeuralConfig
+from torchlip.nn.model import N_LF0, N_SPEECH, NeuralLipModel, NeuralLipSynthesizer, save_model_files
+
+__all__ = ["train_neural", "LengthBucketSampler", "collate", "select_lip_columns", "fit_normalisation",
+           "CHECKPOINT", "evaluate_split"]
+
+CHECKPOINT = Path("checkpoint") / "state.safetensors"
+# Keys of [neural] that may differ when a run is resumed (they do not change what one epoch computes).
+_RESUMABLE = ("epochs", "patience", "progress", "threads")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Data
+
+
+def select_lip_columns(lip_names: Sequence[str], motion: Sequence[str], source: str = "[features] motion") -> list:
+    """Column indices of ``[static | Δ | Δ²]`` for the ``motion`` features in a ``(T, 3·D_all)`` lip array.
+
+    ``lip_names`` lists all ``3·D_all`` columns with the statics first; the result has ``3·len(motion)``
+    indices laid out ``[static D | Δ D | Δ² D]``.
+    """
+    names = list(lip_names)
+    if len(names) % 3:
+        raise ValueError(f"lip features {names}: expected static, delta and delta-delta columns")
+    n_all = len(names) // 3
+    statics = names[:n_all]
+    idx = []
+    for m in motion:
+        if m not in statics:
+            raise ValueError(f"{source}: {m!r} is not a lip feature of this corpus; available: {statics}")
+        idx.append(statics.index(m))
+    return [i + k * n_all for k in range(3) for i in idx]
+
+
+def _items(feats, motion) -> list:
+    out = []
+    for f in feats:
+        cols = select_lip_columns(f.lip_names, motion)
+        y = f.lips[:, cols].float()
+        valid = f.lips_valid.bool() & torch.isfinite(y).all(-1)
+        out.append({"id": f.id, "speech": f.speech.float(), "lf0": f.lf0.float(), "voiced": f.lf0_voiced.bool(),
+                    "y": torch.where(valid[:, None], y, torch.zeros_like(y)), "valid": valid})
+    return out
+
+
+def collate(items: List[dict]) -> dict:
+    """Pad a list of utterance items to ``(B, T_max, ...)``; ``lengths (B,)`` int64."""
+    pad = nn.utils.rnn.pad_sequence
+    return {
+        "ids": [it["id"] for it in items],
+        "lengths": torch.tensor([it["speech"].shape[0] for it in items], dtype=torch.int64),
+        **{k: pad([it[k] for it in items], batch_first=True) for k in ("speech", "lf0", "voiced", "y", "valid")},
+    }
+
+
+class LengthBucketSampler(torch.utils.data.Sampler):
+    """Batches of similar length: utterances sorted by length are cut into ``buckets`` contiguous buckets; each
+    epoch every bucket is shuffled and cut into batches of ``batch_size``, and all batches are shuffled.
+
+    The shuffles use a generator seeded with ``(seed, epoch)`` (:meth:`set_epoch`), so an epoch's batches do
+    not depend on anything that happened before it.
+    """
+
+    def __init__(self, lengths: Sequence[int], batch_size: int, buckets: int, seed: int):
+        self.lengths = torch.as_tensor(list(lengths), dtype=torch.int64)
+        self.batch_size = int(batch_size)
+        self.buckets = max(1, min(int(buckets), len(self.lengths)))
+        self.seed = int(seed)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __iter__(self) -> Iterator[list]:
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        order = torch.sort(self.lengths, stable=True).indices
+        batches = []
+        for bucket in torch.tensor_split(order, self.buckets):
+            bucket = bucket[torch.randperm(len(bucket), generator=g)]
+            batches += [b.tolist() for b in torch.split(bucket, self.batch_size)]
+        perm = torch.randperm(len(batches), generator=g).tolist()
+        return iter([batches[i] for i in perm])
+
+    def __len__(self) -> int:
+        return sum(math.ceil(len(b) / self.batch_size) for b in torch.tensor_split(torch.arange(len(self.lengths)), self.buckets))
+
+
+@torch.no_grad()
+def fit_normalisation(model: NeuralLipModel, items: List[dict]) -> None:
+    """Set the model's input/output statistics and GV statistics from training items (float64 sums).
+
+    Speech: all frames; log-F0: voiced frames per dimension; lip columns: frames with valid lip data.
+    Standard deviations are floored at ``1e-5`` (constant columns).
+    """
+    def moments(x: Tensor, m: Tensor):
+        x, m = x.double(), m.double()
+        n = m.sum(0).clamp_min(1.0)
+        mean = (x * m).sum(0) / n
+        var = (((x - mean) ** 2) * m).sum(0) / n
+        return torch.where(m.sum(0) > 0, mean, torch.zeros_like(mean)), torch.where(
+            m.sum(0) > 1, var.sqrt(), torch.ones_like(var)).clamp_min(1e-5)
+
+    sp = torch.cat([it["speech"] for it in items])
+    f0 = torch.cat([it["lf0"] for it in items])
+    vo = torch.cat([it["voiced"] for it in items])
+    y = torch.cat([it["y"] for it in items])
+    va = torch.cat([it["valid"] for it in items])
+    m_sp, s_sp = moments(sp, torch.ones_like(sp))
+    m_f0, s_f0 = moments(f0, vo.to(f0.dtype))
+    m_y, s_y = moments(y, va[:, None].expand_as(y).to(y.dtype))
+    model.in_mean.copy_(torch.cat([m_sp, m_f0]))
+    model.in_std.copy_(torch.cat([s_sp, s_f0]))
+    model.out_mean.copy_(m_y)
+    model.out_std.copy_(s_y)
+    D = model.n_static
+    model.fit_gv([it["y"][it["valid"], :D] for it in items])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Evaluation
+
+
+def _batches(items: List[dict], batch_size: int) -> Iterator[dict]:
+    order = sorted(range(len(items)), key=lambda i: items[i]["speech"].shape[0])
+    for s in range(0, len(order), batch_size):
+        yield collate([items[i] for i in order[s: s + batch_size]])
+
+
+@torch.no_grad()
+def _validation_loss(model: NeuralLipModel, items: List[dict], batch_size: int) -> float:
+    if not items:
+        return float("nan")
+    model.eval()
+    tot = n = 0.0
+    for b in _batches(items, batch_size):
+        loss = model.loss(b["speech"], b["lf0"], b["voiced"], b["lengths"], b["y"][..., : model.n_static], b["valid"])
+        w = float(b["valid"].sum())
+        tot, n = tot + float(loss) * w, n + w
+    return tot / max(n, 1.0)
+
+
+@torch.no_grad()
+def evaluate_split(synth: NeuralLipSynthesizer, items: List[dict], batch_size: int = 8) -> dict:
+    """RMSE and Pearson r per generated feature against the reference on the valid frames of ``items``.
+
+    ``rmse``/``r``: pooled over all frames of all utterances; ``r_utterance``: mean of per-utterance r.
+    Returns ``{name: {"rmse", "r", "r_utterance"}, "utterances": n, "frames": N}``.
+    """
+    from torchlip.metrics import correlation, rmse
+
+    D = len(synth.lip_names)
+    refs, hyps, rs = [], [], []
+    for s in range(0, len(items), batch_size):
+        chunk = items[s: s + batch_size]
+        outs = synth.synth_features([it["speech"] for it in chunk], [it["lf0"] for it in chunk],
+                                    [it["voiced"] for it in chunk])
+        for it, o in zip(chunk, outs):
+            v = it["valid"]
+            ref, hyp = it["y"][v, :D], o.trajectory[v]
+            if ref.shape[0] >= 2:
+                refs.append(ref)
+                hyps.append(hyp)
+                rs.append(correlation(ref, hyp))
+    if not refs:
+        return {"utterances": 0, "frames": 0}
+    ref, hyp = torch.cat(refs), torch.cat(hyps)
+    e, r = rmse(ref, hyp), correlation(ref, hyp)
+    ru = torch.stack(rs).nanmean(0)
+    out = {name: {"rmse": float(e[d]), "r": float(r[d]), "r_utterance": float(ru[d])}
+           for d, name in enumerate(synth.lip_names)}
+    out.update(utterances=len(refs), frames=int(ref.shape[0]))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Checkpoints
+
+
+def _fingerprint(ncfg: NeuralConfig, fc, motion, train_ids, valid_ids) -> dict:
+    d = {k: v for k, v in ncfg.to_dict().items() if k not in _RESUMABLE}
+    return {"neural": d, "features": json.loads(fc.to_json()), "motion": list(motion),
+            "train_ids": list(train_ids), "valid_ids": list(valid_ids)}
+
+
+def _save_checkpoint(path: Path, model, opt, best_state, state: dict) -> None:
+    from safetensors.torch import save_file
+
+    from torchlip.io import atomic_path
+
+    tensors = {f"model.{k}": v.detach().contiguous().clone() for k, v in model.state_dict().items()}
+    if best_state is not None:
+        tensors.update({f"best.{k}": v.contiguous().clone() for k, v in best_state.items()})
+    osd = opt.state_dict()
+    for i, st in osd["state"].items():
+        for k, v in st.items():
+            tensors[f"optim.{i}.{k}"] = torch.as_tensor(v).detach().contiguous().clone()
+    tensors["rng.torch"] = torch.get_rng_state().clone()
+    tensors["epoch"] = torch.tensor(state["epoch"], dtype=torch.int64)
+    meta = dict(state, param_groups=osd["param_groups"])
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata={"state": json.dumps(meta)})
+
+
+def _check_fingerprint(path: Path, old: dict, new: dict) -> None:
+    if old == new:
+        return
+    diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+    on, nn_ = old.get("neural") or {}, new.get("neural") or {}
+    diff_n = sorted(k for k in set(on) | set(nn_) if on.get(k) != nn_.get(k))
+    raise ValueError(f"{path}: checkpoint of a different run (differs in {diff}"
+                     + (f"; [neural] {diff_n}" if diff_n else "") + "); train without resume to start again")
+
+
+def _load_checkpoint(path: Path, model, opt, fingerprint: dict):
+    """Restore model, optimiser and RNG from ``path``; returns ``(best_state or None, state)``."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = json.loads((f.metadata() or {})["state"])
+        tensors = load_file(str(path))
+    except Exception as e:  # noqa: BLE001 - any damage means the checkpoint cannot be used
+        raise ValueError(f"{path}: unreadable checkpoint ({e}); train without resume to start again") from None
+    _check_fingerprint(path, meta.get("fingerprint") or {}, fingerprint)
+    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")}, strict=True)
+    best = {k[5:]: v for k, v in tensors.items() if k.startswith("best.")} or None
+    opt_state: dict = {}
+    for k, v in tensors.items():
+        if k.startswith("optim."):
+            _, i, name = k.split(".", 2)
+            opt_state.setdefault(int(i), {})[name] = v
+    groups = meta.pop("param_groups")
+    for g in groups:
+        if "betas" in g:
+            g["betas"] = tuple(g["betas"])
+    opt.load_state_dict({"state": opt_state, "param_groups": groups})
+    torch.set_rng_state(tensors["rng.torch"])
+    if int(tensors["epoch"]) != meta["epoch"]:
+        raise ValueError(f"{path}: inconsistent checkpoint (epoch)")
+    return best, meta
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Training
+
+
+@contextlib.contextmanager
+def _threads(n: int):
+    if n <= 0:
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def _load_features(cfg, log):
+    from torchlip.corpus import FeatureCache, open_corpus
+
+    corpus = open_corpus(cfg.corpus.root, cfg.corpus.layout or None)
+    if not cfg.corpus.test_glob:
+        raise ValueError(f"{cfg.source}: [corpus] test_glob: name the held-out utterances (e.g. [\"vtl013?\"])")
+    train_c, test_c = corpus.split(cfg.corpus.test_glob)
+    if cfg.corpus.max_utterances > 0:
+        train_c = train_c[: cfg.corpus.max_utterances]
+    fc = cfg.features.feature_config()
+    cache = FeatureCache(cfg.features.cache, fc)
+    t0 = time.perf_counter()
+    train_f = [cache.get(u) for u in train_c if u.has_motion]
+    test_f = [cache.get(u) for u in test_c if u.has_motion]
+    skipped = (len(train_c) - len(train_f)) + (len(test_c) - len(test_f))
+    log(f"features: {len(train_f)} training + {len(test_f)} test utterances of {corpus.name} "
+        f"({cache.hits} cached, {cache.misses} computed, {time.perf_counter() - t0:.1f}s"
+        + (f"; {skipped} without motion skipped" if skipped else "") + ")")
+    if not train_f:
+        raise ValueError(f"{cfg.source}: [corpus] no training utterance with lip motion in {cfg.corpus.root!r}")
+    return corpus, train_c, test_c, fc, train_f, test_f
+
+
+def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None] = print) -> Path:
+    """Train the neural lip model of ``cfg`` (a :class:`torchlip.config.Config`) into the model directory
+    ``out_dir`` (see the module docstring); returns ``out_dir``."""
+    from tqdm import tqdm
+
+    from torchlip import __version__
+    from torchlip.io import atomic_dir
+    from torchlip.synthesis import MODEL_FORMAT, MODEL_VERSION
+
+    out_dir = Path(out_dir)
+    if cfg.model.kind != "neural":
+        raise ValueError(f"{cfg.source}: [model] kind = {cfg.model.kind!r}; train_neural needs kind = \"neural\"")
+    ncfg = cfg.neural if cfg.neural is not None else NeuralConfig()
+    ncfg.validate()
+    motion = list(cfg.features.motion)
+    corpus, train_c, test_c, fc, train_f, test_f = _load_features(cfg, log)
+    items = _items(train_f, motion)
+    test_items = _items(test_f, motion)
+
+    n_val = 0
+    if ncfg.validation_fraction > 0 and len(items) >= 2:
+        n_val = min(len(items) - 1, max(1, round(ncfg.validation_fraction * len(items))))
+    perm = torch.randperm(len(items), generator=torch.Generator().manual_seed(ncfg.seed)).tolist()
+    val_set = set(perm[:n_val])
+    fit_items = [it for i, it in enumerate(items) if i not in val_set]
+    val_items = [it for i, it in enumerate(items) if i in val_set]
+    fingerprint = _fingerprint(ncfg, fc, motion, [it["id"] for it in fit_items], [it["id"] for it in val_items])
+
+    ckpt = out_dir / CHECKPOINT
+    D = len(motion)
+    with torch.random.fork_rng(devices=[]), _threads(ncfg.threads):
+        torch.manual_seed(ncfg.seed)
+        model = NeuralLipModel(D, ncfg, fc.windows)
+        fit_normalisation(model, fit_items)
+        opt = torch.optim.Adam(model.parameters(), lr=ncfg.learning_rate, weight_decay=ncfg.weight_decay)
+        state = {"epoch": 0, "best_val": None, "best_epoch": 0, "bad_epochs": 0, "stopped": False, "history": [],
+                 "fingerprint": fingerprint}
+        best_state = None
+        if resume and ckpt.is_file():
+            best_state, state = _load_checkpoint(ckpt, model, opt, fingerprint)
+            state["fingerprint"] = fingerprint
+            log(f"resuming from {ckpt} after epoch {state['epoch']}")
+        else:
+            if resume:
+                log(f"resume: no checkpoint at {ckpt}; starting from scratch")
+            if ckpt.exists():
+                ckpt.unlink()
+
+        n_params = sum(p.numel() for p in model.parameters())
+        log(f"model: {ncfg.encoder} x{ncfg.layers} ({ncfg.hidden}) -> {ncfg.head} head, loss "
+            f"{'mse' if ncfg.head == 'regression' else ncfg.loss}, {n_params} parameters; "
+            f"{len(fit_items)} training / {len(val_items)} validation utterances")
+
+        sampler = LengthBucketSampler([it["speech"].shape[0] for it in fit_items], ncfg.batch_size, ncfg.buckets,
+                                      ncfg.seed)
+        loader = torch.utils.data.DataLoader(fit_items, batch_sampler=sampler, collate_fn=collate, num_workers=0,
+                                             generator=torch.Generator().manual_seed(ncfg.seed))
+        params = [p for p in model.parameters() if p.requires_grad]
+        epoch = state["epoch"]
+        while epoch < ncfg.epochs and not state["stopped"]:
+            epoch += 1
+            t0 = time.perf_counter()
+            model.train()
+            sampler.set_epoch(epoch)
+            tot = n = 0.0
+            bar = tqdm(loader, desc=f"epoch {epoch}/{ncfg.epochs}", leave=False, disable=not ncfg.progress,
+                       unit="batch")
+            for b in bar:
+                opt.zero_grad(set_to_none=True)
+                loss = model.loss(b["speech"], b["lf0"], b["voiced"], b["lengths"], b["y"][..., :D], b["valid"])
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(f"epoch {epoch}: the training loss is {float(loss)} "
+                                             "(lower [neural] learning_rate or max_log_precision)")
+                loss.backward()
+                if ncfg.grad_clip > 0:
+                    nn.utils.clip_grad_norm_(params, ncfg.grad_clip)
+                opt.step()
+                w = float(b["valid"].sum())
+                tot, n = tot + float(loss.detach()) * w, n + w
+                bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+            train_loss = tot / max(n, 1.0)
+            val_loss = _validation_loss(model, val_items, ncfg.batch_size)
+            mark = ""
+            if val_items:
+                if state["best_val"] is None or val_loss < state["best_val"]:
+                    state.update(best_val=val_loss, best_epoch=epoch, bad_epochs=0)
+                    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                    mark = " *"
+                else:
+                    state["bad_epochs"] += 1
+                    if ncfg.patience and state["bad_epochs"] >= ncfg.patience:
+                        state["stopped"] = True
+            secs = time.perf_counter() - t0
+            state["epoch"] = epoch
+            state["history"].append({"epoch": epoch, "train": train_loss, "valid": None if math.isnan(val_loss) else val_loss,
+                                     "seconds": round(secs, 3)})
+            _save_checkpoint(ckpt, model, opt, best_state, state)
+            log(f"epoch {epoch}/{ncfg.epochs}  train {train_loss:.4f}  valid {val_loss:.4f}  {secs:.1f}s{mark}"
+                + (f"  (early stop: no improvement for {ncfg.patience} epochs)" if state["stopped"] else ""))
+
+        if best_state is not None:
+            model.load_state_dict(best_state)
+        model.eval()
+        lip_names = motion
+        frame_rate = 1.0 / fc.frame_shift
+        synth = NeuralLipSynthesizer(model, fc, lip_names, frame_rate)
+        metrics = evaluate_split(synth, test_items, ncfg.batch_size)
+
+    key = "opening" if "opening" in lip_names else lip_names[0]
+    if metrics.get("utterances"):
+        m = metrics[key]
+        log(f"held-out test split ({metrics['utterances']} utterances, {metrics['frames']} frames): {key} RMSE "
+            f"{m['rmse']:.3f}, r {m['r']:.3f} (pooled; mean per utterance {m['r_utterance']:.3f})"
+            + "".join(f"; {k} RMSE {metrics[k]['rmse']:.3f}, r {metrics[k]['r']:.3f}" for k in lip_names if k != key))
+    else:
+        log("held-out test split: no utterance with lip motion to score")
+
+    meta = {
+        "format": MODEL_FORMAT,
+        "version": MODEL_VERSION,
+        "kind": "neural",
+        "torchlip_version": __version__,
+        "config": cfg.to_dict(),
+        "features": json.loads(fc.to_json()),
+        "lip_names": list(lip_names),
+        "frame_rate": frame_rate,
+        "corpus": {"root": str(cfg.corpus.root), "layout": cfg.corpus.layout or corpus.layout,
+                   "test_glob": list(cfg.corpus.test_glob), "train_ids": [u.id for u in train_c],
+                   "test_ids": [u.id for u in test_c]},
+        "training": {"epochs": state["epoch"], "best_epoch": state["best_epoch"], "best_valid": state["best_val"],
+                     "early_stopped": state["stopped"], "fit_ids": fingerprint["train_ids"],
+                     "valid_ids": fingerprint["valid_ids"], "history": state["history"]},
+        "metrics": {"test": metrics},
+        "n_static": D,
+        "input_dim": N_SPEECH + 2 * N_LF0,
+    }
+    with atomic_dir(out_dir) as tmp:
+        save_model_files(tmp, model, meta)
+        if ckpt.is_file():
+            (tmp / CHECKPOINT).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ckpt, tmp / CHECKPOINT)
+    log(f"model written to {out_dir}")
+    return out_dir
