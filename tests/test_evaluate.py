@@ -424,3 +424,42 @@ def test_a_damaged_model_directory_exits_2(hmm_model, tmp_path, capsys):
     assert main(["--model", str(broken), "--out", str(out), "--no-progress"]) == 2
     assert f"{broken}: cannot load the model" in capsys.readouterr().err
     assert not out.exists()
+
+
+# --- end to end: a tiny neural model trained by torchlip.nn, evaluated by evaluate.py -----------------------
+
+
+@pytest.fixture(scope="session")
+def neural_model(tmp_path_factory, hmm_model):
+    from torchlip.config import load_config
+    from torchlip.nn.train import train_neural
+
+    tmp = tmp_path_factory.mktemp("neural")
+    cfg = load_config(REPO / "configs" / "neural.toml")
+    cfg.corpus.test_glob = ["vtl014[01]"]
+    cfg.corpus.max_utterances = 8
+    cfg.features.cache = str(hmm_model.parent / "cache")  # the HMM fixture's features: same front end
+    cfg.neural.hidden, cfg.neural.layers, cfg.neural.epochs, cfg.neural.progress = 8, 1, 2, False
+    out = tmp / "tiny-neural"
+    train_neural(cfg, out, log=lambda msg: None)
+    return out
+
+
+def test_end_to_end_neural_model_and_comparison(neural_model, hmm_model, tmp_path):
+    out = tmp_path / "neural-report"
+    r = subprocess.run([sys.executable, str(REPO / "evaluate.py"), "--model", str(neural_model), "--out", str(out),
+                        "--figures", "1", "--no-progress"], capture_output=True, text=True, cwd=tmp_path, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert REPORT_KEYS <= set(rep) and rep["n_utterances"] == 2 and rep["model"]["kind"] == "neural"
+    assert rep["recognition"] is None and rep["recognition_unavailable"] == "the model returns no units"
+    assert all(v > 0 for v in rep["rmse"].values()) and rep["closure_counts"]["reference_closings"] > 0
+    assert sorted(p.name for p in out.iterdir()) == ["closure_vs_tolerance.png", "report.json", "report.md",
+                                                     "utterance_vtl0140.png", "utterances.csv"]
+    hmm_out = tmp_path / "hmm-report"
+    assert main(["--model", str(hmm_model), "--out", str(hmm_out), "--figures", "0", "--no-progress"]) == 0
+    cmp = subprocess.run([sys.executable, str(REPO / "evaluate.py"), "--compare", str(hmm_out), str(out),
+                          "--out", str(tmp_path / "cmp.md")], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert cmp.returncode == 0, cmp.stderr
+    assert cmp.stdout.splitlines()[0] == "| measure | tiny-hmm | tiny-neural |"
+    assert "| kind | hmm | neural |" in cmp.stdout and (tmp_path / "cmp.md").read_text() == cmp.stdout
