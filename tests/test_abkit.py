@@ -305,3 +305,26 @@ def test_page_plays_pairs_and_saves_answers(browser, kit_dir):
     res = ab_results([saved], kit)
     assert res["n_answers"] == 12 and sum(v["preferred"] for v in res["conditions"].values()) == 12
     assert browser.errors() == []
+
+
+# --- a kit of real trained models (the tiny HMM and neural fixtures of test_evaluate) ----------------------
+
+from test_evaluate import REPO, feature_cache, hmm_model, neural_model  # noqa: E402,F401  (session fixtures)
+
+
+def test_kit_of_trained_models_from_the_command_line(hmm_model, neural_model, tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "kit"
+    r = subprocess.run([sys.executable, str(REPO / "evaluate.py"), "--ab-kit", str(out), "--models", str(hmm_model),
+                        str(neural_model), "--original", "--inputs", "2", "--fps", "10", "--size", "64x56",
+                        "--no-progress"], capture_output=True, text=True, cwd=tmp_path, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "3 conditions, 2 inputs, 12 trials" in r.stdout
+    kit = read_kit(out)
+    assert [v["name"] for v in kit["conditions"].values()] == ["tiny-hmm", "tiny-neural", "original"]
+    assert kit["inputs"] == ["vtl0140", "vtl0141"]  # the models' test split
+    assert sorted(p.name for p in (out / "videos").iterdir()) == sorted(
+        f"{u}_{c}.mp4" for u in kit["inputs"] for c in ("c1", "c2", "c3"))
+    assert sorted(p.name for p in out.iterdir()) == ["index.html", "kit.json", "trials.csv", "videos"]

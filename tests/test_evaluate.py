@@ -359,15 +359,21 @@ recognition_mixtures = {{ speech = 1, lf0 = 1 }}
 """
 
 
+_TRAINED = {}  # one training per session, also for the modules that import these fixtures
+
+
 @pytest.fixture(scope="session")
 def hmm_model(tmp_path_factory):
+    if "hmm" in _TRAINED:
+        return _TRAINED["hmm"]
     tmp = tmp_path_factory.mktemp("hmm")
     toml = tmp / "tiny.toml"
     toml.write_text(TINY_HMM.format(cache=tmp / "cache"))
     r = subprocess.run([sys.executable, str(REPO / "train.py"), "--config", str(toml), "--out", str(tmp / "tiny-hmm"),
                         "--quiet", "--no-eval"], capture_output=True, text=True, cwd=tmp, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
-    return tmp / "tiny-hmm"
+    _TRAINED["hmm"] = tmp / "tiny-hmm"
+    return _TRAINED["hmm"]
 
 
 def test_end_to_end_hmm_model(hmm_model, tmp_path):
@@ -434,6 +440,8 @@ def neural_model(tmp_path_factory, hmm_model):
     from torchlip.config import load_config
     from torchlip.nn.train import train_neural
 
+    if "neural" in _TRAINED:
+        return _TRAINED["neural"]
     tmp = tmp_path_factory.mktemp("neural")
     cfg = load_config(REPO / "configs" / "neural.toml")
     cfg.corpus.test_glob = ["vtl014[01]"]
@@ -442,6 +450,7 @@ def neural_model(tmp_path_factory, hmm_model):
     cfg.neural.hidden, cfg.neural.layers, cfg.neural.epochs, cfg.neural.progress = 8, 1, 2, False
     out = tmp / "tiny-neural"
     train_neural(cfg, out, log=lambda msg: None)
+    _TRAINED["neural"] = out
     return out
 
 
