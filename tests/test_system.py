@@ -332,3 +332,19 @@ def test_unknown_config_key_is_named(tmp_path):
     assert not (tmp_path / "out").exists()
     with pytest.raises(ConfigError, match="nosuch"):
         config_from_dict({"nosuch": {}})
+
+
+@pytest.mark.parametrize("method", ["mge", "trajectory"])
+def test_refinement_through_mlpg_lowers_its_objective(tmp_path, method):
+    cfg = config_from_dict(tiny_config(tmp_path, corpus={"max_utterances": 12, "test_glob": ["vtl014[0-3]"]},
+                                       refine={"method": method, "iterations": 12, "learning_rate": 0.05}))
+    out = Trainer(cfg, tmp_path / "m", progress=False, log=lambda m: None).run()
+    meta = json.loads((out / "model.json").read_text())
+    obj = [h["objective"] for h in meta["training"]["history"] if h["step"].startswith("refine:")]
+    assert len(obj) == 12
+    assert obj[-1] < obj[0] - 1e-3 * abs(obj[0]), obj
+    # the refined model still synthesises, and its generation error on the training data went down with MGE
+    synth = LipSynthesizer.load(out)
+    a = open_demo_corpus()["vtl0000"].load_audio()
+    res = synth.synth(a.waveform, a.sample_rate)
+    assert torch.isfinite(res.trajectory).all()

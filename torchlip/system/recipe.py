@@ -201,7 +201,7 @@ class Trainer:
         self.gv = {"mean": V.mean(0).tolist(), "precision": (1.0 / gv_var.clamp(min=1e-12)).tolist()}
         self.unit_ids = [[index[u] for u in it.units] for it in items]
         self.local = [i for i in range(len(items)) if i % self.world == self.rank]
-        self.batches = self._batches([items[i] for i in self.local], [self.unit_ids[i] for i in self.local])
+        self.batches = self._batches(items, self.unit_ids)
         n_frames = sum(it.n_frames for it in items)
         self.log(f"corpus {corpus.name}: {len(items)} training utterances ({n_frames / 100:.0f} s), "
                  f"{len(test)} held out; {len(self.units)} units ({cfg.units.inventory}); "
@@ -235,7 +235,12 @@ class Trainer:
         return out
 
     def _batches(self, items, unit_ids):
-        return make_batches(items, unit_ids, self.cfg.training.batch_frames)
+        """This process's share of the length-sorted batches of ``items``: every ``world``-th batch.
+
+        Splitting at batch granularity means each batch is computed exactly as in a one-process run; only the
+        (float64) order of summing the statistics differs between 1 and N processes.
+        """
+        return make_batches(items, unit_ids, self.cfg.training.batch_frames)[self.rank :: self.world]
 
     # -- model construction -----------------------------------------------------------------------------------
 
@@ -271,10 +276,14 @@ class Trainer:
         return self._m_step(model, stats, tag, tie=tie, update_letters=update_letters)
 
     def _m_step(self, model, stats: HMMStats, tag: str, *, tie=None, update_letters="tmvw") -> dict:
-        if stats is None:
-            raise TrainingError("no training data in this process (more processes than utterances?)")
+        if stats is None:  # this process got no batch: it still takes part in the all-reduce
+            from torchlip.hmm.stats import zero_stats
+
+            stats = zero_stats(model)
         if _dist() is not None:
             stats.all_reduce()
+        if float(stats.num_sequences) == 0:
+            raise TrainingError(f"{tag}: no utterance could be aligned to its units (all {int(stats.num_rejected)} rejected)")
         if tie is not None:
             _tie_transitions(stats, tie)
         frames = max(float(stats.num_frames), 1.0)
@@ -323,13 +332,13 @@ class Trainer:
             return self._segment_batches
         E = self.cfg.model.states
         seg_items, seg_units = [], []
-        for i in self.local:
+        for i in range(len(self.items)):
             it = self.items[i]
             for (a, b), u in zip(it.spans, self.unit_ids[i]):
                 if b - a >= E:
                     seg_items.append(Item(f"{it.id}:{a}", {s: x[a:b] for s, x in it.features.items()}))
                     seg_units.append([u])
-        self._segment_batches = make_batches(seg_items, seg_units, self.cfg.training.batch_frames)
+        self._segment_batches = self._batches(seg_items, seg_units)
         return self._segment_batches
 
     def _init_iteration(self, i: int) -> None:
@@ -350,10 +359,6 @@ class Trainer:
                                     banded=True).paths
             s = accumulate_alignment(model, feats, units, paths, L, ul)
             stats = s if stats is None else stats + s
-        if stats is None:  # no process may skip the collective: contribute zeros
-            from torchlip.hmm.stats import zero_stats
-
-            stats = zero_stats(model)
         self._m_step(model, stats, f"init:{i}")
 
     def _cd_contexts(self):
@@ -388,7 +393,6 @@ class Trainer:
             # composite position -> (unit slot, state position) -> context-dependent state id
             ids = torch.zeros(B, S, dtype=torch.long)
             for bi, i in enumerate(b["index"]):
-                i = self.local[i]
                 cs = torch.tensor(cd_ids[i], dtype=torch.long)
                 n = len(cs) * E
                 ids[bi, :n] = (cs[:, None] * E + torch.arange(E)[None, :]).reshape(-1)
@@ -489,7 +493,7 @@ class Trainer:
         E = self.cfg.model.states
         centre = torch.tensor([self.system.unit_index(c[1]) for c in distinct])
         tie = (centre[:, None] * E + torch.arange(E)[None, :]).reshape(-1)
-        batches = self._batches([self.items[i] for i in self.local], [cd_ids[i] for i in self.local])
+        batches = self._batches(self.items, cd_ids)
         return model, distinct, tie, batches
 
     def _tied_iteration(self, tag: str, split: Optional[Dict[str, int]] = None) -> None:

@@ -36,7 +36,7 @@ def align_for_refinement(trainer) -> None:
     model.set_stream_weights(**{s: (1.0 if s in SPEECH_STREAMS else 0.0) for s in model.stream_names})
     lips_of = model.state_to_pool("lips")
     out = {}
-    batches = trainer._batches([trainer.items[i] for i in trainer.local], [cd_ids[i] for i in trainer.local])
+    batches = trainer._batches(trainer.items, cd_ids)
     for b in trainer._bar(batches, "refine_align"):
         feats = {s: b["features"][s] for s in SPEECH_STREAMS}
         v = model.align(feats, b["units"], b["lengths"], b["unit_lengths"])
@@ -45,7 +45,7 @@ def align_for_refinement(trainer) -> None:
             ids = v.paths[bi, :L]
             if bool((ids < 0).any()):
                 continue  # no path: this utterance does not take part
-            out[trainer.local[i]] = lips_of[ids]
+            out[i] = lips_of[ids]
     trainer.refine_alignment = out
     trainer.log(f"  refine_align   {len(out)} utterances aligned (speech streams only)")
 
@@ -105,11 +105,18 @@ def _refine_iteration(trainer, i: int) -> None:
     lv = pool.log_variances.detach()[:, 0].double().requires_grad_(True)
     with torch.enable_grad():
         loss, frames = _objective(trainer, z * scale, lv, cfg.method)
-        gz, glv = torch.autograd.grad(loss, (z, lv))
+        if loss.requires_grad:
+            gz, glv = torch.autograd.grad(loss, (z, lv))
+        else:  # no utterance in this process: zero gradient into the all-reduce
+            gz, glv = torch.zeros_like(z), torch.zeros_like(lv)
     stats = torch.cat([gz.reshape(-1), glv.reshape(-1), torch.tensor([float(loss.detach()), float(frames)], dtype=torch.float64)])
     _all_reduce([stats])
     n = z.numel()
     frames = float(stats[-1])
+    if frames == 0:
+        from torchlip.system.recipe import TrainingError
+
+        raise TrainingError("[refine] no recorded lip frames in the aligned training utterances")
     gz, glv = stats[:n].reshape(z.shape) / frames, stats[n : 2 * n].reshape(lv.shape) / frames
     value = float(stats[-2]) / frames
     if not cfg.variances:
