@@ -58,9 +58,7 @@ def held_out_score(model_dir: Path, log=print) -> dict | None:
         return None
     synth = LipSynthesizer.load(model_dir)
     corpus = open_corpus(meta["corpus"]["root"], meta["corpus"].get("layout") or None)
-    f = dict(meta["features"])
-    f["windows"] = tuple((l, r, tuple(c)) for l, r, c in f["windows"])
-    cache = FeatureCache(meta["config"]["features"]["cache"], FeatureConfig(**f))
+    cache = FeatureCache(meta["config"]["features"]["cache"], FeatureConfig.from_dict(meta["features"]))
     name = meta["lip_names"][0]
     refs, syns, scores = [], [], []
     t0 = time.perf_counter()

@@ -70,3 +70,31 @@ def test_damaged_entry_is_recomputed(tmp_path):
     cache.path(u).write_bytes(b"garbage")
     f = cache.get(u)
     assert cache.misses == 2 and torch.isfinite(f.speech).all()
+
+
+def test_marker_coordinates_as_motion_features(tmp_path):
+    """[features] markers: every coordinate of the named markers joins the motion stream, deltas included."""
+    from torchlip.corpus import FeatureConfig, extract_features, open_demo_corpus
+
+    utt = open_demo_corpus()["vtl0003"]
+    plain = extract_features(utt)
+    both = extract_features(utt, FeatureConfig(markers=("UL", "LL")))
+    D0 = len(plain.lip_names) // 3
+    names = both.lip_names
+    assert names[:D0] == plain.lip_names[:D0]
+    assert names[D0:D0 + 4] == ("UL_x", "UL_y", "LL_x", "LL_y")
+    assert names[len(names) // 3 + D0] == "d_UL_x"
+    D = len(names) // 3
+    # statics of the original features are unchanged; the opening equals |UL_y - LL_y| for this corpus
+    assert torch.allclose(both.lips[:, :D0], plain.lips[:, :D0])
+    opening = (both.lips[:, names.index("UL_y")] - both.lips[:, names.index("LL_y")]).abs()
+    assert torch.allclose(opening, plain.lips[:, 0], atol=1e-3)
+    # deltas of the marker columns follow the windows
+    x = both.lips[:, names.index("UL_x")].double()
+    d = both.lips[:, D + names.index("UL_x")].double()
+    assert torch.allclose(d[1:-1], 0.5 * (x[2:] - x[:-2]), atol=1e-5)
+    assert FeatureConfig().to_json() == FeatureConfig(markers=()).to_json()  # old cache keys kept
+    assert FeatureConfig.from_dict(__import__("json").loads(FeatureConfig(markers=("UL",)).to_json())) == \
+        FeatureConfig(markers=("UL",))
+    with pytest.raises(ValueError, match="no marker"):
+        extract_features(utt, FeatureConfig(markers=("NOSE",)))

@@ -348,3 +348,17 @@ def test_refinement_through_mlpg_lowers_its_objective(tmp_path, method):
     a = open_demo_corpus()["vtl0000"].load_audio()
     res = synth.synth(a.waveform, a.sample_rate)
     assert torch.isfinite(res.trajectory).all()
+
+
+def test_motion_stream_comes_from_the_config(tmp_path):
+    """The generated stream is whatever [features] motion names: here opening plus raw marker coordinates."""
+    cfg = config_from_dict(tiny_config(tmp_path, corpus={"max_utterances": 10, "test_glob": ["vtl014[0-3]"]},
+                                       features={"markers": ["UL", "LL"], "motion": ["opening", "UL_y", "LL_x"]}))
+    out = Trainer(cfg, tmp_path / "m", progress=False, log=lambda m: None).run()
+    synth = LipSynthesizer.load(out)
+    assert synth.lip_names == ("opening", "UL_y", "LL_x")
+    a = open_demo_corpus()["vtl0141"].load_audio()
+    res = synth.synth(a.waveform, a.sample_rate)
+    assert res.trajectory.shape[1] == 3 and torch.isfinite(res.trajectory).all()
+    # upper lip y (half the opening, positive) and the opening move together
+    assert float(metrics.correlation(res.trajectory[:, 0], res.trajectory[:, 1])) > 0.8

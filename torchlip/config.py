@@ -58,13 +58,16 @@ class FeaturesSection:
     max_gap: float = 0.1
     tolerance: float = 0.1
     motion: list = field(default_factory=lambda: ["opening", "protrusion"])
+    markers: list = field(default_factory=list)  # raw marker coordinates to offer as motion features ("*": all)
     cache: str = "out/cache"
 
     def feature_config(self):
         from torchlip.corpus.cache import FeatureConfig
 
         names = {f.name for f in dataclasses.fields(FeatureConfig)}
-        return FeatureConfig(**{k: v for k, v in dataclasses.asdict(self).items() if k in names})
+        kw = {k: v for k, v in dataclasses.asdict(self).items() if k in names}
+        kw["markers"] = tuple(kw.get("markers", ()))
+        return FeatureConfig(**kw)
 
 
 @dataclass

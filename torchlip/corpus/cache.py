@@ -30,7 +30,7 @@ from torchlip.corpus.base import Corpus, Utterance
 from torchlip.corpus.labels import Segment
 from torchlip.features.audio import MODEL_SAMPLE_RATE, resample
 from torchlip.features.f0 import f0_msd_streams, track_pitch
-from torchlip.features.lips import lip_features
+from torchlip.features.lips import lip_features, marker_features
 from torchlip.features.speech import mel_cepstrum
 from torchlip.windows import DELTA_WINDOWS, apply_windows
 from torchlip.io import atomic_path
@@ -57,10 +57,24 @@ class FeatureConfig:
     tolerance: float = 0.1
     windows: tuple = tuple((w.left, w.right, tuple(w.coefficients)) for w in DELTA_WINDOWS)
     pitch: dict = field(default_factory=dict)  # extra keyword arguments for track_pitch
+    markers: tuple = ()  # raw marker coordinates appended to the motion features ("*": every marker)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FeatureConfig":
+        """The inverse of ``json.loads(config.to_json())`` (lists back to tuples)."""
+        d = dict(d)
+        if "windows" in d:
+            d["windows"] = tuple((int(l), int(r), tuple(float(x) for x in c)) for l, r, c in d["windows"])
+        d["markers"] = tuple(d.get("markers", ()))
+        return cls(**d)
 
     def to_json(self) -> str:
         d = dataclasses.asdict(self)
         d["windows"] = [[l, r, list(c)] for l, r, c in self.windows]
+        if self.markers:  # (left out when empty: configurations without markers keep their cache keys)
+            d["markers"] = list(self.markers)
+        else:
+            d.pop("markers")
         return json.dumps(d, sort_keys=True)
 
 
@@ -128,7 +142,22 @@ def extract_features(utt: Utterance, config: FeatureConfig = FeatureConfig()) ->
         lf = lip_features(**m.lip_markers(), capture_rate=m.rate, frame_rate=1.0 / config.frame_shift, n_frames=T,
                           max_gap=config.max_gap, tolerance=config.tolerance, windows=config.windows,
                           forward_axis=m.lips.forward_axis, forward_sign=m.lips.forward_sign, source=utt.id)
-        feats.lips, feats.lips_valid, feats.lip_names = lf.values.float(), lf.valid, lf.names
+        values, valid, names = lf.values, lf.valid, lf.names
+        if config.markers:
+            wanted = sorted(m.markers) if tuple(config.markers) == ("*",) else list(config.markers)
+            missing = [k for k in wanted if k not in m.markers]
+            if missing:
+                raise ValueError(f"{utt.id}: no marker(s) {missing}; the motion has {sorted(m.markers)}")
+            mf = marker_features({k: m.markers[k] for k in wanted}, capture_rate=m.rate,
+                                 frame_rate=1.0 / config.frame_shift, n_frames=T, max_gap=config.max_gap,
+                                 tolerance=config.tolerance, windows=config.windows, source=utt.id)
+            K = len(config.windows)
+            a, b = values.shape[-1] // K, mf.values.shape[-1] // K
+            values = torch.cat([torch.cat([values[:, k * a:(k + 1) * a], mf.values[:, k * b:(k + 1) * b]], 1)
+                                for k in range(K)], 1)
+            names = tuple(n for k in range(K) for n in (names[k * a:(k + 1) * a] + mf.names[k * b:(k + 1) * b]))
+            valid = valid & mf.valid
+        feats.lips, feats.lips_valid, feats.lip_names = values.float(), valid, names
     feats.labels = utt.load_labels()
     return feats
 

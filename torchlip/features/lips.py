@@ -291,6 +291,51 @@ def lip_features(
     return LipFeatures(y, v, names)
 
 
+def marker_features(
+    markers: dict,
+    *,
+    capture_rate: float,
+    frame_rate: float = 100.0,
+    n_frames: Optional[int] = None,
+    max_gap: float = 0.1,
+    tolerance: float = 0.1,
+    windows: Optional[Sequence] = DELTA_WINDOWS,
+    source: str = "motion",
+) -> LipFeatures:
+    """Raw marker coordinates as motion features: ``{name: (T, C)}`` → ``<name>_x``, ``_y``, ``_z`` (+ deltas).
+
+    The same steps as :func:`lip_features` (gap filling, anti-aliased resampling, alignment to the audio's
+    frames, windows), applied to every coordinate of every given marker (e.g. all lip sensors in 3-D, or a
+    head sensor for head motion). Returns ``(values (T, K * sum C), valid (T,), names)``.
+    """
+    if not markers:
+        raise ValueError(f"{source}: no markers given")
+    cols, names, miss = [], [], None
+    for name, m in markers.items():
+        m = torch.as_tensor(m, dtype=torch.float64)
+        if m.dim() != 2 or m.shape[1] > 3:
+            raise ValueError(f"{source}: marker {name!r} must have shape (T, C <= 3), got {tuple(m.shape)}")
+        bad = ~torch.isfinite(m).all(-1)
+        miss = bad if miss is None else miss | bad
+        cols.append(m)
+        names += [f"{name}_{a}" for a in "xyz"[: m.shape[1]]]
+    filled = [fill_gaps(m, miss, capture_rate, max_gap) for m in cols]
+    valid = filled[0][1]
+    x = torch.cat([f[0] for f in filled], -1)
+    y, v = resample_motion(x, capture_rate, frame_rate, valid)
+    if n_frames is not None:
+        y, v = align_frames(y, v, n_frames, frame_rate, tolerance, source)
+    names = tuple(names)
+    if windows:
+        v = window_mask(v, windows).all(-1)
+        y = apply_windows(y, windows, dim=-2)
+        prefixes = ["", "d_", "dd_"] + [f"w{k}_" for k in range(3, len(windows))]
+        names = tuple(p + n for p in prefixes[: len(windows)] for n in names)
+    if not bool(torch.isfinite(y).all()):
+        raise ValueError(f"{source}: non-finite marker features after gap filling")
+    return LipFeatures(y, v, names)
+
+
 class LipFeatureExtractor(torch.nn.Module):
     """Module form of :func:`lip_features` holding the rates, gap and window configuration.
 

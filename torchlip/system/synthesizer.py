@@ -94,9 +94,7 @@ class HMMLipSynthesizer(LipSynthesizer):
 
         self.system = system
         meta = system.meta
-        f = dict(meta["features"])
-        f["windows"] = tuple((l, r, tuple(c)) for l, r, c in f["windows"])
-        self.feature_config = FeatureConfig(**f)
+        self.feature_config = FeatureConfig.from_dict(meta["features"])
         self.lip_names = tuple(meta["lip_names"])
         self.frame_rate = float(meta["frame_rate"])
         cfg = meta["config"]
