@@ -31,6 +31,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args()
+    import torchlip  # noqa: F401  (importing its compiled dependencies may reset torch's thread count)
+
     if args.threads:
         torch.set_num_threads(args.threads)
     model = Path(args.model)

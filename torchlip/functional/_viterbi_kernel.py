@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from torchlip.functional._ldl_sweep import _Kernel
+
 __all__ = ["viterbi_paths"]
 
 
@@ -58,9 +60,12 @@ def _one(em, init, W, final, left, banded, T, out):
     return best
 
 
-@njit(parallel=True, cache=True)
+@_Kernel
 def viterbi_paths(em, init, W, final, lengths, left, banded, paths, best):
-    """``em (T, B, S)``, ``init/final (B, S)``, ``W (B, S, K)``, ``lengths (B,)`` → ``paths (B, T)``, ``best (B,)``."""
+    """``em (T, B, S)``, ``init/final (B, S)``, ``W (B, S, K)``, ``lengths (B,)`` → ``paths (B, T)``, ``best (B,)``.
+
+    Call with ``work=`` and ``groups=`` (sequences): one sequence runs serially, so no thread pool is woken
+    (whose spinning workers would slow the tensor ops that follow on a small machine)."""
     T, B, S = em.shape
     for b in prange(B):
         L = lengths[b]

@@ -139,21 +139,33 @@ class HMMLipSynthesizer(LipSynthesizer):
             return [(self.system.unit_index(self.system.silence or self.system.units[-1]), 0, int(lengths[0]))]
         return [(int(u), int(a), int(b)) for u, a, b in zip(units, d.starts[0], d.ends[0])]
 
-    def align(self, streams: Dict[str, Tensor], unit_ids: Sequence[int]) -> Tensor:
-        """State alignment ``(T,)`` (lip-pool ids) of the context-dependent models of ``unit_ids`` (speech only)."""
-        names = [self.system.units[u] for u in unit_ids]
+    def align(self, streams: Dict[str, Tensor], rec: Sequence[tuple], block: int = 12) -> Tensor:
+        """State alignment ``(T,)`` (lip-pool ids) of the context-dependent models of the recognised units.
+
+        ``rec``: ``[(unit id, start, end), ...]`` from :meth:`recognise`. The triphone sequence is aligned to
+        the speech (speech streams only) in blocks of ``block`` units between the recogniser's unit boundaries,
+        so the cost is ``O(T x block x states)`` instead of growing with the utterance's unit count; a block
+        that cannot be traversed keeps the recogniser's spans with states spread evenly.
+        """
+        names = [self.system.units[u] for u, _, _ in rec]
         boundary = self.system.silence or "#"
         ctx_mode = self.system.meta["config"]["units"]["context"]
         ctxs = [(n, n, n) for n in names] if ctx_mode == "none" else contexts(names, boundary)
         model = self.system.cd_model(ctxs)
         model.set_stream_weights(**{s: (1.0 if s in SPEECH_STREAMS else 0.0) for s in model.stream_names})
-        feats = {s: streams[s][None] for s in SPEECH_STREAMS}
-        L = len(ctxs)
-        v = model.align(feats, torch.arange(L)[None])
-        ids = v.paths[0]
-        if bool((ids < 0).any()):  # the recognised sequence cannot be traversed: fall back to its own segmentation
-            return None
-        return model.state_to_pool("lips")[ids]
+        lips_of = model.state_to_pool("lips")
+        out = []
+        for k in range(0, len(rec), block):
+            part = rec[k : k + block]
+            a, b = part[0][1], part[-1][2]
+            feats = {s: streams[s][None, a:b] for s in SPEECH_STREAMS}
+            v = model.align(feats, torch.arange(k, k + len(part))[None])
+            ids = v.paths[0]
+            if bool((ids < 0).any()):
+                out.append(self._segment_states([(u, s - a, e - a) for u, s, e in part], ctxs[k : k + len(part)]))
+            else:
+                out.append(lips_of[ids])
+        return torch.cat(out)
 
     def _synth_one(self, waveform: Tensor, sample_rate: int) -> Synthesis:
         from torchlip.corpus.cache import waveform_features
@@ -176,9 +188,7 @@ class HMMLipSynthesizer(LipSynthesizer):
             t0 = clock()
             rec = self.recognise(chunk)
             t1 = clock()
-            ids = self.align(chunk, [u for u, _, _ in rec])
-            if ids is None:
-                ids = self._segment_states(rec)
+            ids = self.align(chunk, rec)
             times["recognition"] += t1 - t0
             times["alignment"] += clock() - t1
             pool_ids.append(ids)
@@ -197,11 +207,9 @@ class HMMLipSynthesizer(LipSynthesizer):
         self.last_timings = times
         return Synthesis(c, self.lip_names, self.frame_rate, units=segments, states=pid, variance=var)
 
-    def _segment_states(self, rec) -> Tensor:
-        """Lip-pool ids from the decoder's unit spans alone: states spread evenly over each span."""
-        names = [self.system.units[u] for u, _, _ in rec]
-        boundary = self.system.silence or "#"
-        leaves = self.system.tree_leaves(contexts(names, boundary))["lips"]  # (L, E)
+    def _segment_states(self, rec, ctxs) -> Tensor:
+        """Lip-pool ids from unit spans alone: each unit's states spread evenly over its span."""
+        leaves = self.system.tree_leaves(ctxs)["lips"]  # (L, E)
         E = leaves.shape[1]
         out = []
         for k, (_, a, b) in enumerate(rec):
