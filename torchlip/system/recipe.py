@@ -563,7 +563,8 @@ class Trainer:
 
         with atomic_dir(self.ckpt) as tmp:
             self.system.write(tmp)
-            prog = {"done": self.done, "history": self.history, "config": self.cfg.to_dict()}
+            prog = {"done": self.done, "history": self.history, "config": self.cfg.to_dict(),
+                    "seconds": self._seconds()}
             if self.cd_stats is not None:
                 prog["cd_contexts"] = [list(c) for c in self.cd_stats["contexts"]]
                 save_file({f"{s}.{k}": v.contiguous() for s, a in self.cd_stats["stats"].items() for k, v in a.items()},
@@ -585,6 +586,7 @@ class Trainer:
         meta = json.loads((self.ckpt / "model.json").read_text())
         self.system = HMMSystem.load(self.ckpt, meta)
         self.done = list(prog["done"])
+        self._prior_seconds = float(prog.get("seconds", 0.0))
         self.history = list(prog["history"])
         if "cd_contexts" in prog:
             t = load_file(str(self.ckpt / "cd_stats.safetensors"))
@@ -599,8 +601,13 @@ class Trainer:
 
     # -- run --------------------------------------------------------------------------------------------------
 
+    def _seconds(self) -> float:
+        """Training time so far, summed over interrupted runs."""
+        return round(self._prior_seconds + time.perf_counter() - self._t_start, 1)
+
     def run(self) -> Path:
-        t_start = time.perf_counter()
+        t_start = self._t_start = time.perf_counter()
+        self._prior_seconds = 0.0
         self.prepare()
         resumed = False
         if self.resume:
@@ -626,7 +633,7 @@ class Trainer:
                 return self.ckpt
         self.system.meta["training"] = {"history": self.history, "steps": self.done,
                                         "processes": self.world,
-                                        "seconds": round(time.perf_counter() - t_start, 1)}
+                                        "seconds": self._seconds(), "step_seconds": {k: round(v, 2) for k, v in self.timings.items()}}
         if self.rank == 0:
             self.system.save(self.model_dir)
             shutil.rmtree(self.ckpt, ignore_errors=True)
