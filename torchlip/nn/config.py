@@ -34,14 +34,14 @@ class NeuralConfig:
     gv_weight: float = 1.0
     gv_iterations: int = 20
     # training
-    epochs: int = 40
+    epochs: int = 80  # maximum number of epochs
     batch_size: int = 8  # utterances per batch
     buckets: int = 4  # length buckets: batches are drawn within a bucket, bucket batches shuffled
     learning_rate: float = 0.003
     weight_decay: float = 0.0
     grad_clip: float = 1.0  # max gradient norm (0: no clipping)
     validation_fraction: float = 0.1  # of the training split, for early stopping (never the test split)
-    patience: int = 8  # epochs without a validation improvement before stopping (0: never stop early)
+    patience: int = 10  # epochs without a validation improvement before stopping (0: never stop early)
     seed: int = 0
     threads: int = 0  # torch intra-op threads during training (0: leave as set)
     progress: bool = True  # tqdm progress bar per epoch

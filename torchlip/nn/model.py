@@ -270,8 +270,9 @@ class NeuralLipModel(nn.Module):
     over training utterances of each utterance's static variance; ones until fitted).
     """
 
-    def __init__(self, n_static: int, config: NeuralConfig = NeuralConfig(), windows: Sequence = DELTA_WINDOWS):
+    def __init__(self, n_static: int, config: Optional[NeuralConfig] = None, windows: Sequence = DELTA_WINDOWS):
         super().__init__()
+        config = NeuralConfig() if config is None else config
         config.validate()
         self.config = config
         self.windows = as_windows(windows)
