@@ -11,7 +11,7 @@ from torchlip.config import ConfigError, config_from_dict
 from torchlip.functional import global_variance, mlpg
 from torchlip.nn import NeuralConfig, NeuralLipModel, NeuralLipSynthesizer
 from torchlip.nn.model import mge_loss, reverse_padded, save_model_files
-from torchlip.nn.train import CHECKPOINT, LengthBucketSampler, select_lip_columns, train_neural
+from torchlip.nn.train import LengthBucketSampler, checkpoint_path, select_lip_columns, train_neural
 from torchlip.synthesis import LipSynthesizer, ModelFormatError
 
 TEST_GLOB = ["vtl013?", "vtl014?"]
@@ -274,7 +274,7 @@ def test_resume_gives_the_uninterrupted_model(tmp_path, cache):
 
     with pytest.raises(_Crash):
         train_neural(cfg, split, log=crash_after_two)
-    assert (split / CHECKPOINT).is_file() and not (split / "model.json").exists()
+    assert checkpoint_path(split).is_file() and not split.exists()  # the model dir appears only at the end
     lines = []
     train_neural(cfg, split, resume=True, log=lines.append)
     assert any("resuming" in s and "epoch 2" in s for s in lines)
@@ -285,10 +285,14 @@ def test_resume_gives_the_uninterrupted_model(tmp_path, cache):
     ha = json.loads((full / "model.json").read_text())["training"]["history"]
     hb = json.loads((split / "model.json").read_text())["training"]["history"]
     assert [(h["train"], h["valid"]) for h in ha] == [(h["train"], h["valid"]) for h in hb]
+    assert not checkpoint_path(split).parent.exists() and not checkpoint_path(full).parent.exists()
 
     # a checkpoint of a different run is refused, naming what differs
+    other = tmp_path / "other"
+    with pytest.raises(_Crash):
+        train_neural(cfg, other, log=crash_after_two)
     with pytest.raises(ValueError, match="hidden"):
-        train_neural(_cfg(cache, epochs=3, hidden=8), split, resume=True, log=lambda s: None)
+        train_neural(_cfg(cache, epochs=3, hidden=8), other, resume=True, log=lambda s: None)
 
 
 def test_training_learns(tmp_path, cache):
@@ -338,7 +342,9 @@ def test_load_and_synth_a_demo_waveform(trained):
     assert NeuralLipSynthesizer.load(trained).lip_names == ("opening", "protrusion")
     utt = open_corpus("demo")["vtl0131"]
     audio = load_audio(utt.files[0])
+    threads = torch.get_num_threads()
     out = synth.synth(audio.waveform, audio.sample_rate)
+    assert torch.get_num_threads() == threads  # the model's thread setting is scoped to the call
     T = round(audio.waveform.shape[-1] / audio.sample_rate * 100)
     assert out.trajectory.shape[1] == 2 and abs(out.n_frames - T) <= 3
     assert bool(torch.isfinite(out.trajectory).all()) and out.units == []

@@ -43,7 +43,7 @@ class NeuralConfig:
     validation_fraction: float = 0.1  # of the training split, for early stopping (never the test split)
     patience: int = 10  # epochs without a validation improvement before stopping (0: never stop early)
     seed: int = 0
-    threads: int = 0  # torch intra-op threads during training (0: leave as set)
+    threads: int = 1  # torch intra-op threads while training and synthesising (0: leave as set)
     progress: bool = True  # tqdm progress bar per epoch
 
     def validate(self) -> None:

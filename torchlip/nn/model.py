@@ -34,6 +34,7 @@ Losses (normalised units, averaged over the frames that exist and have valid lip
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from pathlib import Path
@@ -50,7 +51,7 @@ from torchlip.windows import DELTA_WINDOWS, as_windows
 __all__ = [
     "N_SPEECH", "N_LF0", "INPUT_DIM", "NeuralOutput", "NeuralLipModel", "NeuralLipSynthesizer",
     "length_mask", "normalise_inputs", "head_statistics", "mge_loss", "trajectory_nll",
-    "RecurrentEncoder", "ConformerEncoder", "reverse_padded", "MLPG_ENGINE", "save_model_files", "load_model_files", "feature_config_from_dict",
+    "RecurrentEncoder", "ConformerEncoder", "reverse_padded", "MLPG_ENGINE", "torch_threads", "save_model_files", "load_model_files", "feature_config_from_dict",
 ]
 
 N_SPEECH = 39
@@ -67,6 +68,24 @@ INPUT_DIM = N_SPEECH + 2 * N_LF0  # speech | lf0 | voicing flags
 # torch's own for the cores and the network's forward/backward passes slow down several-fold; the per-batch
 # systems of this model are small, so the tensor engine costs little and keeps everything in torch.
 MLPG_ENGINE = "cr"
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Run the block with ``n`` torch intra-op threads (``n <= 0``: unchanged), restored afterwards.
+
+    The recurrent encoders here are small: one thread is as fast as two on an idle machine, and on a busy one
+    a second OpenMP thread that waits for a core slows every operation down several-fold.
+    """
+    old = torch.get_num_threads()
+    if n <= 0 or n == old:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def length_mask(lengths: Tensor, T: int) -> Tensor:
@@ -431,26 +450,32 @@ class NeuralLipSynthesizer(LipSynthesizer):
 
     ``synth(waveform, sr)`` runs the shared speech front end (:func:`torchlip.corpus.waveform_features`), the
     network on the padded batch and the MLPG head (with GV when the model was configured so). ``variance``
-    is the MLPG posterior variance ``diag((WᵀPW)⁻¹)`` in the data's units² (``None`` for the regression head).
+    is the MLPG posterior variance ``diag((WᵀPW)⁻¹)`` in the data's units² (``None`` for the regression head;
+    with GV it is still the plain MLPG posterior's).
+
+    ``LipSynthesizer.load(dir, global_variance=..., threads=...)`` overrides the model's ``[neural]``
+    ``global_variance`` and ``threads`` (torch threads during ``synth``; ``0``: leave torch's setting).
     """
 
     kind = "neural"
 
     def __init__(self, model: NeuralLipModel, feature_config, lip_names: Sequence[str], frame_rate: float,
-                 meta: Optional[dict] = None, global_variance: Optional[bool] = None):
+                 meta: Optional[dict] = None, global_variance: Optional[bool] = None, threads: Optional[int] = None):
         self.model = model.eval()
         self.feature_config = feature_config
         self.lip_names = tuple(lip_names)
         self.frame_rate = float(frame_rate)
         self.meta = meta or {}
         self.global_variance = model.config.global_variance if global_variance is None else bool(global_variance)
+        self.threads = model.config.threads if threads is None else int(threads)
 
     @classmethod
-    def _load(cls, model_dir: Path, meta: dict, global_variance: Optional[bool] = None, **kwargs) -> "NeuralLipSynthesizer":
+    def _load(cls, model_dir: Path, meta: dict, global_variance: Optional[bool] = None, threads: Optional[int] = None,
+              **kwargs) -> "NeuralLipSynthesizer":
         if kwargs:
             raise TypeError(f"NeuralLipSynthesizer.load: unexpected argument(s) {sorted(kwargs)}")
         model, fc = load_model_files(model_dir, meta)
-        return cls(model, fc, meta["lip_names"], meta["frame_rate"], meta, global_variance)
+        return cls(model, fc, meta["lip_names"], meta["frame_rate"], meta, global_variance, threads)
 
     @torch.no_grad()
     def synth_features(self, speech: List[Tensor], lf0: List[Tensor], voiced: List[Tensor]) -> List[Synthesis]:
@@ -477,6 +502,7 @@ class NeuralLipSynthesizer(LipSynthesizer):
     def _synth_batch(self, waveforms: List[Tensor], sample_rate: int) -> List[Synthesis]:
         from torchlip.corpus.cache import waveform_features
 
-        streams = [waveform_features(w, sample_rate, self.feature_config) for w in waveforms]
-        return self.synth_features([s.speech for s in streams], [s.lf0 for s in streams],
-                                   [s.lf0_voiced for s in streams])
+        with torch_threads(self.threads):
+            streams = [waveform_features(w, sample_rate, self.feature_config) for w in waveforms]
+            return self.synth_features([s.speech for s in streams], [s.lf0 for s in streams],
+                                       [s.lf0_voiced for s in streams])

@@ -8,11 +8,13 @@ Recipe (all settings in ``[neural]``, :class:`~torchlip.nn.config.NeuralConfig`)
 3. fit the input/output normalisation and the GV statistics on the remaining (fitting) utterances;
 4. train with Adam and gradient clipping on length-bucketed batches (:class:`LengthBucketSampler`) for up to
    ``epochs`` epochs; stop after ``patience`` epochs without a validation improvement and keep the best weights;
-5. after every epoch write ``OUT/checkpoint/state.safetensors`` atomically: weights, best weights, Adam state,
-   the torch RNG state and the epoch as plain tensors, the rest as JSON metadata. ``resume=True`` continues
-   from it and ends with the same model as an uninterrupted run;
-6. score the test split (RMSE and correlation per motion feature) and write the model directory ``OUT``
-   (``model.json`` + ``model.safetensors``, the checkpoint kept beside them) atomically.
+5. after every epoch write the checkpoint ``.OUT.checkpoint/state.safetensors`` beside the model directory
+   (the HMM trainer's convention) atomically: weights, best weights, Adam state, the torch RNG state and the
+   epoch as plain tensors, the rest as JSON metadata. ``resume=True`` continues from it and ends with the
+   same model as an uninterrupted run;
+6. score the test split (RMSE and correlation per motion feature), write the model directory ``OUT``
+   (``model.json`` + ``model.safetensors``) atomically and remove the checkpoint: the model directory only
+   appears once training has finished.
 
 The same seed gives the same weights (shuffling uses generators seeded from ``seed`` and the epoch; the global
 torch RNG, used by dropout and initialisation, is seeded at the start and restored for the caller).
@@ -20,7 +22,6 @@ torch RNG, used by dropout and initialisation, is seeded at the start and restor
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import shutil
@@ -32,12 +33,10 @@ import torch
 from torch import Tensor, nn
 
 from torchlip.nn.config import NeuralConfig
-from torchlip.nn.model import N_LF0, N_SPEECH, NeuralLipModel, NeuralLipSynthesizer, save_model_files
+from torchlip.nn.model import N_LF0, N_SPEECH, NeuralLipModel, NeuralLipSynthesizer, save_model_files, torch_threads
 
 __all__ = ["train_neural", "LengthBucketSampler", "collate", "select_lip_columns", "fit_normalisation",
-           "CHECKPOINT", "evaluate_split"]
-
-CHECKPOINT = Path("checkpoint") / "state.safetensors"
+           "checkpoint_path", "evaluate_split"]
 # Keys of [neural] that may differ when a run is resumed (they do not change what one epoch computes).
 _RESUMABLE = ("epochs", "patience", "progress", "threads")
 
@@ -209,6 +208,12 @@ def evaluate_split(synth: NeuralLipSynthesizer, items: List[dict], batch_size: i
 # Checkpoints
 
 
+def checkpoint_path(out_dir) -> Path:
+    """``OUT.parent/.OUT.checkpoint/state.safetensors``: the checkpoint of a training into ``out_dir``."""
+    out_dir = Path(out_dir)
+    return out_dir.parent / f".{out_dir.name}.checkpoint" / "state.safetensors"
+
+
 def _fingerprint(ncfg: NeuralConfig, fc, motion, train_ids, valid_ids) -> dict:
     d = {k: v for k, v in ncfg.to_dict().items() if k not in _RESUMABLE}
     return {"neural": d, "features": json.loads(fc.to_json()), "motion": list(motion),
@@ -278,19 +283,6 @@ def _load_checkpoint(path: Path, model, opt, fingerprint: dict):
 # Training
 
 
-@contextlib.contextmanager
-def _threads(n: int):
-    if n <= 0:
-        yield
-        return
-    old = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
-
-
 def _load_features(cfg, log):
     from torchlip.corpus import FeatureCache, open_corpus
 
@@ -342,9 +334,9 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
     val_items = [it for i, it in enumerate(items) if i in val_set]
     fingerprint = _fingerprint(ncfg, fc, motion, [it["id"] for it in fit_items], [it["id"] for it in val_items])
 
-    ckpt = out_dir / CHECKPOINT
+    ckpt = checkpoint_path(out_dir)
     D = len(motion)
-    with torch.random.fork_rng(devices=[]), _threads(ncfg.threads):
+    with torch.random.fork_rng(devices=[]), torch_threads(ncfg.threads):
         torch.manual_seed(ncfg.seed)
         model = NeuralLipModel(D, ncfg, fc.windows)
         fit_normalisation(model, fit_items)
@@ -445,15 +437,14 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
                    "test_ids": [u.id for u in test_c]},
         "training": {"epochs": state["epoch"], "best_epoch": state["best_epoch"], "best_valid": state["best_val"],
                      "early_stopped": state["stopped"], "fit_ids": fingerprint["train_ids"],
-                     "valid_ids": fingerprint["valid_ids"], "history": state["history"]},
+                     "valid_ids": fingerprint["valid_ids"], "history": state["history"],
+                     "seconds": round(sum(h["seconds"] for h in state["history"]), 2)},
         "metrics": {"test": metrics},
         "n_static": D,
         "input_dim": N_SPEECH + 2 * N_LF0,
     }
     with atomic_dir(out_dir) as tmp:
         save_model_files(tmp, model, meta)
-        if ckpt.is_file():
-            (tmp / CHECKPOINT).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(ckpt, tmp / CHECKPOINT)
+    shutil.rmtree(ckpt.parent, ignore_errors=True)
     log(f"model written to {out_dir}")
     return out_dir
