@@ -45,14 +45,11 @@ def test_no_model_gives_a_clear_error(tmp_path, monkeypatch, capsys):
     assert not list(tmp_path.iterdir())
 
 
-def test_model_folder_without_a_synthesizer(tmp_path, monkeypatch, capsys):
-    import torchlip
-
-    if hasattr(torchlip, "LipSynthesizer"):
-        pytest.skip("LipSynthesizer exists: the model path is exercised by its own tests")
+def test_model_folder_that_is_not_a_model(tmp_path, capsys):
     (tmp_path / "m").mkdir()
-    assert main(["animate", "--model", str(tmp_path / "m"), "--out", str(tmp_path / "a.glb")]) == 2
-    assert "no LipSynthesizer" in capsys.readouterr().err
+    assert main(["animate", "--model", str(tmp_path / "m"), "--audio", "x.wav", "--out", str(tmp_path / "a.glb")]) == 2
+    assert "not a torchlip model directory" in capsys.readouterr().err
+    assert not (tmp_path / "a.glb").exists()
 
 
 def test_npz_and_csv_exports_round_trip(tmp_path, traj_csv, face):

@@ -362,3 +362,18 @@ def test_motion_stream_comes_from_the_config(tmp_path):
     assert res.trajectory.shape[1] == 3 and torch.isfinite(res.trajectory).all()
     # upper lip y (half the opening, positive) and the opening move together
     assert float(metrics.correlation(res.trajectory[:, 0], res.trajectory[:, 1])) > 0.8
+
+
+def test_animate_command_runs_the_trained_model(trained, tmp_path):
+    """`torchlip animate --model DIR --audio WAV` synthesises and writes a skinned glTF."""
+    _, model = trained
+    from torchlip.cli import main
+
+    wav = DEMO_CORPUS / "audio" / "vtl0142.wav"
+    assert main(["animate", "--model", str(model), "--audio", str(wav), "--out", str(tmp_path / "talk.glb")]) == 0
+    import pygltflib
+
+    g = pygltflib.GLTF2().load(str(tmp_path / "talk.glb"))
+    assert g.skins and g.animations
+    assert main(["animate", "--model", str(model), "--audio", str(tmp_path / "nope.wav"),
+                 "--out", str(tmp_path / "x.glb")]) == 2

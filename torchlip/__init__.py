@@ -36,3 +36,8 @@ __all__ += [
 from torchlip.synthesis import LipSynthesizer, Synthesis
 
 __all__ += ["LipSynthesizer", "Synthesis"]
+
+from torchlip import nn
+from torchlip.nn import NeuralLipModel
+
+__all__ += ["nn", "NeuralLipModel"]

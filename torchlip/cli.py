@@ -63,19 +63,21 @@ def _model_trajectory(model_dir: Path, audio: str | None):
             f"no trained model at {model_dir}; run python train.py (or pass --trajectory FILE.csv|npz, "
             "or --units FILE for the Rhubarb formats)"
         )
-    try:
-        from torchlip import LipSynthesizer  # lands with the end-to-end system
-    except ImportError:
-        raise CLIError(
-            f"found {model_dir}, but this version of torchlip has no LipSynthesizer to run it; "
-            "pass --trajectory FILE.csv|npz"
-        ) from None
+    from torchlip.features.audio import AudioError
+    from torchlip.synthesis import LipSynthesizer, ModelFormatError
+
     if audio is None:
         raise CLIError("--audio is required to animate with a model")
     from torchlip.animation.export import Trajectory
 
-    synth = LipSynthesizer.load(model_dir)
-    result = synth.synthesize(audio)
+    try:
+        synth = LipSynthesizer.load(model_dir)
+    except (ModelFormatError, FileNotFoundError) as e:
+        raise CLIError(f"{e} (train one with python train.py --out {model_dir})") from None
+    try:
+        result = synth.synthesize(audio)
+    except (AudioError, ValueError) as e:
+        raise CLIError(str(e)) from None
     return Trajectory(result.trajectory.detach().cpu().numpy(), tuple(result.feature_names), float(result.frame_rate))
 
 

@@ -645,8 +645,9 @@ def _viterbi_compiled(chain: _Chain, W: Tensor, pad) -> Viterbi:
     paths = np.full((B, T), -1, dtype=np.int64)
     best = np.empty(B, dtype=np.float64)
     left = 0 if pad is None else int(pad[0])
-    viterbi_paths(em, init, Wn, final, lengths, left, pad is not None, paths, best,
-                  work=int(lengths.sum()) * S * Wn.shape[-1], groups=B)
+    # serial: the recursion is a small part of an EM step, and a woken numba thread pool keeps spinning on
+    # the cores the tensor ops that follow need (measured 5-60x slower small ops on 2 cores)
+    viterbi_paths(em, init, Wn, final, lengths, left, pad is not None, paths, best, work=0, groups=1)
     best_t = torch.from_numpy(best).to(chain.emissions.dtype) + chain.offset
     return Viterbi(best_t, torch.from_numpy(paths))
 
