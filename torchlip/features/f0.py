@@ -49,34 +49,32 @@ class Pitch(NamedTuple):
     aperiodicity: torch.Tensor  # (..., T) d' at the chosen lag (1 where unvoiced)
 
 
-def yin_difference(
-    waveform: torch.Tensor, sample_rate: int, frame_shift: float = 0.01, f_min: float = 60.0
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """YIN cumulative mean normalised difference of centred frames.
+_BLOCK_FRAMES = 2048  # frames per block of the per-frame analysis (bounds memory on long input)
 
-    Args:
-        waveform: ``(..., samples)``.
-    Returns:
-        ``(cmnd (..., T, tau_max + 1), rms (..., T))`` with ``T = 1 + samples // hop``,
-        ``tau_max = ceil(sample_rate / f_min)``, ``cmnd[..., 0] = 1`` and ``rms`` the frame RMS over ``W``.
-    """
+
+def _yin_frames(waveform: torch.Tensor, sample_rate: int, frame_shift: float, f_min: float):
+    """Centred analysis frames ``(B, T, W + tau_max)`` as a view of the padded signal, and ``(W, tau_max)``."""
     hop = int(round(frame_shift * sample_rate))
     tau_max = int(math.ceil(sample_rate / f_min))
     W = tau_max
     N = waveform.shape[-1]
     T = 1 + N // hop
-    lead = waveform.shape[:-1]
     x = waveform.reshape(-1, N)
     L = W + tau_max
     x = torch.nn.functional.pad(x, (W // 2, L + hop))
-    frames = x.unfold(-1, L, hop)[:, :T]  # (B, T, L)
+    return x.unfold(-1, L, hop)[:, :T], W, tau_max
+
+
+def _cmnd(frames: torch.Tensor, W: int, tau_max: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """YIN's cumulative mean normalised difference of a block of frames ``(B, t, L)`` (see :func:`yin_difference`)."""
+    L = frames.shape[-1]
     n = 1 << (L - 1).bit_length()
     A = torch.fft.rfft(frames[..., :W], n=n)
     Bf = torch.fft.rfft(frames, n=n)
     r = torch.fft.irfft(A.conj() * Bf, n=n)[..., : tau_max + 1]
     sq = frames.pow(2)
     cs = torch.nn.functional.pad(sq.cumsum(-1), (1, 0))
-    taus = torch.arange(tau_max + 1, device=x.device)
+    taus = torch.arange(tau_max + 1, device=frames.device)
     e_tau = cs[..., taus + W] - cs[..., taus]
     e0 = e_tau[..., :1]
     d = (e0 + e_tau - 2 * r).clamp_min(0)
@@ -86,7 +84,51 @@ def yin_difference(
     ok = cum > 1e-12 * (e0 + 1e-30)
     cmnd[..., 1:] = torch.where(ok, d[..., 1:] * taus[1:].to(d.dtype) / cum.clamp_min(1e-30), torch.ones_like(cum))
     rms = (e0[..., 0] / W).sqrt()
+    return cmnd, rms
+
+
+def yin_difference(
+    waveform: torch.Tensor, sample_rate: int, frame_shift: float = 0.01, f_min: float = 60.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """YIN cumulative mean normalised difference of centred frames.
+
+    ``d_t(tau) = sum_{j<W} (x_{t+j} - x_{t+j+tau})^2`` from one FFT cross-correlation per frame and running
+    sums of squares, ``cmnd_t(tau) = d_t(tau) tau / sum_{k<=tau} d_t(k)`` (de Cheveigné & Kawahara 2002).
+
+    Args:
+        waveform: ``(..., samples)``.
+    Returns:
+        ``(cmnd (..., T, tau_max + 1), rms (..., T))`` with ``T = 1 + samples // hop``,
+        ``tau_max = ceil(sample_rate / f_min)``, ``cmnd[..., 0] = 1`` and ``rms`` the frame RMS over ``W``.
+    """
+    lead = waveform.shape[:-1]
+    frames, W, tau_max = _yin_frames(waveform, sample_rate, frame_shift, f_min)
+    T = frames.shape[1]
+    parts = [_cmnd(frames[:, a : a + _BLOCK_FRAMES], W, tau_max) for a in range(0, T, _BLOCK_FRAMES)]
+    cmnd = torch.cat([p[0] for p in parts], 1)
+    rms = torch.cat([p[1] for p in parts], 1)
     return cmnd.reshape(*lead, T, tau_max + 1), rms.reshape(*lead, T)
+
+
+def _candidates(c: torch.Tensor, sample_rate: int, tau_min: int, n_candidates: int, octave_cost: float):
+    """Up to ``n_candidates`` dips of ``cmnd (B, t, L)`` per frame: ``(value, lag, f0)`` each ``(B, t, K)``."""
+    L = c.shape[-1]
+    left, mid, right = c[..., :-2], c[..., 1:-1], c[..., 2:]
+    is_min = (mid < left) & (mid <= right)
+    lag = torch.arange(1, L - 1, device=c.device)
+    is_min &= (lag >= tau_min)[None, None]
+    den = left - 2 * mid + right
+    shift = torch.where(den.abs() > 1e-12, 0.5 * (left - right) / den, torch.zeros_like(den)).clamp(-1, 1)
+    val = (mid - 0.25 * (left - right) * shift).clamp_min(0)
+    score = torch.where(is_min, val, torch.full_like(val, math.inf))
+    K = min(n_candidates, score.shape[-1])
+    # rank the dips with the octave preference so that the true period stays among the candidates even
+    # when its multiples are deeper (a pure tone has dips at every multiple of the period)
+    rank = score + octave_cost * torch.log2(lag.to(score.dtype))[None, None]
+    _, cidx = rank.topk(K, dim=-1, largest=False)  # (B, t, K)
+    cval = score.gather(-1, cidx)
+    ctau = (cidx + 1).to(c.dtype) + shift.gather(-1, cidx)
+    return cval, ctau, sample_rate / ctau
 
 
 def track_pitch(
@@ -121,27 +163,18 @@ def track_pitch(
     if highpass:  # cascaded biquads: removes DC, breath noise and 50/60 Hz mains hum
         for _ in range(max(1, highpass_order // 2)):
             x = torchaudio.functional.highpass_biquad(x, sample_rate, highpass)
-    cmnd, rms = yin_difference(x, sample_rate, frame_shift, f_min)  # (B, T, L), (B, T)
-    B, T, L = cmnd.shape
+    # per-frame analysis (difference function, dips) in blocks of frames: memory O(block x lags), then the
+    # global part (loudness relative to the utterance, the Viterbi path) on the (B, T, K) candidates
+    frames, W, tau_max = _yin_frames(x, sample_rate, frame_shift, f_min)
+    T = frames.shape[1]
     tau_min = max(2, int(math.floor(sample_rate / f_max)))
-    # local minima in [tau_min, tau_max - 1]
-    c = cmnd
-    left, mid, right = c[..., :-2], c[..., 1:-1], c[..., 2:]
-    is_min = (mid < left) & (mid <= right)
-    lag = torch.arange(1, L - 1, device=c.device)
-    is_min &= (lag >= tau_min)[None, None]
-    den = left - 2 * mid + right
-    shift = torch.where(den.abs() > 1e-12, 0.5 * (left - right) / den, torch.zeros_like(den)).clamp(-1, 1)
-    val = (mid - 0.25 * (left - right) * shift).clamp_min(0)
-    score = torch.where(is_min, val, torch.full_like(val, math.inf))
-    K = min(n_candidates, score.shape[-1])
-    # rank the dips with the octave preference so that the true period stays among the candidates even
-    # when its multiples are deeper (a pure tone has dips at every multiple of the period)
-    rank = score + octave_cost * torch.log2(lag.to(score.dtype))[None, None]
-    _, cidx = rank.topk(K, dim=-1, largest=False)  # (B, T, K)
-    cval = score.gather(-1, cidx)
-    ctau = (cidx + 1).to(x.dtype) + shift.gather(-1, cidx)
-    cf0 = sample_rate / ctau
+    parts = []
+    for a in range(0, T, _BLOCK_FRAMES):
+        cm, rm = _cmnd(frames[:, a : a + _BLOCK_FRAMES], W, tau_max)
+        parts.append((*_candidates(cm, sample_rate, tau_min, n_candidates, octave_cost), rm))
+    cval, ctau, cf0, rms = (torch.cat([p[i] for p in parts], 1) for i in range(4))
+    K = cval.shape[-1]
+    c = cval
     finite = torch.isfinite(cval)
     # local costs: K voiced states + unvoiced
     loud = rms >= silence_threshold * rms.amax(-1, keepdim=True).clamp_min(1e-30)
