@@ -119,10 +119,16 @@ def refine() -> None:
 
 
 def baselines() -> None:
-    rows = [_row("HMM system (eVis, ML)", evaluate(train("evis", "evis.toml"))),
-            _row("neural + MLPG head", evaluate(train("neural", "neural.toml"))),
-            _row("BiLSTM regression (no MLPG)", evaluate(train("bilstm", "bilstm.toml")))]
-    write("baselines", "HMM system vs neural models (demo corpus, held-out)", rows)
+    rows = [_row("demo: HMM system (eVis, ML)", evaluate(train("evis", "evis.toml"))),
+            _row("demo: neural + MLPG head", evaluate(train("neural", "neural.toml"))),
+            _row("demo: BiLSTM regression (no MLPG)", evaluate(train("bilstm", "bilstm.toml")))]
+    if STEM.is_dir():
+        stem = (f"corpus.root={json.dumps(str(STEM))}", 'corpus.test_glob=["*1[4-6]"]',
+                'features.motion=["opening", "width"]')
+        rows += [_row("STEM K = 6: HMM system (ML)", evaluate(train("stem-k6", "stem-e2va.toml", "units.motion_units=6"))),
+                 _row("STEM: neural + MLPG head", evaluate(train("neural-stem", "neural.toml", *stem))),
+                 _row("STEM: BiLSTM regression (no MLPG)", evaluate(train("bilstm-stem", "bilstm.toml", *stem)))]
+    write("baselines", "HMM system vs neural models (held-out utterances)", rows)
 
 
 def main(argv=None) -> int:
