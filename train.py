@@ -61,6 +61,8 @@ def held_out_score(model_dir: Path, log=print) -> dict | None:
     cache = FeatureCache(meta["config"]["features"]["cache"], FeatureConfig.from_dict(meta["features"]))
     name = meta["lip_names"][0]
     refs, syns, scores = [], [], []
+    warm = corpus[ids[0]].load_audio()  # the first call compiles the kernels: not part of the timing
+    synth.synth(warm.waveform[:, : warm.sample_rate], warm.sample_rate)
     t0 = time.perf_counter()
     audio_s = 0.0
     for uid in ids:
