@@ -427,7 +427,7 @@ def open_corpus(root, layout: Optional[str] = None) -> Corpus:
         from torchlip.corpus.vtl import open_demo_corpus
 
         return open_demo_corpus()
-    root = _require_dir(root, layout or "corpus")
+    root = _require_dir(root, layout or "a")
     if layout is None:
         if (root / "wavfiles").is_dir() and (root / "matfiles").is_dir():
             layout = "stem-e2va"

@@ -141,7 +141,7 @@ class Trainer:
         try:
             corpus = open_corpus(cfg.corpus.root, cfg.corpus.layout or None)
         except (CorpusError, FileNotFoundError) as e:
-            raise TrainingError(f"[corpus] root = {cfg.corpus.root!r}: {e}") from None
+            raise TrainingError(f"[corpus] root = {cfg.corpus.root!r}: {e}; pass --data DIR or set [corpus] root") from None
         if cfg.corpus.test_glob:
             try:
                 train, test = corpus.split(cfg.corpus.test_glob)
