@@ -40,7 +40,11 @@ def atomic_dir(path: str | os.PathLike):
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:
         yield tmp
-        os.chmod(tmp, 0o777 & ~_umask())
+        mask = _umask()
+        os.chmod(tmp, 0o777 & ~mask)
+        for f in tmp.rglob("*"):  # some writers (safetensors) create 0600 files: give them the usual mode
+            if f.is_file() and not f.is_symlink():
+                os.chmod(f, (f.stat().st_mode | 0o666) & 0o777 & ~mask)
         if path.exists():
             if not path.is_dir():
                 raise FileExistsError(f"{path}: exists and is not a folder")
