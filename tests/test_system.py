@@ -257,9 +257,10 @@ def test_two_processes_give_the_same_model(tmp_path):
     pytest.importorskip("torch.distributed")
     cfg = tiny_config(tmp_path, corpus={"max_utterances": 14})
     toml = write_toml(tmp_path / "tiny.toml", cfg)
-    one = _run(["--config", str(toml), "--out", str(tmp_path / "one"), "--quiet", "--no-eval"])
-    assert one.returncode == 0, one.stderr
+    # the same thread count in both runs, so every batch's float32 E-step is computed identically
     env = dict(os.environ, OMP_NUM_THREADS="1")
+    one = _run(["--config", str(toml), "--out", str(tmp_path / "one"), "--quiet", "--no-eval"], env=env)
+    assert one.returncode == 0, one.stderr
     two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
                           str(TRAIN_PY), "--config", str(toml), "--out", str(tmp_path / "two"), "--quiet", "--no-eval"],
                          capture_output=True, text=True, env=env, timeout=900)
@@ -268,8 +269,9 @@ def test_two_processes_give_the_same_model(tmp_path):
     assert meta["training"]["processes"] == 2
     a, b = _tensors(tmp_path / "one"), _tensors(tmp_path / "two")
     assert a.keys() == b.keys()
-    for k in a:
-        assert torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-4), k
+    worst = max(float((a[k].double() - b[k].double()).abs().max()) for k in a)
+    print(f"largest difference between the 1- and 2-process models: {worst:.3g}")
+    assert worst <= 1e-6, worst
 
 
 def _mini_corpus(tmp: Path, ids=("vtl0000", "vtl0001", "vtl0002", "vtl0003")) -> Path:
