@@ -472,3 +472,23 @@ def test_end_to_end_neural_model_and_comparison(neural_model, hmm_model, tmp_pat
     assert cmp.returncode == 0, cmp.stderr
     assert cmp.stdout.splitlines()[0] == "| measure | tiny-hmm | tiny-neural |"
     assert "| kind | hmm | neural |" in cmp.stdout and (tmp_path / "cmp.md").read_text() == cmp.stdout
+
+
+def test_set_thresholds_ignore_rest_narrowings():
+    """With thresholds from the whole set, a narrowing to the rest opening is not a closing; per utterance it is."""
+    import torch
+
+    from torchlip.evaluation.report import UtterancePair, evaluate_pairs
+
+    t = torch.arange(200, dtype=torch.float64)
+    closing = 8 + 8 * torch.cos(2 * torch.pi * t / 100)  # two real closures to 0 mm
+    rest = 6 + 3 * torch.cos(2 * torch.pi * t / 100)    # narrows to 3 mm only
+    pairs = [UtterancePair(n, x[:, None], x[:, None], ("opening",), 100.0, torch.ones(200, dtype=torch.bool))
+             for n, x in (("a", closing), ("b", rest))]
+    per_utt = evaluate_pairs(pairs, thresholds="utterance")["summary"]
+    per_set = evaluate_pairs(pairs, thresholds="set")["summary"]
+    assert per_utt["closure_counts"]["reference_closings"] == 4
+    assert per_set["closure_counts"]["reference_closings"] == 2
+    assert per_set["closure_thresholds"] == "set" and per_set["closure_score"] == 100.0
+    with pytest.raises(Exception, match="thresholds"):
+        evaluate_pairs(pairs, thresholds="speaker")

@@ -200,9 +200,9 @@ class ClosureScore:
         return d
 
 
-def _closure_event_pair(reference, synthesised, min_frames, close_fraction, open_fraction, valid):
+def _closure_event_pair(reference, synthesised, min_frames, close_fraction, open_fraction, valid, thresholds=None):
     ref = torch.as_tensor(reference, dtype=torch.float64).flatten()
-    th = closure_thresholds(ref, close_fraction, open_fraction, valid)
+    th = closure_thresholds(ref, close_fraction, open_fraction, valid) if thresholds is None else thresholds
     ev_r = closure_events(ref, th, min_frames)
     ev_s = closure_events(synthesised, th, min_frames)
     if valid is not None:
@@ -216,20 +216,22 @@ def _closure_event_pair(reference, synthesised, min_frames, close_fraction, open
 
 def closure_score(reference: torch.Tensor, synthesised: torch.Tensor, tolerance: int = 2, min_frames: int = 2,
                   close_fraction: float = 0.15, open_fraction: float = 0.3, valid: torch.Tensor | None = None,
-                  ) -> ClosureScore:
+                  thresholds: ClosureThresholds | None = None) -> ClosureScore:
     """Closure events of both opening trajectories ``(T,)`` with the reference's thresholds, matched one-to-one
     within ``±tolerance`` frames (see the module docstring). The trajectories must share the frame rate.
     ``valid (T,)`` marks the reference's valid frames: thresholds use only those, and events starting on an
-    invalid frame (or past the reference's end) are dropped from both sides."""
+    invalid frame (or past the reference's end) are dropped from both sides. ``thresholds``: use these instead
+    of this reference's own (e.g. :func:`closure_thresholds` of all of a speaker's reference frames)."""
     return closure_scores(reference, synthesised, (tolerance,), min_frames, close_fraction, open_fraction,
-                          valid)[int(tolerance)]
+                          valid, thresholds)[int(tolerance)]
 
 
 def closure_scores(reference: torch.Tensor, synthesised: torch.Tensor, tolerances=TOLERANCES, min_frames: int = 2,
                    close_fraction: float = 0.15, open_fraction: float = 0.3, valid: torch.Tensor | None = None,
-                   ) -> dict:
+                   thresholds: ClosureThresholds | None = None) -> dict:
     """:func:`closure_score` at each of ``tolerances`` (events detected once): ``{tolerance: ClosureScore}``."""
-    _, ev_r, ev_s = _closure_event_pair(reference, synthesised, min_frames, close_fraction, open_fraction, valid)
+    _, ev_r, ev_s = _closure_event_pair(reference, synthesised, min_frames, close_fraction, open_fraction, valid,
+                                        thresholds)
     out = {}
     for tol in tolerances:
         if int(tol) != tol:

@@ -39,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", help="evaluate every utterance (with motion) of this corpus folder instead")
     p.add_argument("--out", help="report directory (--model), markdown file (--compare), results JSON (--ab-results)")
     p.add_argument("--tolerance", type=int, default=2, help="closure matching tolerance in frames (default %(default)s)")
+    p.add_argument("--thresholds", choices=("utterance", "set"), default="utterance",
+                   help="closure thresholds from each reference utterance (default) or from all reference frames "
+                        "of the evaluated set (one speaker)")
     p.add_argument("--figures", type=int, default=3, help="utterance figures in the report (default %(default)s)")
     p.add_argument("--cache", help="feature cache folder (default: the model's features.cache)")
     p.add_argument("--models", nargs="+", help="model directories of the A/B conditions")
@@ -64,7 +67,7 @@ def run_model(args) -> int:
     info = model_info(model_dir)
     corpus = test_corpus(meta, args.data, model_dir)
     pairs = list(synthesise_pairs(synth, meta, corpus, args.cache, progress=not args.no_progress))
-    evaluation = evaluate_pairs(pairs, args.tolerance)
+    evaluation = evaluate_pairs(pairs, args.tolerance, thresholds=args.thresholds)
     out = Path(args.out) if args.out else Path("out/reports") / model_dir.resolve().name
     data = str(args.data) if args.data else f"{corpus.root} ({len(corpus)} test utterances)"
     write_report(out, evaluation, pairs, info, data, args.figures)

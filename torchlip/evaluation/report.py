@@ -146,7 +146,7 @@ def _nanmean(values) -> float:
 
 
 def evaluate_pairs(pairs: Sequence[UtterancePair], tolerance: int = 2, min_frames: int = 2,
-                   close_fraction: float = 0.15, open_fraction: float = 0.3) -> dict:
+                   close_fraction: float = 0.15, open_fraction: float = 0.3, thresholds: str = "utterance") -> dict:
     """The report of a test set (see the module docstring): ``{"summary": {...}, "utterances": [rows],
     "details": [per-utterance events and thresholds, for the figures]}``."""
     pairs = list(pairs)
@@ -165,13 +165,20 @@ def evaluate_pairs(pairs: Sequence[UtterancePair], tolerance: int = 2, min_frame
     refs, syns = [], []
     per_utt = {"rmse": [], "correlation": [], "dynamic_range_ratio": []}
     rec_total, rec_utts, rec_reason = RecognitionScore(0, 0, 0, 0), 0, None
+    if thresholds not in ("utterance", "set"):
+        raise EvaluationError(f"thresholds: expected 'utterance' or 'set', got {thresholds!r}")
+    shared = None
+    if thresholds == "set":  # one pair of thresholds from every valid reference frame of the set
+        openings = [p.opening()[0] for p in pairs]
+        masks = [p.valid if p.valid is not None else torch.ones(len(o), dtype=torch.bool) for p, o in zip(pairs, openings)]
+        shared = closure_thresholds(torch.cat(openings), close_fraction, open_fraction, torch.cat(masks))
     for p in pairs:
         r_open, s_open = p.opening()
         try:
-            th = closure_thresholds(r_open, close_fraction, open_fraction, p.valid)
+            th = shared or closure_thresholds(r_open, close_fraction, open_fraction, p.valid)
         except ValueError as e:
             raise EvaluationError(f"{p.id}: {e}") from None
-        scores = closure_scores(r_open, s_open, tols, min_frames, close_fraction, open_fraction, p.valid)
+        scores = closure_scores(r_open, s_open, tols, min_frames, close_fraction, open_fraction, p.valid, th)
         for t in tols:
             pooled[t] = pooled[t] + scores[t]
         ok = p.valid
@@ -226,6 +233,7 @@ def evaluate_pairs(pairs: Sequence[UtterancePair], tolerance: int = 2, min_frame
         "frame_rate": float(pairs[0].frame_rate),
         "lip_names": list(names),
         "tolerance": tolerance,
+        "closure_thresholds": thresholds,
         "closure_score": main.score,
         "closure_precision": main.precision,
         "closure_recall": main.recall,
@@ -270,7 +278,8 @@ def report_markdown(report: dict, figures: Sequence[str] = ()) -> str:
     lines += ["", f"## Lip closures (±{tol} frames)", "",
               "Score = 100 × matched / original closings (the seed's score); precision = matched / synthesised "
               "closings; F1 = 2 matched / (original + synthesised). Counts pooled over utterances; thresholds "
-              "from each reference opening (P5 + 15 % / 30 % of P5–P95).", "",
+              + ("from all reference frames of the set" if report.get("closure_thresholds") == "set"
+                 else "from each reference opening") + " (P5 + 15 % / 30 % of P5–P95).", "",
               "| score (%) | precision | recall | F1 | original | synthesised | matched |",
               "|---:|---:|---:|---:|---:|---:|---:|",
               f"| {_fmt(report['closure_score'], 1)} | {_fmt(report['closure_precision'])} | "
