@@ -21,7 +21,7 @@ trajectory with each recognition engine and prints, per engine:
 The closing thresholds are the model speaker's: ``close = P5 + 0.15 (P95 − P5)``, ``open = P5 + 0.30 (P95 −
 P5)`` of the recorded opening of the model's held-out training-corpus utterances, because the generated
 trajectory is in that speaker's millimetres (the recorded Haskins speakers' are not comparable).
-``pocketsphinx+text`` aligns the sentence stored in each file (Rhubarb's ``--dialogFile``);
+``pocketsphinx+text`` aligns the sentence stored in each file (``Utterance.load_text()``) (Rhubarb's ``--dialogFile``);
 ``pocketsphinx/rhubarb`` recognises phones with Rhubarb's phonetic-recogniser settings
 (:data:`torchlip.recognition.pocketsphinx.RHUBARB_PHONETIC`). Rhubarb 1.14's
 figures on the same clips (``../shared/reference/rhubarb-1.14/haskins``): A cues over 2 of 6 bilabials
@@ -56,15 +56,6 @@ def model_thresholds(model_dir: Path, cache_dir: str | None):
     cache = FeatureCache(cache_dir or (meta["config"].get("features") or {}).get("cache") or "out/cache", fc)
     openings = [cache.get(u).lips[:, 0] for u in test_corpus(meta, model_dir=model_dir)]
     return closure_thresholds(torch.cat(openings))
-
-
-def sentence_of(utt) -> str:
-    """The SENTENCE field of a Haskins MVIEW file (the transcript)."""
-    import scipy.io
-
-    m = scipy.io.loadmat(utt.files[0], squeeze_me=True, struct_as_record=False)
-    recs = [v for k, v in m.items() if not k.startswith("__")][0]
-    return next(str(r.SENTENCE) for r in recs if str(r.NAME) == "AUDIO")
 
 
 def near(t: float, segs, tol: float = TOLERANCE) -> bool:
@@ -102,7 +93,7 @@ def main(argv=None) -> int:
     for u in corpus:
         a = u.load_audio()
         phones = [s._replace(label=s.label.rstrip("012").upper()) for s in u.load_labels()]
-        clips.append((u.id, a, phones, sentence_of(u)))
+        clips.append((u.id, a, phones, u.load_text()))
     n_bil = sum(s.label in BILABIALS for _, _, ph, _ in clips for s in ph)
     print(f"model {model}; closing thresholds (model speaker) close {th.close:.2f}, open {th.open:.2f} mm; "
           f"{len(clips)} clips, {n_bil} bilabials; torch threads {torch.get_num_threads()}")

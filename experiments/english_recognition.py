@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # theirs in the SENTENCE field)
 CORPORA = {"mocha-timit": ("mocha", {"fsew0_001": "This was easy for us."}),
            "xrmb": ("mocha", {}),
-           "haskins-ieee": ("arpabet", None)}
+           "haskins-ieee": ("arpabet", {})}  # the Haskins files carry their sentence: Utterance.load_text()
 TOLERANCE = 0.02  # s
 
 
@@ -94,7 +94,7 @@ def main(argv=None) -> int:
             a = utt.load_audio()
             ref = [Segment(s.start, s.end, map_phone(s.label, phone_set, "arpabet")) for s in utt.load_labels()]
             ref_units = phones_to_units(ref, "arpabet", **to_units)
-            text = texts.get(utt.id) if texts is not None else _haskins_sentence(utt)
+            text = utt.load_text() or (texts or {}).get(utt.id)
             print(f"{folder}/{utt.id} ({a.waveform.shape[-1] / a.sample_rate:.2f} s; {len(ref)} labelled phones"
                   + (f"; text {text!r})" if text else ")"))
             out = hmm.synth(a.waveform, a.sample_rate)
@@ -118,15 +118,6 @@ def main(argv=None) -> int:
         print(f"  {row:23s} {'PER' if 'units' not in row else 'UER'} {100 - score.accuracy:5.1f} "
               f"(%Corr {score.correct:5.1f}, N {score.n:3d}), boundaries within 20 ms {100 * hits / max(n, 1):5.1f} % of {n}")
     return 0
-
-
-def _haskins_sentence(utt) -> str:
-    """The SENTENCE field of a Haskins MVIEW file."""
-    import scipy.io
-
-    m = scipy.io.loadmat(utt.files[0], squeeze_me=True, struct_as_record=False)
-    recs = [v for k, v in m.items() if not k.startswith("__")][0]
-    return next(str(r.SENTENCE) for r in recs if str(r.NAME) == "AUDIO")
 
 
 if __name__ == "__main__":

@@ -62,6 +62,7 @@ def test_mocha_protrusion_labels_and_short_ema(shared_data):
     c = _corpus(shared_data, "mocha-timit")
     u = c["fsew0_001"]
     labels = u.load_labels()
+    assert u.load_text() is None  # MOCHA keeps its prompts in a separate file, not beside the recording
     assert labels[0].label == "sil" and labels[-1].end == pytest.approx(2.2)
     m = u.load_motion()
     assert m.rate == 500.0 and set(m.markers) >= {"UI", "UL", "LL", "BN"}
@@ -87,6 +88,7 @@ def test_haskins_structs(shared_data):
         assert m.rate == 100.0 and {"UL", "LL", "ML", "TT"} <= set(m.markers)
         phones = u.load_labels()
         assert phones[1].label == "DH" and any(p.label[-1].isdigit() for p in phones)  # ARPAbet with stress
+        assert u.load_text() == "The birch canoe slid on the smooth planks."  # the SENTENCE field
         f = extract_features(u)
         assert f.lip_names[:2] == ("opening", "protrusion") and torch.isfinite(f.lips).all()
         assert f.lips_valid.float().mean() > 0.95

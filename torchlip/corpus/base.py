@@ -101,6 +101,7 @@ class Utterance:
     _motion: Optional[Callable[[], Motion]] = field(default=None, repr=False)
     _labels: Optional[Callable[[], list]] = field(default=None, repr=False)
     meta: dict = field(default_factory=dict)
+    _text: Optional[Callable[[], Optional[str]]] = field(default=None, repr=False)
 
     def load_audio(self) -> Audio:
         return self._audio()
@@ -120,6 +121,10 @@ class Utterance:
 
     def load_labels(self) -> Optional[list[Segment]]:
         return None if self._labels is None else self._labels()
+
+    def load_text(self) -> Optional[str]:
+        """The words spoken, where the corpus stores them (a transcript for forced alignment), else ``None``."""
+        return None if self._text is None else self._text()
 
     def digest(self) -> str:
         """SHA-256 over the content of all of :attr:`files` (in order)."""

@@ -262,13 +262,20 @@ def _haskins_labels(path: Path, field: str = "PHONES") -> list[Segment]:
     return out
 
 
+def _haskins_text(path: Path) -> Optional[str]:
+    """The AUDIO record's SENTENCE field (the prompt read), or ``None`` when it is absent or empty."""
+    text = str(getattr(_haskins_records(path)["AUDIO"], "SENTENCE", "") or "").strip()
+    return text or None
+
+
 def read_haskins(root) -> Corpus:
     """Haskins IEEE (MVIEW ``.mat`` per utterance); speaker = id before the first ``_``."""
     root = _require_dir(root, "haskins")
     utts = []
     for mat in sorted(root.glob("*.mat")):
         utts.append(Utterance(mat.stem, mat.stem.split("_")[0], (mat,), partial(_haskins_audio, mat),
-                              partial(_haskins_motion, mat), partial(_haskins_labels, mat)))
+                              partial(_haskins_motion, mat), partial(_haskins_labels, mat),
+                              _text=partial(_haskins_text, mat)))
     if not utts:
         raise CorpusError(f"{root}: no .mat files")
     return Corpus("haskins", root, utts, "haskins")
