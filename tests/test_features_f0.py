@@ -186,3 +186,21 @@ def test_against_praat_on_real_speech(shared_data, files):
     # pooled over frames (VDE) and over frames voiced in both tracks (GPE); targets: GPE <= 5 %, VDE <= 10 %
     assert vde / n <= 0.10
     assert gpe / nb <= 0.05
+
+
+@pytest.mark.parametrize("scale", [0.3, 3.0])  # 3.0: the sections' outputs clip at +-1, as lfilter clamps them
+def test_compiled_highpass_equals_torchaudio_biquads(scale):
+    from torchlip.features.f0 import highpass_filter
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(3, 20000, generator=g, dtype=torch.float64) * scale
+    x[1] += 0.2  # DC, which the filter removes
+    ref = x
+    for _ in range(2):
+        ref = torchaudio.functional.highpass_biquad(ref, 16000, 70.0)
+    y = highpass_filter(x, 16000, 70.0, order=4)
+    assert y.dtype == x.dtype and y.shape == x.shape
+    assert torch.allclose(y, ref, rtol=0, atol=1e-10)
+    assert float(y[1, 10000:].mean().abs()) < 1e-2
+    one = highpass_filter(x, 16000, 70.0, order=2)  # one section
+    assert torch.allclose(one, torchaudio.functional.highpass_biquad(x, 16000, 70.0), rtol=0, atol=1e-10)

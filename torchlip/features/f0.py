@@ -4,8 +4,12 @@ torchaudio's :func:`~torchaudio.functional.detect_pitch_frequency` picks one nor
 peak per frame with no path constraint and reports sub-harmonics (220 Hz for a 440 Hz sine), and it makes
 no voicing decision, so the tracker is written here, in torch, batched over leading dims:
 
-0. a high-pass (4th order at 70 Hz, two :func:`torchaudio.functional.highpass_biquad`) removes DC and
-   50/60 Hz mains hum, which is periodic and would otherwise be tracked as a 60 Hz "voice";
+0. a high-pass (4th order at 70 Hz: two cascaded biquads, the RBJ/SoX design of
+   :func:`torchaudio.functional.highpass_biquad`, Q = 0.707) removes DC and 50/60 Hz mains hum, which is
+   periodic and would otherwise be tracked as a 60 Hz "voice". On CPU the recursion runs compiled
+   (:func:`highpass_filter`: ``y[n] = b0 x[n] + b1 x[n-1] + b2 x[n-2] - a1 y[n-1] - a2 y[n-2]`` with ``a0 = 1``,
+   each section's output clamped to [-1, 1] as torchaudio's ``lfilter`` does), nine times faster than
+   ``lfilter``'s loop and equal to it to rounding; elsewhere torchaudio's is used;
 1. **YIN** (de Cheveigné & Kawahara 2002) per frame ``t`` (centred at ``t * hop``), integration window
    ``W = ceil(sr / f_min)``, lags ``tau in [sr / f_max, sr / f_min]``:
    ``d_t(tau) = sum_{j<W} (x_j - x_{j+tau})^2 = E_0 + E_tau - 2 r(tau)`` (``r`` by FFT) and the cumulative
@@ -39,7 +43,7 @@ from torchlip.windows import DELTA_WINDOWS, apply_windows, as_windows, window_ma
 
 from torchlip.features.audio import MODEL_SAMPLE_RATE, resample
 
-__all__ = ["Pitch", "yin_difference", "track_pitch", "PitchTracker", "f0_msd_streams", "MSDStreams",
+__all__ = ["Pitch", "yin_difference", "highpass_filter", "track_pitch", "PitchTracker", "f0_msd_streams", "MSDStreams",
            "gross_pitch_error", "voicing_decision_error"]
 
 
@@ -65,10 +69,27 @@ def _yin_frames(waveform: torch.Tensor, sample_rate: int, frame_shift: float, f_
     return x.unfold(-1, L, hop)[:, :T], W, tau_max
 
 
+def _fft_size(L: int) -> int:
+    """The smallest ``2^a 3^b 5^c >= L``: a circular correlation of that size holds every lag ``<= L - W``
+    without wrapping, and pocketfft transforms such sizes 2-2.5x faster than the next power of two."""
+    best = 1 << (L - 1).bit_length()
+    p5 = 1
+    while p5 < best:
+        p35 = p5
+        while p35 < best:
+            n = p35
+            while n < L:
+                n *= 2
+            best = min(best, n)
+            p35 *= 3
+        p5 *= 5
+    return best
+
+
 def _cmnd(frames: torch.Tensor, W: int, tau_max: int) -> tuple[torch.Tensor, torch.Tensor]:
     """YIN's cumulative mean normalised difference of a block of frames ``(B, t, L)`` (see :func:`yin_difference`)."""
     L = frames.shape[-1]
-    n = 1 << (L - 1).bit_length()
+    n = _fft_size(L)
     A = torch.fft.rfft(frames[..., :W], n=n)
     Bf = torch.fft.rfft(frames, n=n)
     r = torch.fft.irfft(A.conj() * Bf, n=n)[..., : tau_max + 1]
@@ -131,6 +152,47 @@ def _candidates(c: torch.Tensor, sample_rate: int, tau_min: int, n_candidates: i
     return cval, ctau, sample_rate / ctau
 
 
+def _highpass_coefficients(sample_rate: int, cutoff: float, Q: float = 0.707):
+    """``(b0, b1, b2, a1, a2)`` of the RBJ high-pass biquad, normalised by ``a0`` (torchaudio's design)."""
+    w0 = 2 * math.pi * cutoff / sample_rate
+    alpha = math.sin(w0) / 2.0 / Q
+    a0 = 1 + alpha
+    b0 = (1 + math.cos(w0)) / 2
+    return b0 / a0, (-1 - math.cos(w0)) / a0, b0 / a0, -2 * math.cos(w0) / a0, (1 - alpha) / a0
+
+
+@numba.njit(cache=True)
+def _biquad_cascade(x, coefs):  # pragma: no cover - compiled
+    # x (B, N) float64, coefs (S, 5) rows (b0, b1, b2, a1, a2); direct form I per section, then clamp
+    B, N = x.shape
+    y = np.empty_like(x)
+    for b in range(B):
+        for n in range(N):
+            y[b, n] = x[b, n]
+        for s in range(coefs.shape[0]):
+            b0, b1, b2, a1, a2 = coefs[s, 0], coefs[s, 1], coefs[s, 2], coefs[s, 3], coefs[s, 4]
+            x1 = x2 = y1 = y2 = 0.0
+            for n in range(N):
+                x0 = y[b, n]
+                v = b0 * x0 + b1 * x1 + b2 * x2 - a1 * y1 - a2 * y2
+                x2, x1 = x1, x0
+                y2, y1 = y1, v
+                y[b, n] = min(max(v, -1.0), 1.0)
+    return y
+
+
+def highpass_filter(waveform: torch.Tensor, sample_rate: int, cutoff: float, order: int = 4) -> torch.Tensor:
+    """``order // 2`` cascaded high-pass biquads at ``cutoff`` Hz of ``waveform (B, N)`` (see the module docstring)."""
+    sections = max(1, order // 2)
+    if waveform.device.type != "cpu":
+        for _ in range(sections):
+            waveform = torchaudio.functional.highpass_biquad(waveform, sample_rate, cutoff)
+        return waveform
+    coefs = np.array([_highpass_coefficients(sample_rate, cutoff)] * sections, dtype=np.float64)
+    x = np.ascontiguousarray(waveform.detach().to(torch.float64).numpy())
+    return torch.from_numpy(_biquad_cascade(x, coefs)).to(waveform.dtype)
+
+
 def track_pitch(
     waveform: torch.Tensor,
     sample_rate: int = MODEL_SAMPLE_RATE,
@@ -161,8 +223,7 @@ def track_pitch(
     lead = waveform.shape[:-1]
     x = waveform.reshape(-1, waveform.shape[-1]).to(torch.float64)
     if highpass:  # cascaded biquads: removes DC, breath noise and 50/60 Hz mains hum
-        for _ in range(max(1, highpass_order // 2)):
-            x = torchaudio.functional.highpass_biquad(x, sample_rate, highpass)
+        x = highpass_filter(x, sample_rate, highpass, highpass_order)
     # per-frame analysis (difference function, dips) in blocks of frames: memory O(block x lags), then the
     # global part (loudness relative to the utterance, the Viterbi path) on the (B, T, K) candidates
     frames, W, tau_max = _yin_frames(x, sample_rate, frame_shift, f_min)
