@@ -138,6 +138,11 @@ def test_decoder_options_reach_pocketsphinx():
     assert PocketSphinxRecognizer(**RHUBARB_PHONETIC).recognise(quiet)[0].label == "sil"
     with pytest.raises(RecognizerError, match="nonsense_option"):
         PocketSphinxRecognizer(nonsense_option=1).recognise(quiet)
+    # phone recognition weights the phone bigram by PHONE_LM_WEIGHT unless the caller sets lw
+    from torchlip.recognition.pocketsphinx import PHONE_LM_WEIGHT, POCKETSPHINX_DEFAULTS
+
+    assert PocketSphinxRecognizer().decoder.config["lw"] == pytest.approx(PHONE_LM_WEIGHT)
+    assert PocketSphinxRecognizer(**POCKETSPHINX_DEFAULTS).decoder.config["lw"] == pytest.approx(6.5)
 
 
 @needs_ps

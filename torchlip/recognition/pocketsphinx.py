@@ -5,7 +5,11 @@ acoustic model (16 kHz), the CMU pronouncing dictionary and an ARPAbet phone big
 download happens at run time. Two modes:
 
 * **phone recognition** (no transcript): pocketsphinx's *allphone* search — Viterbi over a loop of its
-  context-dependent phone models with the phone bigram ``en-us-phone.lm.bin``;
+  phone models with the phone bigram ``en-us-phone.lm.bin``, weighted by :data:`PHONE_LM_WEIGHT` (0.8, not
+  pocketsphinx's 6.5: chosen on the recorded lip closings of a speaker no model here was trained on,
+  ``experiments/phonetic_settings.py``: closing F1 18.8 against 13.0 on 60 utterances; the phone error
+  rate on the labelled English recordings rises from 67 % to 73 %, because a weak phone LM lets short
+  phones through, and short bilabial closures are what animation needs);
 * **forced alignment** (``Speech.text`` given): the words are looked up in the CMU dictionary, aligned to the
   speech (word level), then a second pass aligns their phones and states (pocketsphinx's
   ``set_align_text`` + ``set_alignment``). A transcript that cannot be aligned falls back to phone
@@ -30,7 +34,8 @@ import torch
 from torchlip.corpus.labels import Segment
 from torchlip.recognition.base import RecognizerError, Speech
 
-__all__ = ["PocketSphinxRecognizer", "RHUBARB_PHONETIC", "load_pocketsphinx", "words_of"]
+__all__ = ["PHONE_LM_WEIGHT", "POCKETSPHINX_DEFAULTS", "PocketSphinxRecognizer", "RHUBARB_PHONETIC",
+           "load_pocketsphinx", "words_of"]
 
 INSTALL_HINT = "pip install 'torchlip[english]' (or pip install 'pocketsphinx>=5')"
 SAMPLE_RATE = 16000
@@ -40,6 +45,10 @@ FRAME_RATE = 100.0  # pocketsphinx's -frate
 # On the two Haskins sentences it finds more bilabials; on MOCHA and XRMB its phone error rate is higher
 # (many short insertions): see benchmarks/bench_english.py and experiments/english_recognition.py.
 RHUBARB_PHONETIC = {"allphone_ci": True, "lw": 0.8, "beam": 1e-20, "pbeam": 1e-20}
+# The phone bigram's weight in phone recognition (pocketsphinx's -lw; its own default 6.5 is tuned for words).
+PHONE_LM_WEIGHT = 0.8
+# pocketsphinx's own phone-recognition settings, for comparison: PocketSphinxRecognizer(**POCKETSPHINX_DEFAULTS)
+POCKETSPHINX_DEFAULTS = {"lw": 6.5}
 
 
 def load_pocketsphinx():
@@ -72,7 +81,8 @@ class PocketSphinxRecognizer:
     ``pronunciations``: extra dictionary entries ``{word: "P R AH N"}`` (ARPAbet) for words of a transcript
     that the CMU dictionary lacks; ``phone_lm``: use pocketsphinx's phone bigram in phone recognition
     (``False``: a uniform phone loop); ``**decoder_options``: pocketsphinx ``Config`` settings, e.g.
-    :data:`RHUBARB_PHONETIC`, or ``beam=1e-20, pbeam=1e-20, topn=2`` to trade accuracy for speed.
+    :data:`RHUBARB_PHONETIC`, :data:`POCKETSPHINX_DEFAULTS`, or ``topn=2`` to trade accuracy for speed;
+    phone recognition takes ``lw`` = :data:`PHONE_LM_WEIGHT` unless they set it.
     """
 
     name = "pocketsphinx"
@@ -87,9 +97,9 @@ class PocketSphinxRecognizer:
 
     # -- the decoders -----------------------------------------------------------------------------------------
 
-    def _new_decoder(self):
+    def _new_decoder(self, defaults=None):
         ps = load_pocketsphinx()
-        opts = {"lm": None, "loglevel": "FATAL", **self.decoder_options}
+        opts = {"lm": None, "loglevel": "FATAL", **(defaults or {}), **self.decoder_options}
         try:
             d = ps.Decoder(ps.Config(**opts))
         except (RuntimeError, ValueError, KeyError) as e:
@@ -104,7 +114,7 @@ class PocketSphinxRecognizer:
         """The pocketsphinx ``Decoder`` of phone recognition (built on first use: loading the model takes
         about half a second)."""
         if "phones" not in self._decoders:
-            d = self._new_decoder()
+            d = self._new_decoder({"lw": PHONE_LM_WEIGHT})
             ps = load_pocketsphinx()
             d.add_allphone_file("phones", ps.get_model_path("en-us/en-us-phone.lm.bin") if self.phone_lm else None)
             d.activate_search("phones")
