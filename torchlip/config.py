@@ -102,6 +102,7 @@ class UnitsSection:
     silence: str = "sil"  # silence phones become this unit ("" keeps the inventory's own mapping)
     context: str = "triphone"  # triphone | none
     motion_units: int = 0  # K for inventory = "motion"
+    labels: str = ""  # "": the corpus's own; "pocketsphinx": phones recognised by pocketsphinx where it has none
 
 
 @dataclass
@@ -178,6 +179,7 @@ _CHOICES = {
     ("corpus", "on_error"): ("exclude", "fail"),
     ("units", "inventory"): ("2vis", "sVis", "pbVis", "eVis", "phone", "motion"),
     ("units", "context"): ("triphone", "none"),
+    ("units", "labels"): ("", "pocketsphinx"),
     ("model", "kind"): ("hmm", "neural"),
     ("clustering", "criterion"): ("mdl", "threshold"),
     ("recognition", "engine"): ("hmm", "pocketsphinx", "auto"),
@@ -351,6 +353,7 @@ def _validate(cfg: Config, source: str) -> None:
     need(cfg.generation.max_chunk_seconds >= 1, "[generation] max_chunk_seconds must be >= 1")
     if cfg.units.inventory == "motion":
         need(cfg.units.motion_units >= 2, "[units] inventory = 'motion' needs motion_units >= 2")
+        need(not cfg.units.labels, "[units] labels = 'pocketsphinx' gives phone labels: pick a phone-based inventory, not 'motion'")
     need(cfg.refine.iterations >= 0 and cfg.refine.learning_rate > 0, "[refine] iterations >= 0, learning_rate > 0")
 
 

@@ -237,8 +237,22 @@ class Trainer:
             self.motion_units = mu
             return [mu.segments(x, v, self.feature_config.frame_shift) for x, v in zip(xs, vs)]
         out = []
-        for f in feats:
+        for f in self._bar(feats, f"labels ({cfg.units.labels})") if cfg.units.labels else feats:
             files = [str(p) for p in self.train_set[f.id].files]
+            if not f.labels and cfg.units.labels:
+                from torchlip.recognition.labelling import recognised_labels
+
+                try:
+                    f.labels = recognised_labels(self.train_set[f.id], cfg.units.labels, cfg.features.cache)
+                    if self.phone_set != "arpabet":  # the corpus's labels are another set: the nearest of its phones
+                        from torchlip.units import map_phone
+
+                        f.labels = [s._replace(label=s.label if s.label == "sil" else map_phone(s.label, "arpabet", self.phone_set))
+                                    for s in f.labels]
+                except Exception as e:  # an unreadable file was screened already; anything else is named here
+                    report.add(f.id, "exclude", f"{cfg.units.labels} could not label it ({e})", files)
+                    out.append(None)
+                    continue
             if not f.labels:
                 report.add(f.id, "exclude", f"no phone labels (inventory {cfg.units.inventory} needs labelled data; "
                                             "[units] inventory = \"motion\" trains on unlabelled corpora)", files)
