@@ -829,6 +829,7 @@ def mlpg_gv(
     gv_weight: float = 1.0,
     iterations: int = 20,
     step: float = 0.1,
+    compiled: bool | None = None,
 ) -> torch.Tensor:
     r"""Parameter generation considering global variance (Toda & Tokuda 2007), as in HTS Engine.
 
@@ -847,6 +848,8 @@ def mlpg_gv(
         gv_mean: ``(D,)`` or ``(B, D)`` target variances ``mu_v``; gv_precision: their precisions ``sigma_v^-2``.
         gv_weight: ``omega``; ``0`` returns the plain MLPG trajectory.
         iterations: Newton iterations (HTS Engine uses 5); step: the initial step size.
+        compiled: run the iterations in the compiled kernel (:mod:`~torchlip.functional._gv_kernel`, one
+            system at a time, equal to the tensor recursion to rounding); default: on CPU tensors.
 
     Returns:
         ``(B, T, D)`` trajectory (zero at frames that do not exist). Not differentiable.
@@ -895,6 +898,16 @@ def mlpg_gv(
         # Newton direction -grad / hess where the diagonal Hessian is negative, plain gradient otherwise.
         direction = torch.where(hess < 0, -grad / torch.where(hess < 0, hess, -torch.ones_like(hess)), grad)
         return hmm + gv, direction * valid
+
+    if compiled if compiled is not None else c.device.type == "cpu":
+        from torchlip.functional._gv_kernel import gv_iterate
+
+        c = c.contiguous()
+        arrays = [x.detach().to(f64).contiguous().numpy() for x in (sys_.rhs, sys_.pe, r_diag, valid)]
+        gv_iterate(c.numpy(), *arrays, sys_.coef.numpy(), int(sys_.h), w[:, 0].expand(B, D).contiguous().numpy(),
+                   gv_m.contiguous().numpy(), gv_p.contiguous().numpy(), float(gv_weight),
+                   n.expand(B, D).contiguous().numpy(), int(iterations), float(step))
+        return _finish((c * valid).to(inp.dtype), inp)
 
     obj, d = objective_and_direction(c)
     steps = torch.full((B, 1, D), float(step), dtype=f64, device=c.device)
