@@ -9,6 +9,13 @@ records (``model.json`` ``training.seconds``) and the peak resident memory of th
 printed, with the time per training utterance relative to 1x (1.0 = linear growth). Features are computed
 once, in a warm-up run (the replicas have the content of their originals, so the feature cache serves them):
 the table is the recipe's cost. Run it on an otherwise idle machine.
+
+A second table splits each run's training time by phase (``model.json`` ``training.step_seconds``: HInit,
+the context-independent ``embedded``/``rec_mix`` re-estimation, the clone statistics, the tree clustering and
+the tied ``tied``/``tied_mix`` re-estimation) and gives the tied pool sizes (leaves per stream): the trees
+grow with the data under MDL (its penalty grows like ``log N``, the likelihood gain like ``N``), so the tied
+steps' cost per utterance is that of the larger pools, while the batches still score only the pool entries
+their own contexts use.
 """
 
 from __future__ import annotations
@@ -65,8 +72,16 @@ def run(data: Path, model: Path, cache: Path, processes: int) -> dict:
     if res["rc"] != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{res['err']}")
     meta = json.loads((model / "model.json").read_text())
+    steps = meta["training"].get("step_seconds", {})
+    phases = {ph: round(sum(v for k, v in steps.items() if k.split(":")[0] in names), 2) for ph, names in PHASES.items()}
     return {"wall": wall, "train": float(meta["training"]["seconds"]), "peak_mb": res["peak"] / 1024,
-            "utterances": len(meta["corpus"]["train_ids"])}
+            "utterances": len(meta["corpus"]["train_ids"]), "phases": phases,
+            "leaves": {s: p["num_states"] for s, p in meta.get("tied_pools", {}).items()}}
+
+
+#: phase -> the recipe steps (``name`` of ``name:i``) it sums
+PHASES = {"init": ("flat_start", "init"), "ci": ("embedded", "rec_mix"), "cd_stats": ("cd_stats",),
+          "cluster": ("cluster",), "tied": ("tied", "tied_mix")}
 
 
 def main(argv=None) -> int:
@@ -92,6 +107,10 @@ def main(argv=None) -> int:
                   f"{per / base[n]:>13.2f} {res['peak_mb']:>8.0f}", flush=True)
     (work / "scaling.json").write_text(json.dumps(rows, indent=1))
     print(f"(peak MB: resident memory of the largest process of the run; results in {work / 'scaling.json'})")
+    print(f"\n{'data':>5} {'procs':>5} " + " ".join(f"{ph + ' s':>10}" for ph in PHASES) + "  tied leaves per stream")
+    for r in rows:
+        print(f"{r['factor']:>4}x {r['processes']:>5} " + " ".join(f"{r['phases'][ph]:>10.2f}" for ph in PHASES)
+              + "  " + " ".join(f"{s}={n}" for s, n in r["leaves"].items()))
     return 0
 
 

@@ -1,7 +1,9 @@
 """Pools of tied emitting states for one stream: diagonal-covariance Gaussian mixtures.
 
 A pool holds ``S`` states (after decision-tree tying: the distinct leaves of the stream's tree); it is
-evaluated once per batch, ``(B, T, D) -> (B, T, S)``, and composite HMMs index into it.
+evaluated once per batch, ``(B, T, D) -> (B, T, S)``, and composite HMMs index into it; or, for training on a
+pool larger than the composite HMMs, each sequence on its own states' entries only, ``(B, T, S_b)``
+(:func:`sequence_gmm_log_likelihood`).
 
 Missing observations: a frame whose values are all NaN (e.g. a lip-sensor dropout) is not observed in this
 stream; it is marginalised out, ``log b_j = 0`` for every state (so the other streams alone decide the
@@ -18,7 +20,7 @@ from torch import Tensor, nn
 
 from torchlip.functional.hmm import diag_gmm_log_likelihood
 
-__all__ = ["GaussianMixturePool", "MIN_VARIANCE"]
+__all__ = ["GaussianMixturePool", "MIN_VARIANCE", "sequence_gmm_log_likelihood"]
 
 #: Absolute variance floor, applied beside the relative (HCompV ``-f``) one: ``floor = max(f * global
 #: variance, MIN_VARIANCE)``. A constant feature column (a lip sensor that never moves, a clipped energy) has
@@ -28,6 +30,63 @@ __all__ = ["GaussianMixturePool", "MIN_VARIANCE"]
 #: is far below the variance of any real feature in float32 (e.g. 2.5e-6 for delta log F0 at 100 frames/s)
 #: and well above float32's resolution of unit-scale values, so it only acts on (near-)constant columns.
 MIN_VARIANCE = 1e-10
+
+_LOG_2PI = math.log(2 * math.pi)
+
+
+def _per_sequence(w: Tensor, states: Tensor) -> Tensor:
+    """Pool weights ``(S_pool, M, D)`` -> per-sequence matrices ``(B, D, M S)`` (component-major columns ``m S + i``)."""
+    B, S = states.shape
+    _, M, D = w.shape
+    return w[states].permute(0, 3, 2, 1).reshape(B, D, M * S)
+
+
+def sequence_gmm_log_likelihood(
+    observations: Tensor,
+    means: Tensor,
+    log_variances: Tensor,
+    log_weights: Tensor,
+    states: Tensor,
+    *,
+    return_components: bool = False,
+):
+    """:func:`~torchlip.functional.hmm.diag_gmm_log_likelihood` with each sequence scored on its own entries.
+
+    Sequence ``b`` is scored on the pool entries ``states[b] (S,)`` only (e.g. those of its composite HMM's
+    states, repeats and padding included), with the same expansion as the pool kernel::
+
+        log c_jm + log N_jm(o) = const_jm + o^2 . (-prec_jm / 2) + o . (mu_jm prec_jm)
+
+    as ``B`` products ``(T, D) @ (D, M S)`` of ``o^2`` and of ``o`` (``torch.baddbmm``) added to the
+    constants: ``O(B T S M D)`` instead of ``O(B T S_pool M D)``, so the cost per frame does not grow with the
+    pool (a tied pool grows with the data). Observations and means are centred on the mean of *all* the pool
+    means, and ``const_jm`` / ``prec_jm`` are those of the full pool, gathered: every value is computed from the
+    same floats as the full kernel's, which it equals to rounding (the products' blocking differs).
+
+    Shapes: ``observations (B, T, D)``, ``means``/``log_variances (S_pool, M, D)``, ``log_weights (S_pool, M)``,
+    ``states (B, S)`` long. Returns ``(B, T, S)``, and with ``return_components`` also ``(B, T, S, M)``
+    (a transposed view of ``(B, T, M, S)`` storage). Differentiable in the parameters (through the gathers).
+    """
+    P, M, D = means.shape
+    if observations.dim() != 3 or observations.shape[-1] != D:
+        raise ValueError(f"observations: expected shape (B, T, {D}), got {tuple(observations.shape)}")
+    B, T, _ = observations.shape
+    S = states.shape[1]
+    centre = means.detach().reshape(-1, D).mean(0)
+    x = observations - centre
+    mu = means - centre  # (P, M, D)
+    prec = torch.exp(-log_variances)
+    const = torch.log_softmax(log_weights, -1) - 0.5 * (D * _LOG_2PI + log_variances.sum(-1) + (mu * mu * prec).sum(-1))
+    c0 = const[states].transpose(1, 2).reshape(B, 1, M * S)
+    comp = torch.baddbmm(c0, x * x, _per_sequence(-0.5 * prec, states))
+    comp = torch.baddbmm(comp, x, _per_sequence(mu * prec, states)).reshape(B, T, M, S)
+    if M <= 4:
+        out = comp[:, :, 0]
+        for m in range(1, M):
+            out = torch.logaddexp(out, comp[:, :, m])
+    else:
+        out = torch.logsumexp(comp, 2)
+    return (out, comp.transpose(-1, -2)) if return_components else out
 
 
 class GaussianMixturePool(nn.Module):
@@ -88,23 +147,47 @@ class GaussianMixturePool(nn.Module):
             return None
         return torch.isnan(observations).all(-1)
 
-    def forward(self, observations: Tensor, *, return_components: bool = False):
+    def check_states(self, observations: Tensor, states: Optional[Tensor]) -> Optional[Tensor]:
+        """Validate per-sequence pool entries ``states (B, S)`` (long, in ``[0, S_pool)``) for ``observations (B, T, D)``."""
+        if states is None:
+            return None
+        states = torch.as_tensor(states, device=self.means.device)
+        if states.dim() != 2 or states.dtype.is_floating_point or states.dtype == torch.bool:
+            raise ValueError("states: expected a (B, S) integer tensor of pool entries")
+        if observations.dim() != 3 or observations.shape[0] != states.shape[0]:
+            raise ValueError(f"states: expected observations (B, T, D) with B = {states.shape[0]}, "
+                             f"got {tuple(observations.shape)}")
+        if states.numel() and (int(states.min()) < 0 or int(states.max()) >= self.num_states):
+            raise ValueError(f"states: ids must be in [0, {self.num_states})")
+        return states.long()
+
+    def forward(self, observations: Tensor, *, return_components: bool = False, states: Optional[Tensor] = None):
         """``observations (..., D) -> log b_j(o) (..., S)`` (and ``(..., S, M)`` component terms if asked).
 
+        With ``states (B, S)`` (observations ``(B, T, D)``) each sequence is scored on its own pool entries
+        only, ``(B, T, S)`` [, ``(B, T, S, M)``], column ``i`` of sequence ``b`` being entry ``states[b, i]``
+        (see :func:`sequence_gmm_log_likelihood`; equal to rounding to the full result gathered at ``states``).
         Missing frames (all NaN) give ``log b_j = 0``, and component terms equal to the log mixture weights.
         """
         if observations.shape[-1] != self.dim:
             raise ValueError(f"observations: expected feature dimension {self.dim}, got {observations.shape[-1]}")
+        states = self.check_states(observations, states)
         miss = self.missing(observations)
         x = observations if miss is None else torch.where(miss[..., None], observations.new_zeros(()), observations)
-        out = diag_gmm_log_likelihood(
-            x, self.means, self.log_variances, self.log_weights, return_components=return_components
-        )
+        if states is None:
+            out = diag_gmm_log_likelihood(
+                x, self.means, self.log_variances, self.log_weights, return_components=return_components
+            )
+        else:
+            out = sequence_gmm_log_likelihood(
+                x, self.means, self.log_variances, self.log_weights, states, return_components=return_components
+            )
         if miss is None:
             return out
         if return_components:
             ll, comp = out
             lw = torch.log_softmax(self.log_weights, -1).to(comp.dtype)
+            lw = lw if states is None else lw[states][:, None]  # (B, 1, S, M)
             return (torch.where(miss[..., None], ll.new_zeros(()), ll),
                     torch.where(miss[..., None, None], lw, comp))
         return torch.where(miss[..., None], out.new_zeros(()), out)

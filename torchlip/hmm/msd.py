@@ -14,7 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from torchlip.functional.hmm import msd_log_likelihood
-from torchlip.hmm.emissions import GaussianMixturePool
+from torchlip.hmm.emissions import GaussianMixturePool, sequence_gmm_log_likelihood
 
 __all__ = ["MSDPool", "split_voicing"]
 
@@ -64,15 +64,32 @@ class MSDPool(GaussianMixturePool):
         split_voicing(x, name=name)
         return x
 
-    def forward(self, observations: Tensor, voiced: Optional[Tensor] = None, *, return_components: bool = False):
-        """``observations (..., D)`` (NaN = unvoiced, or ``voiced (...)``) ``-> (..., S)`` [, ``(..., S, M)``]."""
+    def forward(self, observations: Tensor, voiced: Optional[Tensor] = None, *, return_components: bool = False,
+                states: Optional[Tensor] = None):
+        """``observations (..., D)`` (NaN = unvoiced, or ``voiced (...)``) ``-> (..., S)`` [, ``(..., S, M)``].
+
+        With ``states (B, S)`` each sequence is scored on its own pool entries only, ``(B, T, S)``
+        [, ``(B, T, S, M)``] (see :meth:`GaussianMixturePool.forward`).
+        """
         if observations.shape[-1] != self.dim:
             raise ValueError(f"observations: expected feature dimension {self.dim}, got {observations.shape[-1]}")
+        states = self.check_states(observations, states)
         x, voiced = split_voicing(observations, voiced)
-        return msd_log_likelihood(
-            x, voiced, self.means, self.log_variances, self.log_weights, self.log_space_weights,
-            return_components=return_components,
-        )
+        if states is None:
+            return msd_log_likelihood(
+                x, voiced, self.means, self.log_variances, self.log_weights, self.log_space_weights,
+                return_components=return_components,
+            )
+        # msd_log_likelihood's combination, each sequence on its own entries
+        x = torch.where(voiced[..., None], x, x.new_zeros(()))
+        gmm, comp = sequence_gmm_log_likelihood(x, self.means, self.log_variances, self.log_weights, states,
+                                                return_components=True)
+        lw = torch.log_softmax(self.log_space_weights, -1)[states][:, None]  # (B, 1, S, 2)
+        v = voiced[..., None]
+        out = torch.where(v, gmm + lw[..., 0], lw[..., 1])
+        if not return_components:
+            return out
+        return out, torch.where(v[..., None], comp + lw[..., :1], comp.new_full((), float("-inf")))
 
     @torch.no_grad()
     def flat_start(self, mean: Tensor, variance: Tensor, *, floor_fraction: float = 0.01, voiced_fraction: float = 0.5) -> None:

@@ -3,12 +3,19 @@
 ``log b_j(o_t) = sum_s gamma_s log b_{s, pool_s(j)}(o_{t,s})``: stream ``s`` maps global emitting state ``j`` to
 an entry of its (tied) pool through ``state_to_pool_<s> (N,)``. Each pool is evaluated once per batch; a
 stream with weight 0 is not evaluated and its features may be absent.
+
+Training and alignment score each sequence only on the pool entries its composite HMM uses, when that is
+cheaper: for composite states ``states (B, S)`` and a pool of ``S_pool > S`` entries, stream ``s`` evaluates
+entries ``pool_s(states[b, i])`` for sequence ``b`` alone, ``(B, T, S)`` (:class:`StateScores`), instead of the
+whole pool for every frame, ``(B, T, S_pool)``. The cost per frame is then ``O(S M D)`` for composite HMMs of
+``S`` states, however many leaves the trees grow (a tied pool grows with the data); a pool no larger than the
+composite HMMs (the context-independent models) is still scored whole.
 """
 
 from __future__ import annotations
 
 import json
-from typing import Dict, Mapping, Optional
+from typing import Dict, Mapping, NamedTuple, Optional
 
 import torch
 from torch import Tensor, nn
@@ -18,7 +25,19 @@ from torchlip.hmm.emissions import GaussianMixturePool
 from torchlip.hmm.msd import MSDPool
 from torchlip.hmm.topology import Composite, HMMSet
 
-__all__ = ["MultiStreamHMM"]
+__all__ = ["MultiStreamHMM", "StateScores"]
+
+
+class StateScores(NamedTuple):
+    """One stream scored for each sequence on its composite states' pool entries (see the module docstring).
+
+    ``log_likelihood (B, T, S)``: ``log b_{pool_ids[b, i]}(o_bt)``; ``components (B, T, S, M)`` (component
+    terms ``log c_jm + log N_jm(o_bt)``) or ``None``; ``pool_ids (B, S)``: the pool entry of each composite state.
+    """
+
+    log_likelihood: Tensor
+    components: Optional[Tensor]
+    pool_ids: Tensor
 
 
 class MultiStreamHMM(nn.Module):
@@ -134,21 +153,48 @@ class MultiStreamHMM(nn.Module):
             out[name] = x.to(pool.means.dtype)
         return out, lengths
 
-    def pool_log_likelihoods(self, features: Mapping[str, Tensor], *, return_components: bool = False) -> Dict:
-        """``name -> (B, T, S_pool)`` for every active stream (``(ll, components)`` pairs if asked)."""
-        return {n: self.streams[n](features[n], return_components=return_components) for n in self.active_streams()}
+    def pool_log_likelihoods(
+        self, features: Mapping[str, Tensor], *, return_components: bool = False, states: Optional[Tensor] = None
+    ) -> Dict:
+        """``name -> (B, T, S_pool)`` for every active stream (``(ll, components)`` pairs if asked).
+
+        With composite ``states (B, S)``, a stream whose pool has more than ``S`` entries scores each sequence
+        only on its own states' pool entries: :class:`StateScores` ``(B, T, S)`` (``components`` ``None`` unless
+        asked), equal to rounding to the full result gathered at ``pool_s(states)``; the other streams give the
+        full result (both kinds go to :meth:`state_log_emissions` and the statistics).
+        """
+        out = {}
+        for n in self.active_streams():
+            pool = self.streams[n]
+            if states is None or states.shape[1] >= pool.num_states:
+                out[n] = pool(features[n], return_components=return_components)
+                continue
+            ids = self.state_to_pool(n)[states]
+            r = pool(features[n], return_components=return_components, states=ids)
+            ll, comp = r if return_components else (r, None)
+            out[n] = StateScores(ll, comp, ids)
+        return out
 
     def state_log_emissions(self, pool_ll: Mapping[str, Tensor], states: Optional[Tensor] = None) -> Tensor:
-        """``log b_j(o_t) = sum_s gamma_s pool_ll_s[..., pool_s(j)]`` for ``states (B, S)`` (default: all ``N``)."""
+        """``log b_j(o_t) = sum_s gamma_s pool_ll_s[..., pool_s(j)]`` for ``states (B, S)`` (default: all ``N``).
+
+        ``pool_ll`` as :meth:`pool_log_likelihoods` returns it; :class:`StateScores` are already per composite
+        state and need the ``states`` they were scored for.
+        """
         total = None
         for n in self.active_streams():
-            ll = pool_ll[n]
-            ll = ll[0] if isinstance(ll, tuple) else ll
-            idx = self.state_to_pool(n)
-            if states is None:
-                g = ll[..., idx]
+            scores = pool_ll[n]
+            if isinstance(scores, StateScores):
+                if states is None or scores.pool_ids.shape != states.shape:
+                    raise ValueError("states: StateScores need the composite states they were scored for")
+                g = scores.log_likelihood
             else:
-                g = ll.gather(-1, idx[states][:, None, :].expand(ll.shape[0], ll.shape[1], states.shape[1]))
+                ll = scores[0] if isinstance(scores, tuple) else scores
+                idx = self.state_to_pool(n)
+                if states is None:
+                    g = ll[..., idx]
+                else:
+                    g = ll.gather(-1, idx[states][:, None, :].expand(ll.shape[0], ll.shape[1], states.shape[1]))
             w = self.stream_weight(n)
             g = g if w == 1.0 else w * g
             total = g if total is None else total + g
@@ -164,7 +210,7 @@ class MultiStreamHMM(nn.Module):
         comp = self.composite(units, unit_lengths)
         if comp.states.shape[0] != lengths.shape[0]:
             raise ValueError(f"units: batch {comp.states.shape[0]} differs from features' batch {lengths.shape[0]}")
-        em = self.state_log_emissions(self.pool_log_likelihoods(features), comp.states)
+        em = self.state_log_emissions(self.pool_log_likelihoods(features, states=comp.states), comp.states)
         return em, comp, lengths
 
     def forward(self, features: Mapping[str, Tensor], units: Tensor, lengths=None, unit_lengths=None) -> Tensor:
@@ -184,22 +230,30 @@ class MultiStreamHMM(nn.Module):
         """Occupation probabilities per stream, pool state and component (HTK's ``L_jsm(t)``).
 
         Returns ``(forward_backward result, {name: (B, T, S_pool, M)})``; for every active stream each
-        frame's values sum to 1 (MSD streams: to 1 on voiced frames, 0 on unvoiced ones).
+        frame's values sum to 1 (MSD streams: to 1 on voiced frames, 0 on unvoiced ones); pool entries no
+        composite state uses have occupation 0 (see :meth:`pool_log_likelihoods` for what is scored).
         """
         features, lengths = self.check_features(features, lengths)
         comp = self.composite(units, unit_lengths)
-        pool_ll = self.pool_log_likelihoods(features, return_components=True)
+        pool_ll = self.pool_log_likelihoods(features, return_components=True, states=comp.states)
         em = self.state_log_emissions(pool_ll, comp.states)
         fb = forward_backward(em, comp.log_transitions, comp.log_initial, lengths, log_final=comp.log_final, banded=True)
         out = {}
         gamma = fb.state_posteriors
         B, T, S = gamma.shape
         for n in self.active_streams():
-            ll, c = pool_ll[n]
-            P = ll.shape[-1]
-            idx = self.state_to_pool(n)[comp.states]
-            gp = gamma.new_zeros(B, T, P).scatter_add_(2, idx[:, None, :].expand(B, T, S), gamma)
-            out[n] = gp[..., None] * torch.exp(c - ll[..., None]).nan_to_num_(0.0)
+            scores = pool_ll[n]
+            P = self.streams[n].num_states
+            if isinstance(scores, StateScores):
+                ll, c, ids = scores
+                post = gamma[..., None] * torch.exp(c - ll[..., None]).nan_to_num_(0.0)  # (B, T, S, M)
+                M = post.shape[-1]
+                out[n] = post.new_zeros(B, T, P, M).scatter_add_(2, ids[:, None, :, None].expand(B, T, S, M), post)
+            else:
+                ll, c = scores
+                idx = self.state_to_pool(n)[comp.states]
+                gp = gamma.new_zeros(B, T, P).scatter_add_(2, idx[:, None, :].expand(B, T, S), gamma)
+                out[n] = gp[..., None] * torch.exp(c - ll[..., None]).nan_to_num_(0.0)
         return fb, out
 
     def align(self, features, units, lengths=None, unit_lengths=None):

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from torchlip.functional.hmm import forward_backward
-from torchlip.hmm.multistream import MultiStreamHMM
+from torchlip.hmm.multistream import MultiStreamHMM, StateScores
 
 __all__ = ["StreamStats", "HMMStats", "accumulate", "accumulate_alignment", "zero_stats"]
 
@@ -116,32 +116,83 @@ def _composite_with_leaves(model: MultiStreamHMM, units, unit_lengths):
     return comp, (graph, band, entry)
 
 
+def _per_state(a: Tensor, M: int) -> Tensor:
+    """Component-major ``(B, M S, D)`` sums -> ``(B S, M, D)`` float64 rows, one per composite state."""
+    B, MS, D = a.shape
+    S = MS // M
+    return a.reshape(B, M, S, D).transpose(1, 2).reshape(B * S, M, D).to(torch.float64)
+
+
+def _observed(pool, x: Tensor, g: Tensor, st: StreamStats, space_rows=None):
+    """Frames this stream adds statistics for: ``(x, g)`` with unobserved frames zeroed (and MSD ``space`` added).
+
+    ``g (B, T, C)``: occupations of ``C`` columns (pool entries or composite states); for MSD streams the
+    space counts ``sum_t g (voiced, unvoiced)`` are added to rows ``space_rows (B C,)`` of ``st.space``
+    (``None``: the columns are the pool entries themselves).
+    """
+    if pool.kind == "msd":
+        voiced = ~torch.isnan(x).all(-1)  # (B, T)
+        v = voiced[..., None].to(g.dtype)
+        if space_rows is None:
+            st.space[:, 0] += (g * v).sum((0, 1)).to(torch.float64)
+            st.space[:, 1] += (g * (1 - v)).sum((0, 1)).to(torch.float64)
+        else:
+            space = torch.stack([(g * v).sum(1), (g * (1 - v)).sum(1)], -1)  # (B, C, 2)
+            st.space.index_add_(0, space_rows, space.reshape(-1, 2).to(torch.float64))
+        return torch.where(voiced[..., None], x, x.new_zeros(())), g
+    miss = pool.missing(x)  # frames not observed in this stream add nothing
+    if miss is None:
+        return x, g
+    return torch.where(miss[..., None], x.new_zeros(()), x), g * (~miss)[..., None].to(g.dtype)
+
+
 def _collect(model, features, comp, graph, lengths, gamma, xi, log_likelihood, ok, pool_ll) -> HMMStats:
-    """Statistics from composite-state posteriors ``gamma (B, T, S)`` and banded ``xi (B, S, K)``."""
+    """Statistics from composite-state posteriors ``gamma (B, T, S)`` and banded ``xi (B, S, K)``.
+
+    ``pool_ll``: per active stream what :meth:`~torchlip.hmm.multistream.MultiStreamHMM.pool_log_likelihoods`
+    gives for the composite states, either
+
+    * :class:`StateScores` ``(B, T, S)``: the sums run over the composite states, whose pool entries are
+      ``j(b, i) = pool(states[b, i])``::
+
+          L_bim(t) = gamma_bi(t) p(m | o_bt, j(b, i))                     (B, T, M, S)
+          occupancy[j] += sum_t L_bim(t),  first[j] += sum_t L_bim(t) o_bt,  second[j] += sum_t L_bim(t) o_bt^2
+
+      (per sequence: products ``(M S, T) @ (T, D)``), added into rows ``j(b, i)`` with ``index_add``: the
+      cost per frame is ``O(S M D)`` however many entries the pool has; or
+    * the full pool's ``(ll, components)`` ``(B, T, S_pool)`` (a pool no larger than the composite HMMs):
+      ``gamma`` is summed onto the pool entries first, ``L_jm(t)`` ``(B, T, M, S_pool)``, and the sums are
+      products ``(M S_pool, B T) @ (B T, D)``: ``O(S_pool M D)`` per frame.
+
+    Either way pool entries no composite state uses get exactly 0.
+    """
     B, T, S = gamma.shape
     stats = zero_stats(model, model.active_streams())
     acc_dtype = torch.float64
     for n in model.active_streams():
         pool = model.streams[n]
-        x = features[n]
-        ll, comp_terms = pool_ll[n]
-        P, M, D = pool.means.shape
+        scores = pool_ll[n]
+        M, D = pool.means.shape[1:]
+        st = stats.streams[n]
+        if isinstance(scores, StateScores):
+            rows = scores.pool_ids.reshape(-1)  # (B S,): pool entry of each composite state
+            comp_ms = scores.components.transpose(-1, -2)  # (B, T, M, S)
+            resp = torch.exp(comp_ms - scores.log_likelihood[:, :, None, :]).nan_to_num_(0.0)  # p(m | o, j)
+            x, g = _observed(pool, features[n], gamma, st, rows)
+            occ = resp.mul_(g[:, :, None, :]).reshape(B, T, M * S)  # L_bim(t)
+            occ_t = occ.transpose(1, 2)  # (B, M S, T)
+            st.occupancy.index_add_(0, rows, _per_state(occ.sum(1)[..., None], M)[..., 0])
+            # two batched products (no (B, T, 2 D) copy of [o, o^2])
+            st.first.index_add_(0, rows, _per_state(torch.bmm(occ_t, x), M))
+            st.second.index_add_(0, rows, _per_state(torch.bmm(occ_t, x * x), M))
+            continue
+        ll, comp_terms = scores
+        P = ll.shape[-1]
         idx = model.state_to_pool(n)[comp.states]  # (B, S)
         gp = gamma.new_zeros(B, T, P).scatter_add_(2, idx[:, None, :].expand(B, T, S), gamma)  # (B, T, P)
         comp_ms = comp_terms.transpose(-1, -2)  # (B, T, M, P)
         resp = torch.exp(comp_ms - ll[..., None, :]).nan_to_num_(0.0)  # p(m | o, j)
-        st = stats.streams[n]
-        if pool.kind == "msd":
-            voiced = ~torch.isnan(x).all(-1)  # (B, T)
-            v = voiced[..., None].to(gp.dtype)
-            st.space[:, 0] = (gp * v).sum((0, 1)).to(acc_dtype)
-            st.space[:, 1] = (gp * (1 - v)).sum((0, 1)).to(acc_dtype)
-            x = torch.where(voiced[..., None], x, x.new_zeros(()))
-        else:
-            miss = pool.missing(x)  # frames not observed in this stream add nothing
-            if miss is not None:
-                gp = gp * (~miss)[..., None].to(gp.dtype)
-                x = torch.where(miss[..., None], x.new_zeros(()), x)
+        x, gp = _observed(pool, features[n], gp, st)
         occ = resp.mul_(gp[..., None, :]).reshape(B * T, M * P)  # L_jm(t), component-major
         xf = x.reshape(B * T, D)
         occ_t = occ.t()
@@ -188,7 +239,7 @@ def accumulate(
     comp, graph = _composite_with_leaves(model, units, unit_lengths)
     if comp.states.shape[0] != lengths.shape[0]:
         raise ValueError(f"units: batch {comp.states.shape[0]} differs from features' batch {lengths.shape[0]}")
-    pool_ll = model.pool_log_likelihoods(features, return_components=True)
+    pool_ll = model.pool_log_likelihoods(features, return_components=True, states=comp.states)
     em = model.state_log_emissions(pool_ll, comp.states)
     fb = forward_backward(
         em, comp.log_transitions, comp.log_initial, lengths, log_final=comp.log_final, banded=True,
@@ -231,7 +282,7 @@ def accumulate_alignment(
     move = inside[:, 1:] & ~rejected[:, None]
     if bool(((step < 0) | (step >= K))[move].any()):
         raise ValueError(f"paths: consecutive positions must advance by 0..{K - 1} states")
-    pool_ll = model.pool_log_likelihoods(features, return_components=True)
+    pool_ll = model.pool_log_likelihoods(features, return_components=True, states=comp.states)
     em = model.state_log_emissions(pool_ll, comp.states)
     dtype = em.dtype
     gamma = torch.zeros(B, int(T), S, dtype=dtype, device=em.device)
