@@ -300,6 +300,16 @@ for _k in (6, 12, 19, 32):
     VARIANTS[f"hmm-k{_k}-nogv"] = (f"hmm-k{_k}", {"generation": {"global_variance": False}})
 
 
+# direction 2: the labelled-data recipe on pocketsphinx's phones ([units] labels = "pocketsphinx",
+# configs/stem-e2va-phones.toml), eVis or all phones as units; "-ps": pocketsphinx recognises at synthesis too
+for _inv in ("eVis", "phone"):
+    _n = f"ps-{_inv.lower()}"
+    VARIANTS[_n] = (f'units.inventory="{_inv}"', 'units.labels="pocketsphinx"', 'units.silence="sil"',
+                    "units.motion_units=0")
+    VARIANTS[f"{_n}-ps"] = (_n, {"recognition": {"engine": "pocketsphinx"}})
+    VARIANTS[f"{_n}-mge"] = VARIANTS[_n] + ('refine.method="mge"',)
+
+
 def build(name: str, split: str) -> Path:
     if name.split("-seed")[0] in ("neural", "bilstm"):  # neural, bilstm, bilstm-seed1, ...
         kind, _, seed = name.partition("-seed")
