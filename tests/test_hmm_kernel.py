@@ -338,3 +338,91 @@ def test_memory_bound_falls_back_to_the_tensor_recursion(monkeypatch):
     assert_fb_close(fallback, compiled, 1e-10)
     again = forward_backward(em, A, init, lengths, log_final=final, return_transitions=True, engine="compiled")
     assert torch.equal(again.state_posteriors, compiled.state_posteriors)
+
+
+def brute_force_viterbi(em, A, init, final, L):
+    """``max_q log p(O, q)`` and the first maximising path (in lexicographic order: ties go to the lowest
+    predecessor, as the recursions break them) by enumerating every state sequence of one short sequence."""
+    import itertools
+
+    S = em.shape[-1]
+    best, arg = NEG, None
+    for q in itertools.product(range(S), repeat=L):
+        s = float(init[q[0]] + em[0, q[0]])
+        for t in range(1, L):
+            s += float(A[q[t - 1], q[t]] + em[t, q[t]])
+        s += float(final[q[-1]])
+        if s > best:  # strictly better: the lexicographically first of the tied paths stays
+            best, arg = s, q
+    return best, arg
+
+
+def left_to_right_dense(S, skip, g, dtype=torch.float64):
+    """A dense ``(S, S)`` left-to-right matrix: self-loop, next and (``skip``) a skip, ``-inf`` elsewhere."""
+    A = torch.full((S, S), NEG, dtype=torch.float64)
+    for i in range(S):
+        for k in range(3 if skip else 2):
+            if i + k < S:
+                A[i, i + k] = float(torch.rand((), generator=g, dtype=torch.float64)) + 0.1
+    A = torch.where(A > NEG, A.log(), A)
+    return (A - torch.logsumexp(A, -1, keepdim=True)).to(dtype)
+
+
+@pytest.mark.parametrize("skip", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_viterbi_dense_with_zeros_matches_tensor_and_brute_force(skip, dtype):
+    """Dense transitions that are mostly zero (left-to-right): the compiled kernel visits only the finite
+    predecessors (two per state, the branch-free step; three with skips); paths, scores and ties against the
+    tensor recursion and against enumeration of every path of short sequences."""
+    g = torch.Generator().manual_seed(5 + skip)
+    B, T, S = 70, 6, 4  # more than one group of lanes, ragged
+    A = left_to_right_dense(S, skip, g, dtype)
+    em = (torch.randn(B, T, S, generator=g, dtype=torch.float64) * 2).round().to(dtype)  # rounded: ties happen
+    em[3, 2] = NEG  # a frame no state can emit: no path
+    init = torch.log_softmax(torch.randn(S, generator=g, dtype=torch.float64), -1).to(dtype)
+    final = torch.zeros(S, dtype=dtype)
+    final[0] = NEG
+    lengths = torch.randint(1, T + 1, (B,), generator=g)
+    lengths[0] = lengths[3] = T
+    a = viterbi(em, A, init, lengths, log_final=final)
+    b = viterbi(em, A, init, lengths, log_final=final, engine="tensor")
+    assert torch.equal(a.paths, b.paths)
+    ok = torch.isfinite(b.best_log_likelihood)
+    assert torch.equal(ok, torch.isfinite(a.best_log_likelihood)) and not bool(ok[3])
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(a.best_log_likelihood[ok], b.best_log_likelihood[ok], rtol=tol, atol=tol)
+    e64, A64, i64, f64 = (x.double() for x in (em, A, init, final))
+    for s in range(12):
+        L = int(lengths[s])
+        best, path = brute_force_viterbi(e64[s], A64, i64, f64, L)
+        if best == NEG:
+            assert a.best_log_likelihood[s] == NEG and bool((a.paths[s] == -1).all())
+            continue
+        assert abs(float(a.best_log_likelihood[s]) - best) <= tol * max(1.0, abs(best))
+        assert a.paths[s, :L].tolist() == list(path) and bool((a.paths[s, L:] == -1).all())
+
+
+@pytest.mark.parametrize("lanes", [1, 64])
+def test_viterbi_kernels_agree_on_wide_and_narrow_states(lanes, monkeypatch):
+    """States with one, two and many predecessors (the three branches of the step), in both kernels (one
+    sequence at a time; lanes), against the tensor recursion; the structure is remembered between calls."""
+    g = torch.Generator().manual_seed(3)
+    B, T, S = 9, 40, 7
+    A = torch.log_softmax(torch.randn(S, S, generator=g, dtype=torch.float64), -1)
+    A[:, 0] = NEG
+    A[0, 0] = 0.0  # state 0: one predecessor
+    A[2:, 1] = NEG  # state 1: two predecessors (0, 1); the other states: all of them
+    em = torch.randn(B, T, S, generator=g, dtype=torch.float64)
+    init = torch.log_softmax(torch.randn(S, generator=g, dtype=torch.float64), -1)
+    lengths = torch.randint(1, T + 1, (B,), generator=g)
+    monkeypatch.setattr(H, "_VITERBI_LANES", lanes)
+    b = viterbi(em, A, init, lengths, engine="tensor")
+    for _ in range(2):
+        a = viterbi(em, A, init, lengths)
+        assert torch.equal(a.paths, b.paths)
+        torch.testing.assert_close(a.best_log_likelihood, b.best_log_likelihood, rtol=1e-12, atol=1e-12)
+    A2 = A.clone()
+    A2[3, 1] = math.log(0.5)  # same shape, other values: not the remembered structure
+    torch.testing.assert_close(viterbi(em, A2, init, lengths).best_log_likelihood,
+                               viterbi(em, A2, init, lengths, engine="tensor").best_log_likelihood,
+                               rtol=1e-12, atol=1e-12)

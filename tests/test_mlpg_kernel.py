@@ -199,3 +199,81 @@ def test_long_masked_sequences_match_the_tensor_path():
     b = mlpg(mean, prec, lengths=lengths, mask=mask, engine="cr")
     torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10)
     assert bool((a[1, 255:260] == 0).all()) and bool((a[2, 2500:] == 0).all())
+
+
+def general_path(mean, prec, windows, w):
+    """Every system of a complete batch through the general per-system routines of the kernel
+    (``_forward_system``, ``_gradients_system``), for comparison with the paired path ``mlpg`` takes."""
+    import numpy as np
+
+    B, T, KD = mean.shape
+    K = len(windows)
+    D = KD // K
+    taps, cf, left, right = paramgen._three_taps(paramgen.as_windows(windows))
+    mm, pp = mean.reshape(B, T, K, D), prec.reshape(B, T, K, D)
+    mf, ms = paramgen._flat(mm)
+    pf, ps = paramgen._flat(pp)
+    no_mask = paramgen._NO_MASK
+    c = np.zeros((B, T, D))
+    gm, gp = np.zeros((B, T, K, D)), np.zeros((B, T, K, D))
+    for b in range(B):
+        for d in range(D):
+            l1, l2, ds = np.zeros(T), np.zeros(T), np.zeros(T)
+            y = c[b, :, d]
+            _mlpg_kernel._forward_system(mf, ms, pf, ps, T, cf, left, right, T, False, no_mask, b, d, l1, l2, ds, y)
+            g = np.ascontiguousarray(w[b, :, d].numpy())
+            _mlpg_kernel._gradients_system(mf, ms, pf, ps, T, taps, left, right, T, False, no_mask, b, d, l1, l2, ds,
+                                           y.copy(), g, gm[b, :, :, d], gp[b, :, :, d], np.zeros(T))
+    return (torch.from_numpy(c), torch.from_numpy(gm).flatten(-2), torch.from_numpy(gp).flatten(-2))
+
+
+@pytest.mark.parametrize("name", list(THREE_TAP))
+@pytest.mark.parametrize("B,T,D", [(1, 1, 1), (1, 2, 2), (3, 3, 1), (2, 40, 3), (5, 33, 2), (2, 17, 15)])
+def test_paired_systems_equal_the_general_path_bit_for_bit(name, B, T, D):
+    # Complete systems go through the kernel two at a time (assembly, then factor and solve side by side);
+    # the arithmetic is the same as the one-system path's, so the results are identical, not just close.
+    windows = THREE_TAP[name]
+    mean, prec = random_problem(B, T, len(windows), D, seed=B + T + D)
+    w = torch.randn(B, T, D, generator=torch.Generator().manual_seed(8), dtype=torch.float64)
+    got = values_and_gradients(mean, prec, windows, w)
+    for a, b in zip(got, general_path(mean, prec, windows, w)):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("name", ["seed", "asymmetric", "static"])
+def test_paired_and_single_systems_mixed_match_dense_and_gradcheck(name, monkeypatch):
+    # B D = 9 systems: pairs of complete ones, a pair with an incomplete one (one system at a time) and a
+    # last system on its own; a global precision (stride 0) and a float64 gradcheck.
+    windows = THREE_TAP[name]
+    K = len(windows)
+    mean, prec = random_problem(3, 9, K, 3, seed=3)
+    lengths = torch.tensor([9, 6, 9])
+    w = torch.randn(3, 9, 3, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    ref = dense_per_sequence(mean, prec, windows, lengths)
+    got = values_and_gradients(mean, prec, windows, w, lengths=lengths)
+    torch.testing.assert_close(got[0], ref, atol=1e-11, rtol=1e-11)
+    band_kernel(monkeypatch)
+    for a, b in zip(got, values_and_gradients(mean, prec, windows, w, lengths=lengths)):
+        torch.testing.assert_close(a, b, atol=1e-11, rtol=1e-11)
+    monkeypatch.undo()
+    m, p = mean.clone().requires_grad_(), prec.clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda m_, p_: mlpg(m_, p_, windows, lengths=lengths), (m, p), eps=1e-6,
+                                    atol=1e-7)
+    assert torch.autograd.gradcheck(lambda m_, p_: mlpg(m_, p_, windows), (m, p), eps=1e-6, atol=1e-7)
+    g = (torch.rand(K * 3, dtype=torch.float64) + 0.5).requires_grad_()
+    assert torch.autograd.gradcheck(lambda m_, g_: mlpg(m_, g_, windows), (m, g), eps=1e-6, atol=1e-7)
+
+
+def test_kernel_reports_flags_and_worst_pivot():
+    mean, prec = random_problem(2, 12, 3, 2, seed=4)
+    inp = paramgen._Inputs(mean, prec, DELTA_WINDOWS, None, None)
+    sys_ = paramgen._System(inp)
+    assert sys_._fac.worst == float(sys_._fac.relative_pivot.min())
+    prec[1, 4, 1] = float("nan")
+    with pytest.raises(ValueError, match="precision: contains NaN"):
+        mlpg(mean, prec)
+    inp = paramgen._Inputs(mean, prec, DELTA_WINDOWS, None, None)
+    sys_ = paramgen._System(inp, check_finite=False)  # no raise: flags ignored, the NaN system flagged by its pivot
+    assert not (sys_._fac.worst > 0)
+    with pytest.raises(SingularSystemError):
+        sys_.factor()

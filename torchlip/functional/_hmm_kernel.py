@@ -294,38 +294,55 @@ forward_backward_batch = Twin(forward_backward_batch)
 @njit(cache=True)
 def _one_viterbi(em, L, init, final, ilo, inn, wf, path):
     """Viterbi of one sequence (ties to the lowest predecessor / final state); writes ``path (T,)``
-    (``-1`` on padding and when there is no path); returns ``(best, status)``."""
+    (``-1`` on padding and when there is no path); returns ``(best, status)``.
+
+    Branch free in the data: the ``(max, +)`` step picks the winner with selects (the comparisons of a
+    Viterbi step are unpredictable), ``delta`` alternates between two rows, and the emissions read
+    (frames ``t < L``) are checked for NaN / ``+inf`` in one vectorised pass (:func:`_sum`) up front."""
     T, S = em.shape
     back = np.empty((max(L - 1, 1), S), np.int32)
-    prev = np.empty(S)
-    cur = np.empty(S)
+    delta = np.empty((2, S))
+    neg = -np.inf
     status = 0
+    total = _sum(em.reshape(-1), L * S) if em.flags.c_contiguous else _sum_rows(em, L)
+    if not (total < np.inf or total == neg):  # some NaN or +inf: find which
+        for t in range(L):
+            for j in range(S):
+                e = np.float64(em[t, j])
+                if not e < np.inf:
+                    status = 1 if e != e else max(status, 2)
     for j in range(S):
-        e = np.float64(em[0, j])
-        if not e < np.inf:
-            status = 1 if e != e else max(status, 2)
-        prev[j] = init[j] + e
-    for t in range(1, L):
+        delta[0, j] = init[j] + np.float64(em[0, j])
+    for t in range(1, L):  # no views inside the loop (each would cost a reference count)
+        p = (t - 1) & 1
+        q = t & 1
         for j in range(S):
-            e = np.float64(em[t, j])
-            if not e < np.inf:
-                status = 1 if e != e else max(status, 2)
             lo = ilo[j]
-            best = -np.inf
-            arg = 0
-            for k in range(inn[j]):
-                c = prev[lo + k] + wf[j, k]
-                if c > best:
-                    best = c
-                    arg = lo + k
-            cur[j] = best + e
+            n = inn[j]
+            if n == 2:  # the left-to-right case: stay or come from the state before
+                c0 = delta[p, lo] + wf[j, 0]
+                c1 = delta[p, lo + 1] + wf[j, 1]
+                up = c1 > c0
+                best = c1 if up else c0
+                arg = lo + 1 if up else lo
+            elif n == 1:
+                best = delta[p, lo] + wf[j, 0]
+                arg = lo
+            else:
+                best = neg
+                arg = 0
+                for k in range(n):
+                    c = delta[p, lo + k] + wf[j, k]
+                    up = c > best
+                    best = c if up else best
+                    arg = lo + k if up else arg
+            delta[q, j] = best + np.float64(em[t, j])
             back[t - 1, j] = arg
-        for j in range(S):
-            prev[j] = cur[j]
-    best = -np.inf
+    p = (L - 1) & 1
+    best = neg
     arg = -1
     for j in range(S):
-        c = prev[j] + final[j]
+        c = delta[p, j] + final[j]
         if c > best:
             best = c
             arg = j
@@ -334,12 +351,21 @@ def _one_viterbi(em, L, init, final, ilo, inn, wf, path):
     if arg < 0:
         for t in range(L):
             path[t] = -1
-        return -np.inf, status
+        return neg, status
     path[L - 1] = arg
     for t in range(L - 1, 0, -1):
         arg = back[t - 1, arg]
         path[t - 1] = arg
     return best, status
+
+
+@njit(cache=True)
+def _sum_rows(em, L):
+    """``sum(em[:L])`` row by row (any strides; see :func:`_sum`)."""
+    s = 0.0
+    for t in range(L):
+        s += _sum(em[t], em.shape[1])
+    return s
 
 
 @njit(cache=True, fastmath={"reassoc"})
@@ -352,12 +378,21 @@ def _sum(x, n):
     return s
 
 
+_EM_BLOCK = 8  # frames per block of transposed emissions in the Viterbi lanes (a few kB: stays in L1)
+
+
 @njit(cache=True)
 def _viterbi_group(em, lengths, b0, G, init, final, ilo, inn, wf, paths, best, status):
     """Viterbi of the ``G`` sequences ``b0 .. b0 + G - 1`` side by side (the lane loop innermost, so the
     ``(max, +)`` step is a vector operation over sequences); same recursion, ties and outputs as
     :func:`_one_viterbi`. Per state the lanes share the union of their predecessor ranges (weights ``-inf``
-    outside a lane's own range); lanes whose sequence has ended are computed on zeros and never read."""
+    outside a lane's own range); lanes whose sequence has ended are computed on the padding and never read.
+
+    The emissions are transposed block by block (``_EM_BLOCK`` frames, lanes innermost) before the recursion
+    reads them: read in place, every lane is a strided load from another sequence. A state with two
+    predecessors (left-to-right, whether the matrix came dense or banded) takes the branch-free step
+    ``delta_t(j) = max(delta_{t-1}(lo) + w_0, delta_{t-1}(lo+1) + w_1) + e_t(j)`` (ties to ``lo``); ``delta``
+    alternates between two rows."""
     B, T, S = em.shape
     si = 1 if init.shape[0] > 1 else 0
     sf = 1 if final.shape[0] > 1 else 0
@@ -385,8 +420,8 @@ def _viterbi_group(em, lengths, b0, G, init, final, ilo, inn, wf, paths, best, s
         for j in range(S):
             for k in range(inn[bt, j]):
                 w[j, ilo[bt, j] + k - ulo[j], g] = wf[bt, j, k]
-    prev = np.empty((S, G))
-    cur = np.empty((S, G))
+    delta = np.empty((2, S, G))  # delta_{t-1} and delta_t, alternating
+    ebuf = np.empty((_EM_BLOCK, S, G))  # a block of frames' emissions, lanes innermost
     back = np.empty((max(Tg - 1, 1), S, G), np.int8)  # winning k (Ku <= 127, see the caller)
     fbest = np.full(G, neg)
     farg = np.full(G, -1, np.int64)
@@ -409,45 +444,55 @@ def _viterbi_group(em, lengths, b0, G, init, final, ilo, inn, wf, paths, best, s
             bad_inf |= v == np.inf
         nan[g] = bad_nan
         inf[g] = bad_inf
-    for t in range(Tg):
-        # frames past a lane's end are computed on whatever the padding holds and never read back
-        if t == 0:
-            for g in range(G):
-                bi = (b0 + g) * si
+    # frames past a lane's end are computed on whatever the padding holds and never read back
+    for t0 in range(0, Tg, _EM_BLOCK):
+        t1 = min(t0 + _EM_BLOCK, Tg)
+        for g in range(G):  # the block's emissions, transposed once (the recursion then reads them contiguously)
+            e = em[b0 + g]
+            for t in range(t0, t1):
                 for j in range(S):
-                    prev[j, g] = init[bi, j] + np.float64(em[b0 + g, 0, j])
-        else:
-            bk = back[t - 1]
-            for j in range(S):
-                lo = ulo[j]
-                cj = cur[j]
-                aj = bk[j]
+                    ebuf[t - t0, j, g] = np.float64(e[t, j])
+        for t in range(t0, t1):
+            q = t & 1
+            if t == 0:
                 for g in range(G):
-                    cj[g] = neg
-                    aj[g] = 0
-                for k in range(uhi[j] - lo + 1):
-                    pi = prev[lo + k]
-                    wk = w[j, k]
-                    kk = np.int8(k)
-                    for g in range(G):
-                        c = pi[g] + wk[g]
-                        better = c > cj[g]
-                        cj[g] = c if better else cj[g]
-                        aj[g] = kk if better else aj[g]
-                for g in range(G):
-                    cj[g] += np.float64(em[b0 + g, t, j])
-            for j in range(S):
-                for g in range(G):
-                    prev[j, g] = cur[j, g]
-        while done < G and lengths[b0 + order[done]] == t + 1:  # lanes whose last frame this is
-            g = order[done]
-            done += 1
-            bf = (b0 + g) * sf
-            for j in range(S):
-                c = prev[j, g] + final[bf, j]
-                if c > fbest[g]:
-                    fbest[g] = c
-                    farg[g] = j
+                    bi = (b0 + g) * si
+                    for j in range(S):
+                        delta[0, j, g] = init[bi, j] + ebuf[0, j, g]
+            else:
+                p = 1 - q
+                for j in range(S):
+                    lo = ulo[j]
+                    n = uhi[j] - lo + 1
+                    if n == 2:  # the left-to-right case: stay or come from the state before, branch free
+                        for g in range(G):
+                            c0 = delta[p, lo, g] + w[j, 0, g]
+                            c1 = delta[p, lo + 1, g] + w[j, 1, g]
+                            up = c1 > c0
+                            delta[q, j, g] = (c1 if up else c0) + ebuf[t - t0, j, g]
+                            back[t - 1, j, g] = 1 if up else 0
+                    else:
+                        for g in range(G):
+                            delta[q, j, g] = neg
+                            back[t - 1, j, g] = 0
+                        for k in range(n):
+                            kk = np.int8(k)
+                            for g in range(G):
+                                c = delta[p, lo + k, g] + w[j, k, g]
+                                better = c > delta[q, j, g]
+                                delta[q, j, g] = c if better else delta[q, j, g]
+                                back[t - 1, j, g] = kk if better else back[t - 1, j, g]
+                        for g in range(G):
+                            delta[q, j, g] += ebuf[t - t0, j, g]
+            while done < G and lengths[b0 + order[done]] == t + 1:  # lanes whose last frame this is
+                g = order[done]
+                done += 1
+                bf = (b0 + g) * sf
+                for j in range(S):
+                    c = delta[q, j, g] + final[bf, j]
+                    if c > fbest[g]:
+                        fbest[g] = c
+                        farg[g] = j
     # backtrack, all lanes together (independent chains of dependent loads overlap)
     arg = np.empty(G, np.int64)
     for g in range(G):
@@ -494,7 +539,8 @@ def viterbi_batch(em, lengths, init, final, ilo, inn, wf, lanes, paths, best, st
 
     ``lanes > 1``: groups of ``lanes`` sequences decoded side by side (:func:`_viterbi_group`, int8
     backpointers: every state must have at most 127 predecessors), one group per thread; ``lanes = 1``: one
-    sequence at a time (:func:`_one_viterbi`, int32 backpointers), one per thread."""
+    sequence at a time (:func:`_one_viterbi`, int32 backpointers), one per thread. Returns whether some
+    ``status`` is set (the caller raises)."""
     B = em.shape[0]
     if lanes <= 1:
         si = 1 if init.shape[0] > 1 else 0
@@ -505,7 +551,7 @@ def viterbi_batch(em, lengths, init, final, ilo, inn, wf, lanes, paths, best, st
                                 wf[b * st], paths[b])
             best[b] = r
             status[b] = s
-        return
+        return _any(status)
     groups = (B + lanes - 1) // lanes
     for q in prange(groups):
         b0 = q * lanes
@@ -515,6 +561,16 @@ def viterbi_batch(em, lengths, init, final, ilo, inn, wf, lanes, paths, best, st
         else:  # the union of the lanes' ranges is too wide for int8: one sequence at a time
             for g in range(G):
                 _viterbi_group(em, lengths, b0 + g, 1, init, final, ilo, inn, wf, paths, best, status)
+    return _any(status)
+
+
+@njit(cache=True)
+def _any(status):
+    """Whether some entry of ``status`` is non-zero."""
+    for b in range(status.shape[0]):
+        if status[b] != 0:
+            return True
+    return False
 
 
 viterbi_batch = Twin(viterbi_batch)

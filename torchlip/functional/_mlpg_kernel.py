@@ -11,6 +11,15 @@ stream's ``D = 2``) costs no more per system than a wide one, which the band ker
 charge of wide batches (``D >= 16``) and of windows that reach further. The ``N = B D`` systems run in
 parallel threads when there are enough of them.
 
+Complete systems (every frame exists: no ``lengths``/``mask`` cut, the usual case) go two at a time, with the
+same arithmetic in three passes: :func:`_assemble` sums each system's band rows (as the streaming pass does,
+three windows unrolled) into a scratch ``(4, T)`` band, :func:`_factor_solve_two` factors and solves both
+systems in one loop and :func:`_solve_two` / :func:`_gradient_rows_two` do the backward. One system's
+factorisation is a chain of dependent divisions (latency bound: ~7 ns a frame); two independent chains in
+one loop overlap in the pipeline, and the assembly, free of that chain, runs at its own (throughput) pace.
+The results are bit for bit those of the one-system path (the tests check it), so which path a system takes
+does not show.
+
 Maths, per system (Tokuda et al. 2000; Golub & Van Loan, band ``LDL^T``):
 
 * rows: window ``k`` at frame ``t`` is *used* when its support ``t-left_k .. t+right_k`` lies inside
@@ -166,36 +175,243 @@ def _forward_system(mf, ms, pf, ps, T, cf, left, right, length, has_mask, mask, 
     return flags, wn / wd
 
 
+@njit(cache=True, error_model="numpy", fastmath={"contract"})
+def _acc(pv, qv, cf, k, p00, p01, p02, pr, q00, q01, qr, s00, sr):
+    """Window ``k``'s row (``pe = pv``, ``pm = qv``) added to the partial band sums (see :func:`_forward_system`)."""
+    return (p00 + cf[k, 0] * pv, p01 + cf[k, 1] * pv, p02 + cf[k, 2] * pv, pr + cf[k, 3] * qv, q00 + cf[k, 4] * pv,
+            q01 + cf[k, 5] * pv, qr + cf[k, 6] * qv, s00 + cf[k, 7] * pv, sr + cf[k, 8] * qv)
+
+@njit(cache=True, error_model="numpy", fastmath={"contract"})
+def _assemble(mf, mo, ms1, ms2, pf, po, ps1, ps2, T, cf, left, right, seed, band):
+    """The band rows of a *complete* system (every frame exists; ``mo, po``: flat offsets of its first
+    element), summed exactly as :func:`_forward_system` sums them: ``band[:, u] = R[u, u], R[u, u+1],
+    R[u, u+2], r[u]`` (``band (4, T)``). Returns the flags of :func:`_forward_system`. Inside the sequence
+    every window's row is used; three windows (the usual set) are then unrolled.
+
+    ``seed``: the three windows have the zero products of the seed's (window 0 static, ``w_0[-1] = w_0[1] = 0``;
+    window 1 a Δ, ``w_1[0] = 0``): their 11 zero terms are left out, 16 of the 27 multiply-adds remain. A zero
+    term adds an exact zero to a finite sum, so the band is the same bit for bit, as long as the rows are
+    finite (a system with flags is recomputed by :func:`_forward_system`)."""
+    K = cf.shape[0]
+    chk_p = 0.0
+    chk_m = 0.0
+    low = np.inf
+    p00 = p01 = p02 = pr = 0.0
+    q00 = q01 = qr = 0.0
+    s00 = sr = 0.0
+    three = K == 3
+    for t in range(T + 1):
+        if t < T:
+            every = 1 <= t <= T - 2  # every window's row at t is used
+            pb = po + t * ps1
+            mb = mo + t * ms1
+            if every and three:
+                p0 = pf[pb]
+                q0 = p0 * mf[mb]
+                p1 = pf[pb + ps2]
+                q1 = p1 * mf[mb + ms2]
+                p2 = pf[pb + 2 * ps2]
+                q2 = p2 * mf[mb + 2 * ms2]
+                chk_p += p0 * 0.0
+                chk_m += q0 * 0.0
+                chk_p += p1 * 0.0
+                chk_m += q1 * 0.0
+                chk_p += p2 * 0.0
+                chk_m += q2 * 0.0
+                low = min(low, p0)
+                low = min(low, p1)
+                low = min(low, p2)
+                if seed:  # the nonzero terms, in the order of the general sums
+                    p00 += cf[1, 0] * p1
+                    p00 += cf[2, 0] * p2
+                    p01 += cf[2, 1] * p2
+                    p02 += cf[1, 2] * p1
+                    p02 += cf[2, 2] * p2
+                    pr += cf[1, 3] * q1
+                    pr += cf[2, 3] * q2
+                    q00 += cf[0, 4] * p0
+                    q00 += cf[2, 4] * p2
+                    q01 += cf[2, 5] * p2
+                    qr += cf[0, 6] * q0
+                    qr += cf[2, 6] * q2
+                    s00 += cf[1, 7] * p1
+                    s00 += cf[2, 7] * p2
+                    sr += cf[1, 8] * q1
+                    sr += cf[2, 8] * q2
+                else:
+                    p00, p01, p02, pr, q00, q01, qr, s00, sr = _acc(p0, q0, cf, 0, p00, p01, p02, pr, q00, q01, qr,
+                                                                    s00, sr)
+                    p00, p01, p02, pr, q00, q01, qr, s00, sr = _acc(p1, q1, cf, 1, p00, p01, p02, pr, q00, q01, qr,
+                                                                    s00, sr)
+                    p00, p01, p02, pr, q00, q01, qr, s00, sr = _acc(p2, q2, cf, 2, p00, p01, p02, pr, q00, q01, qr,
+                                                                    s00, sr)
+            else:
+                for k in range(K):
+                    if not every and (t - left[k] < 0 or t + right[k] > T - 1):
+                        continue
+                    pv = pf[pb + k * ps2]
+                    qv = pv * mf[mb + k * ms2]
+                    chk_p += pv * 0.0
+                    chk_m += qv * 0.0
+                    low = min(low, pv)
+                    p00, p01, p02, pr, q00, q01, qr, s00, sr = _acc(pv, qv, cf, k, p00, p01, p02, pr, q00, q01, qr,
+                                                                    s00, sr)
+        if t >= 1:
+            u = t - 1
+            band[0, u] = p00
+            band[1, u] = p01
+            band[2, u] = p02
+            band[3, u] = pr
+        p00, p01, p02, pr = q00, q01, 0.0, qr
+        q00, q01, qr = s00, 0.0, sr
+        s00 = sr = 0.0
+    if not (chk_p == 0.0):
+        return 1
+    return (2 if low < 0.0 else 0) | (0 if chk_m == 0.0 else 4)
+
+
+@njit(cache=True, error_model="numpy", fastmath={"contract"})
+def _factor_solve_two(T, band_a, l1a, l2a, da, ya, band_b, l1b, l2b, db, yb):
+    """Factor and solve two assembled systems (:func:`_assemble`) in one loop, with the arithmetic of
+    :func:`_forward_system`: their chains of dependent divisions overlap in the pipeline, which one system
+    alone, latency bound, cannot fill. Writes the factors ``l1, l2, d (T,)`` and the solutions ``y (T,)``
+    (any strides); returns the two relative pivots."""
+    al1_1 = al2_1 = ad_1 = al2_2 = ad_2 = az_1 = az_2 = 0.0
+    bl1_1 = bl2_1 = bd_1 = bl2_2 = bd_2 = bz_1 = bz_2 = 0.0
+    wna = wnb = np.inf
+    wda = wdb = 1.0
+    for u in range(T):
+        a00 = band_a[0, u]
+        dj = (a00 - al2_2 * ad_2 * al2_2) - al1_1 * ad_1 * al1_1
+        a01 = band_a[1, u] - al1_1 * ad_1 * al2_1
+        if a00 > 0:
+            if not (dj * wda >= wna * a00):
+                wna = dj
+                wda = a00
+        elif dj <= 0 and not (dj * wda >= wna):
+            wna = dj
+            wda = 1.0
+        inv = 1.0 / dj if dj > 0 else 0.0
+        l1 = a01 * inv
+        l2 = band_a[2, u] * inv
+        z = (-(al2_2 * az_2) - al1_1 * az_1) + band_a[3, u]
+        l1a[u] = l1
+        l2a[u] = l2
+        da[u] = dj
+        ya[u] = z / dj
+        al2_2, ad_2, az_2 = al2_1, ad_1, az_1
+        al1_1, al2_1, ad_1, az_1 = l1, l2, dj, z
+        b00 = band_b[0, u]
+        dj = (b00 - bl2_2 * bd_2 * bl2_2) - bl1_1 * bd_1 * bl1_1
+        b01 = band_b[1, u] - bl1_1 * bd_1 * bl2_1
+        if b00 > 0:
+            if not (dj * wdb >= wnb * b00):
+                wnb = dj
+                wdb = b00
+        elif dj <= 0 and not (dj * wdb >= wnb):
+            wnb = dj
+            wdb = 1.0
+        inv = 1.0 / dj if dj > 0 else 0.0
+        l1 = b01 * inv
+        l2 = band_b[2, u] * inv
+        z = (-(bl2_2 * bz_2) - bl1_1 * bz_1) + band_b[3, u]
+        l1b[u] = l1
+        l2b[u] = l2
+        db[u] = dj
+        yb[u] = z / dj
+        bl2_2, bd_2, bz_2 = bl2_1, bd_1, bz_1
+        bl1_1, bl2_1, bd_1, bz_1 = l1, l2, dj, z
+    xa1 = xa2 = xb1 = xb2 = 0.0
+    for j in range(T - 1, -1, -1):
+        x = (ya[j] - l1a[j] * xa1) - l2a[j] * xa2
+        ya[j] = x
+        xa2, xa1 = xa1, x
+        x = (yb[j] - l1b[j] * xb1) - l2b[j] * xb2
+        yb[j] = x
+        xb2, xb1 = xb1, x
+    return wna / wda, wnb / wdb
+
+
 @_Kernel.compiled(scale=32, error_model="numpy")
-def mlpg_forward(mf, ms, pf, ps, shape, lengths, has_mask, mask, cf, left, right, keep, lower, diag, rel_pivot,
-                 c, status):
+def mlpg_forward(mf, ms, pf, ps, shape, lengths, has_mask, mask, cf, left, right, seed, keep, lower, diag,
+                 rel_pivot, c, status):
     """Solve every system ``n = b D + d`` (see the module docstring for the layouts; ``cf`` as for
-    :func:`_forward_system`).
+    :func:`_forward_system`, ``seed`` as for :func:`_assemble`).
 
     Writes ``c (B, T, D)``, ``rel_pivot (B, D)`` and ``status (B*D,)`` (input flags); with ``keep`` also the
     factor ``lower (B, w, T, D)``, ``diag (B, T, D)`` (otherwise those arguments are unused). Systems with a
-    non-positive pivot get ``c = 0``.
+    non-positive pivot get ``c = 0``. Returns ``(flags, worst)``: the OR of the flags and the smallest relative
+    pivot (NaN if one is NaN), so that the caller needs no pass over ``status`` or ``rel_pivot`` when all is
+    well. Complete systems are solved in pairs (see the module docstring), the others one at a time.
     """
     B, T, D = shape[0], shape[1], shape[3]
     w = lower.shape[1]
-    for n in prange(B * D):
+    N = B * D
+    ms1, ms2, ps1, ps2 = ms[1], ms[2], ps[1], ps[2]
+    for q in prange((N + 1) // 2):
+        n0 = 2 * q
+        n1 = min(n0 + 1, N - 1)
+        scratch = np.empty((2, 7, T))  # bands (4, T) and, without keep, the factors (3, T) of the two systems
+        b0 = n0 // D
+        d0 = n0 - b0 * D
+        b1 = n1 // D
+        d1 = n1 - b1 * D
+        pair = n1 > n0 and _complete(T, lengths[b0], has_mask, mask, b0, d0) and _complete(
+            T, lengths[b1], has_mask, mask, b1, d1)
+        if pair:
+            # two complete systems (the usual case): assembled one after the other, then factored and solved
+            # side by side
+            band_a = scratch[0, :4]
+            band_b = scratch[1, :4]
+            fa = _assemble(mf, b0 * ms[0] + d0 * ms[3], ms1, ms2, pf, b0 * ps[0] + d0 * ps[3], ps1, ps2, T, cf,
+                           left, right, seed, band_a)
+            fb = _assemble(mf, b1 * ms[0] + d1 * ms[3], ms1, ms2, pf, b1 * ps[0] + d1 * ps[3], ps1, ps2, T, cf,
+                           left, right, seed, band_b)
+            wa, wb = _factor_solve_two(
+                T, band_a, lower[b0, 1, :, d0] if keep and w > 1 else scratch[0, 4],
+                lower[b0, 2, :, d0] if keep and w > 2 else scratch[0, 5], diag[b0, :, d0] if keep else scratch[0, 6],
+                c[b0, :, d0], band_b, lower[b1, 1, :, d1] if keep and w > 1 else scratch[1, 4],
+                lower[b1, 2, :, d1] if keep and w > 2 else scratch[1, 5], diag[b1, :, d1] if keep else scratch[1, 6],
+                c[b1, :, d1])
+            if seed and (fa or fb):  # non-finite rows: the general sums (zero terms included), one at a time
+                pair = False
+            else:
+                _finish_system(fa, wa, b0, d0, n0, keep, lower, c, rel_pivot, status)
+                _finish_system(fb, wb, b1, d1, n1, keep, lower, c, rel_pivot, status)
+        if not pair:
+            for i in range(n1 - n0 + 1):
+                b = b1 if i else b0
+                d = d1 if i else d0
+                flags, worst = _forward_system(
+                    mf, ms, pf, ps, T, cf, left, right, lengths[b], has_mask, mask, b, d,
+                    lower[b, 1, :, d] if keep and w > 1 else scratch[i, 4],
+                    lower[b, 2, :, d] if keep and w > 2 else scratch[i, 5],
+                    diag[b, :, d] if keep else scratch[i, 6], c[b, :, d])
+                _finish_system(flags, worst, b, d, n0 + i, keep, lower, c, rel_pivot, status)
+    flags = 0
+    worst = np.inf
+    for n in range(N):
+        flags |= status[n]
         b = n // D
-        d = n - b * D
-        scratch = np.empty((3, T))
-        l1s = lower[b, 1, :, d] if keep and w > 1 else scratch[0]
-        l2s = lower[b, 2, :, d] if keep and w > 2 else scratch[1]
-        ds = diag[b, :, d] if keep else scratch[2]
-        y = c[b, :, d]
-        flags, worst = _forward_system(mf, ms, pf, ps, T, cf, left, right, lengths[b], has_mask, mask, b, d,
-                                       l1s, l2s, ds, y)
-        status[n] = flags
-        rel_pivot[b, d] = worst
-        if not (worst > 0):
-            for t in range(T):
-                y[t] = 0.0
-        if keep:
-            for t in range(T):
-                lower[b, 0, t, d] = 1.0
+        r = rel_pivot[b, n - b * D]
+        if r != r or r < worst:  # a NaN-propagating minimum: once NaN, no comparison replaces it
+            worst = r if worst == worst else worst
+    return flags, worst
+
+
+@njit(cache=True, error_model="numpy")
+def _finish_system(flags, worst, b, d, n, keep, lower, c, rel_pivot, status):
+    """Record the flags and relative pivot of system ``n = (b, d)``; zero its solution if it is singular and
+    set the unit diagonal of its kept factor."""
+    T = c.shape[1]
+    status[n] = flags
+    rel_pivot[b, d] = worst
+    if not (worst > 0):
+        for t in range(T):
+            c[b, t, d] = 0.0
+    if keep:
+        for t in range(T):
+            lower[b, 0, t, d] = 1.0
 
 
 @njit(cache=True, error_model="numpy", fastmath={"contract"})
@@ -256,6 +472,122 @@ def _gradients_system(mf, ms, pf, ps, T, taps, left, right, length, has_mask, ma
         ex_p, ex_0 = ex_0, ex_m
 
 
+@njit(cache=True, error_model="numpy", fastmath={"contract"})
+def _solve_two(T, l1a, l2a, da, ga, lama, l1b, l2b, db, gb, lamb):
+    """``lam = R^{-1} g`` for two factored systems, their substitutions side by side (the arithmetic of
+    :func:`_gradients_system`)."""
+    al1_1 = al2_2 = az_1 = az_2 = 0.0
+    bl1_1 = bl2_2 = bz_1 = bz_2 = 0.0
+    for u in range(T):
+        z = (-(al2_2 * az_2) - al1_1 * az_1) + ga[u]
+        lama[u] = z / da[u]
+        al2_2 = l2a[u - 1] if u >= 1 else 0.0
+        al1_1 = l1a[u]
+        az_2, az_1 = az_1, z
+        z = (-(bl2_2 * bz_2) - bl1_1 * bz_1) + gb[u]
+        lamb[u] = z / db[u]
+        bl2_2 = l2b[u - 1] if u >= 1 else 0.0
+        bl1_1 = l1b[u]
+        bz_2, bz_1 = bz_1, z
+    xa1 = xa2 = xb1 = xb2 = 0.0
+    for j in range(T - 1, -1, -1):
+        x = (lama[j] - l1a[j] * xa1) - l2a[j] * xa2
+        lama[j] = x
+        xa2, xa1 = xa1, x
+        x = (lamb[j] - l1b[j] * xb1) - l2b[j] * xb2
+        lamb[j] = x
+        xb2, xb1 = xb1, x
+
+
+@njit(cache=True, error_model="numpy", fastmath={"contract"})
+def _gradient_row(mf, mb, ms2, pf, pb, ps2, ta, tb, tc, k, x, x1, x2, c0, c1, c2, gm, gp, t):
+    """Window ``k``'s gradients at row ``t`` (taps ``ta, tb, tc`` = ``w_k[-1], w_k[0], w_k[1]``) from ``lam``
+    and ``c`` at frames ``t-1, t, t+1``: (W_k lam)_t and (W_k c)_t over the taps in that order, then
+    ``gm[t, k] = p (W_k lam)_t``, ``gp[t, k] = (W_k lam)_t (mu - (W_k c)_t)``."""
+    wl = (ta * x + tb * x1) + tc * x2
+    wc = (ta * c0 + tb * c1) + tc * c2
+    gm[t, k] = pf[pb + k * ps2] * wl
+    gp[t, k] = wl * (mf[mb + k * ms2] - wc)
+
+
+@njit(cache=True, error_model="numpy", fastmath={"contract"})
+def _gradient_rows_two(mf, ms, pf, ps, T, taps, left, right, moa, poa, lam_a, ca, gma, gpa, mob, pob, lam_b, cb, gmb,
+                       gpb):
+    """The gradient rows of two complete systems (every frame exists; ``mo, po``: flat offsets of their first
+    element) from ``lam = R^{-1} dL/dc`` and ``c`` (``lam, c (T,)``), with the arithmetic of
+    :func:`_gradients_system`, zero on unused rows. There is no chain from row to row (the rows pipeline),
+    and both systems go frame by frame together, so that the cache lines they share are visited once; three
+    windows (the usual set) are unrolled inside the sequence."""
+    K = taps.shape[0]
+    ms1, ms2, ps1, ps2 = ms[1], ms[2], ps[1], ps[2]
+    three = K == 3
+    t00, t01, t02 = taps[0, 0], taps[0, 1], taps[0, 2]
+    t10 = t11 = t12 = t20 = t21 = t22 = 0.0
+    if three:
+        t10, t11, t12, t20, t21, t22 = taps[1, 0], taps[1, 1], taps[1, 2], taps[2, 0], taps[2, 1], taps[2, 2]
+    for t in range(T):
+        if three and t == 1 and T >= 3:  # the inside, every window used: its own loop below
+            _gradient_inside_two(mf, ms, pf, ps, T, t00, t01, t02, t10, t11, t12, t20, t21, t22, moa, poa, lam_a, ca,
+                                 gma, gpa, mob, pob, lam_b, cb, gmb, gpb)
+            continue
+        if three and 1 <= t <= T - 2:
+            continue
+        xa = lam_a[t - 1] if t >= 1 else 0.0
+        ya = ca[t - 1] if t >= 1 else 0.0
+        xa1 = lam_a[t]
+        ya1 = ca[t]
+        xa2 = lam_a[t + 1] if t + 1 < T else 0.0
+        ya2 = ca[t + 1] if t + 1 < T else 0.0
+        xb = lam_b[t - 1] if t >= 1 else 0.0
+        yb = cb[t - 1] if t >= 1 else 0.0
+        xb1 = lam_b[t]
+        yb1 = cb[t]
+        xb2 = lam_b[t + 1] if t + 1 < T else 0.0
+        yb2 = cb[t + 1] if t + 1 < T else 0.0
+        pa = poa + t * ps1
+        ma = moa + t * ms1
+        pb = pob + t * ps1
+        mb = mob + t * ms1
+        every = 1 <= t <= T - 2
+        for k in range(K):
+            if not every and (t - left[k] < 0 or t + right[k] > T - 1):
+                gma[t, k] = 0.0
+                gpa[t, k] = 0.0
+                gmb[t, k] = 0.0
+                gpb[t, k] = 0.0
+                continue
+            ta, tb, tc = taps[k, 0], taps[k, 1], taps[k, 2]
+            _gradient_row(mf, ma, ms2, pf, pa, ps2, ta, tb, tc, k, xa, xa1, xa2, ya, ya1, ya2, gma, gpa, t)
+            _gradient_row(mf, mb, ms2, pf, pb, ps2, ta, tb, tc, k, xb, xb1, xb2, yb, yb1, yb2, gmb, gpb, t)
+
+
+@njit(cache=True, error_model="numpy", fastmath={"contract"})
+def _gradient_inside_two(mf, ms, pf, ps, T, t00, t01, t02, t10, t11, t12, t20, t21, t22, moa, poa, lam_a, ca, gma,
+                         gpa, mob, pob, lam_b, cb, gmb, gpb):
+    """The rows ``1 .. T-2`` of :func:`_gradient_rows_two` for three windows (taps ``t{k}{s}``), where every
+    window is used: no edge tests, and ``lam``, ``c`` at ``t-1, t, t+1`` slide through registers."""
+    ms1, ms2, ps1, ps2 = ms[1], ms[2], ps[1], ps[2]
+    xa, xa1, ya, ya1 = lam_a[0], lam_a[1], ca[0], ca[1]
+    xb, xb1, yb, yb1 = lam_b[0], lam_b[1], cb[0], cb[1]
+    for t in range(1, T - 1):
+        xa2 = lam_a[t + 1]
+        ya2 = ca[t + 1]
+        xb2 = lam_b[t + 1]
+        yb2 = cb[t + 1]
+        pa = poa + t * ps1
+        ma = moa + t * ms1
+        pb = pob + t * ps1
+        mb = mob + t * ms1
+        _gradient_row(mf, ma, ms2, pf, pa, ps2, t00, t01, t02, 0, xa, xa1, xa2, ya, ya1, ya2, gma, gpa, t)
+        _gradient_row(mf, mb, ms2, pf, pb, ps2, t00, t01, t02, 0, xb, xb1, xb2, yb, yb1, yb2, gmb, gpb, t)
+        _gradient_row(mf, ma, ms2, pf, pa, ps2, t10, t11, t12, 1, xa, xa1, xa2, ya, ya1, ya2, gma, gpa, t)
+        _gradient_row(mf, mb, ms2, pf, pb, ps2, t10, t11, t12, 1, xb, xb1, xb2, yb, yb1, yb2, gmb, gpb, t)
+        _gradient_row(mf, ma, ms2, pf, pa, ps2, t20, t21, t22, 2, xa, xa1, xa2, ya, ya1, ya2, gma, gpa, t)
+        _gradient_row(mf, mb, ms2, pf, pb, ps2, t20, t21, t22, 2, xb, xb1, xb2, yb, yb1, yb2, gmb, gpb, t)
+        xa, xa1, ya, ya1 = xa1, xa2, ya1, ya2
+        xb, xb1, yb, yb1 = xb1, xb2, yb1, yb2
+
+
 @_Kernel.compiled(scale=32, error_model="numpy")
 def mlpg_gradients(mf, ms, pf, ps, shape, lengths, has_mask, mask, taps, left, right, lower, diag, c, grad_c,
                    grad_mean, grad_prec):
@@ -264,15 +596,39 @@ def mlpg_gradients(mf, ms, pf, ps, shape, lengths, has_mask, mask, taps, left, r
     ``grad_prec[b,t,k,d] = (W_k lam)_t (mu - (W_k c)_t)``, zero elsewhere (``(B, T, K, D)``, every entry written).
     ``taps (K, 3)``: ``w_k[-1], w_k[0], w_k[1]``; ``lower, diag``: the factor kept by :func:`mlpg_forward`;
     ``c (B, T, D)``: its solution. The rows are finished during the back substitution, as soon as their three
-    ``lam`` are known."""
+    ``lam`` are known (one system at a time); complete systems go in pairs, ``lam`` first (:func:`_solve_two`),
+    then the rows (:func:`_gradient_rows_two`)."""
     B, T, D = shape[0], shape[1], shape[3]
     w = lower.shape[1]
-    for n in prange(B * D):
-        b = n // D
-        d = n - b * D
-        scratch = np.zeros((3, T))
-        l1s = lower[b, 1, :, d] if w > 1 else scratch[0]
-        l2s = lower[b, 2, :, d] if w > 2 else scratch[1]
-        _gradients_system(mf, ms, pf, ps, T, taps, left, right, lengths[b], has_mask, mask, b, d, l1s, l2s,
-                          diag[b, :, d], c[b, :, d], grad_c[b, :, d], grad_mean[b, :, :, d], grad_prec[b, :, :, d],
-                          scratch[2])
+    N = B * D
+    for q in prange((N + 1) // 2):
+        n0 = 2 * q
+        n1 = min(n0 + 1, N - 1)
+        scratch = np.zeros((2, 3, T))
+        b0 = n0 // D
+        d0 = n0 - b0 * D
+        b1 = n1 // D
+        d1 = n1 - b1 * D
+        if n1 > n0 and _complete(T, lengths[b0], has_mask, mask, b0, d0) and _complete(T, lengths[b1], has_mask,
+                                                                                      mask, b1, d1):
+            lam_a = scratch[0, 2]
+            lam_b = scratch[1, 2]
+            l1a = lower[b0, 1, :, d0] if w > 1 else scratch[0, 0]
+            l2a = lower[b0, 2, :, d0] if w > 2 else scratch[0, 1]
+            l1b = lower[b1, 1, :, d1] if w > 1 else scratch[1, 0]
+            l2b = lower[b1, 2, :, d1] if w > 2 else scratch[1, 1]
+            _solve_two(T, l1a, l2a, diag[b0, :, d0], grad_c[b0, :, d0], lam_a, l1b, l2b, diag[b1, :, d1],
+                       grad_c[b1, :, d1], lam_b)
+            _gradient_rows_two(mf, ms, pf, ps, T, taps, left, right, b0 * ms[0] + d0 * ms[3], b0 * ps[0] + d0 * ps[3],
+                               lam_a, c[b0, :, d0], grad_mean[b0, :, :, d0], grad_prec[b0, :, :, d0],
+                               b1 * ms[0] + d1 * ms[3], b1 * ps[0] + d1 * ps[3], lam_b, c[b1, :, d1],
+                               grad_mean[b1, :, :, d1], grad_prec[b1, :, :, d1])
+            continue
+        for i in range(n1 - n0 + 1):
+            b = b1 if i else b0
+            d = d1 if i else d0
+            _gradients_system(mf, ms, pf, ps, T, taps, left, right, lengths[b], has_mask, mask, b, d,
+                              lower[b, 1, :, d] if w > 1 else scratch[i, 0],
+                              lower[b, 2, :, d] if w > 2 else scratch[i, 1], diag[b, :, d], c[b, :, d],
+                              grad_c[b, :, d], grad_mean[b, :, :, d], grad_prec[b, :, :, d], scratch[i, 2])
+

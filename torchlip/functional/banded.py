@@ -52,6 +52,9 @@ import torch
 
 __all__ = ["BandedSPD", "SingularSystemError"]
 
+_CPU = torch.device("cpu")
+_EPS64 = torch.finfo(torch.float64).eps
+
 
 class SingularSystemError(ValueError):
     """The banded system is singular (or numerically so); ``systems`` holds the flat system indices."""
@@ -341,6 +344,7 @@ class BandedSPD:
             raise ValueError(f"engine: expected 'sweep', 'cr' or None, got {engine!r}")
         self.engine = engine
         self.device = band.device
+        self.worst = None
         band = band.detach().to(torch.float64)
         B, w, T, L = band.shape
         self.shape = (B, w, T, L)
@@ -366,14 +370,18 @@ class BandedSPD:
             self.relative_pivot = (worst / scale).reshape(B, L)
 
     @classmethod
-    def from_ldl(cls, lower: torch.Tensor, diag: torch.Tensor, relative_pivot: torch.Tensor) -> "BandedSPD":
+    def from_ldl(cls, lower: torch.Tensor, diag: torch.Tensor, relative_pivot: torch.Tensor,
+                 worst: float | None = None) -> "BandedSPD":
         """Wrap an ``LDL^T`` factor computed by a fused CPU kernel (``_ldl_sweep.mlpg_forward`` or
-        ``_mlpg_kernel.mlpg_forward``): ``lower (B, p+1, T, L)``, ``diag (B, T, L)``, ``relative_pivot (B, L)``."""
+        ``_mlpg_kernel.mlpg_forward``): ``lower (B, p+1, T, L)``, ``diag (B, T, L)``, ``relative_pivot (B, L)``;
+        ``worst``: ``min relative_pivot`` (NaN if one is NaN) when the kernel returned it, which saves
+        :meth:`check` a pass."""
         self = cls.__new__(cls)
         self.engine = "sweep"
-        self.device = torch.device("cpu")
+        self.device = _CPU
         self.shape = tuple(lower.shape)
         self._lower, self._diag, self.relative_pivot = lower, diag, relative_pivot
+        self.worst = worst
         return self
 
     def check(self, tolerance: float | None = None, name: str = "system") -> None:
@@ -384,7 +392,9 @@ class BandedSPD:
         """
         B, _, T, L = self.shape
         if tolerance is None:
-            tolerance = max(1e-13, 16 * T * torch.finfo(torch.float64).eps)
+            tolerance = max(1e-13, 16 * T * _EPS64)
+        if self.worst is not None and self.worst > tolerance:
+            return  # the common case, known from the kernel
         if self.relative_pivot.device.type == "cpu" and bool((self.relative_pivot.numpy() > tolerance).all()):
             return  # the common case, without a round of tensor ops
         bad = ~(self.relative_pivot > tolerance)

@@ -442,20 +442,89 @@ def _compiled_forward_backward(inp: _KernelInputs, want_gamma: bool, want_xi: bo
     return _run_kernel(inp, want_gamma, want_xi)
 
 
-def _compiled_viterbi(inp: _KernelInputs) -> "Viterbi":
-    """The CPU path of :func:`viterbi`: the same recursion, compiled (see ``_hmm_kernel``)."""
+def _as_np64(x: Tensor, batched_dims: int):
+    """:func:`_np64` without the copies and casts when ``x`` is float64 and C-contiguous already."""
+    x = x.detach()
+    if x.dtype != torch.float64 or not x.is_contiguous():
+        x = x.to(torch.float64).contiguous()
+    a = x.numpy()
+    return a.reshape(1, *a.shape) if a.ndim < batched_dims else a
+
+
+_STRUCTURE_CACHE: dict = {}
+_STRUCTURE_CACHE_SIZE = 32
+_STRUCTURE_CACHE_ELEMENTS = 1 << 12  # larger transition arrays are analysed on every call
+
+
+def _transition_structure(A_np, banded: bool):
+    """:func:`_hmm_kernel.transition_structure`, remembered for small transition arrays (keyed by their
+    values: a model decoded batch after batch is analysed once). The arrays returned are shared: read only."""
+    from torchlip.functional import _hmm_kernel
+
+    if A_np.size > _STRUCTURE_CACHE_ELEMENTS:
+        return _hmm_kernel.transition_structure(A_np, banded)
+    key = (A_np.shape, banded, A_np.tobytes())
+    hit = _STRUCTURE_CACHE.get(key)
+    if hit is None:
+        hit = _hmm_kernel.transition_structure(A_np, banded)
+        if len(_STRUCTURE_CACHE) >= _STRUCTURE_CACHE_SIZE:
+            _STRUCTURE_CACHE.pop(next(iter(_STRUCTURE_CACHE)))
+        _STRUCTURE_CACHE[key] = hit
+    return hit
+
+
+def _viterbi_inputs(log_emissions, log_transitions, log_initial, lengths, log_final, banded) -> _KernelInputs:
+    """:func:`_kernel_inputs` for :func:`viterbi` (the same checks and arrays), with fewer tensor operations
+    per call: no casts or copies of inputs that are float64 and contiguous already, and the predecessor
+    structure of a small transition array remembered between calls."""
+    import numpy as np
+
+    _check_emissions(log_emissions)
+    B, T, S = log_emissions.shape
+    dtype, device = log_emissions.dtype, log_emissions.device
+    lengths_np = np.full(B, T, dtype=np.int64) if lengths is None else check_lengths(lengths, B, T, device).numpy()
+    ready = lambda x: isinstance(x, Tensor) and x.dtype == dtype and x.device == device  # noqa: E731
+    # tensors already in the emissions' dtype and device with valid shapes need no conversion; anything else
+    # goes through the checks (and messages) of _check_vector / _check_transitions
+    if ready(log_initial) and log_initial.shape in ((S,), (B, S)):
+        initial = log_initial
+    else:
+        initial = _check_vector("log_initial", log_initial, B, S, dtype, device, finite=False)
+    if log_final is None or (ready(log_final) and log_final.shape in ((S,), (B, S))):
+        final = log_final
+    else:
+        final = _check_vector("log_final", log_final, B, S, dtype, device, finite=False)
+    A = log_transitions
+    if not (ready(A) and A.dim() in (2, 3) and A.shape[-2] == S and (A.dim() == 2 or A.shape[0] == B)
+            and (A.shape[-1] >= 1 if banded else A.shape[-1] == S)):
+        A = _check_transitions(log_transitions, B, S, dtype, device, banded, finite=False)
+    init_np = _np_values_checked("log_initial", _as_np64(initial, 2))
+    final_np = np.zeros((1, S)) if final is None else _np_values_checked("log_final", _as_np64(final, 2))
+    A_np = _as_np64(A, 3)
+    # the kernels read the transitions through this structure only; it skips (and does not check) the banded
+    # entries leaving the chain, i + k >= S
+    ilo, inn, wf, bad = _transition_structure(A_np, banded)
+    if bad:
+        _raise_bad("log_transitions", bad)
+    return _KernelInputs(log_emissions, lengths_np, initial, final, A, banded, (init_np, final_np, A_np, ilo, inn, wf))
+
+
+def _compiled_viterbi(inp: _KernelInputs, frames: Optional[int] = None) -> "Viterbi":
+    """The CPU path of :func:`viterbi`: the same recursion, compiled (see ``_hmm_kernel``); ``frames``: the
+    total of ``inp.lengths`` when the caller knows it."""
     import numpy as np
 
     from torchlip.functional import _hmm_kernel
 
     B, T, S = inp.emissions.shape
     dtype = inp.emissions.dtype
-    em = _emission_array(inp.emissions)
+    em = inp.emissions.detach()
+    em = (em if em.dtype in (torch.float32, torch.float64) else em.to(torch.float64)).contiguous().numpy()
     init, final, A, ilo, inn, wf = inp.arrays
     paths = np.empty((B, T), dtype=np.int64)
     best = np.empty(B)
     status = np.zeros(B, dtype=np.int64)
-    work = int(inp.lengths.sum()) * wf.shape[-1] * S
+    work = (int(inp.lengths.sum()) if frames is None else frames) * wf.shape[-1] * S
     # lanes: sequences decoded side by side (vectorised over the batch); their backpointers (T S lanes int8)
     # are kept within ~32 MB. The lane kernel stores the winning offset in int8: up to 127 predecessors.
     threads = _kernel_threads("viterbi", B, work)
@@ -464,10 +533,11 @@ def _compiled_viterbi(inp: _KernelInputs) -> "Viterbi":
     else:
         lanes = min(_VITERBI_LANES, -(-B // threads), max(1, (1 << 25) // max(1, T * S)))
     threads = _kernel_threads("viterbi", -(-B // lanes), work)
-    _hmm_kernel.viterbi_batch(em, inp.lengths, init, final, ilo, inn, wf, lanes, paths, best, status,
-                              threads=threads)
-    _raise_status(status)
-    return Viterbi(torch.from_numpy(best).to(dtype), torch.from_numpy(paths))
+    if _hmm_kernel.viterbi_batch(em, inp.lengths, init, final, ilo, inn, wf, lanes, paths, best, status,
+                                 threads=threads):
+        _raise_status(status)
+    best = torch.from_numpy(best)
+    return Viterbi(best if dtype == torch.float64 else best.to(dtype), torch.from_numpy(paths))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -905,8 +975,8 @@ def viterbi(
     ``"tensor"``; both give the same paths.
     """
     if _engine(engine, log_emissions):
-        return _compiled_viterbi(_kernel_inputs(log_emissions, log_transitions, log_initial, lengths, log_final,
-                                                banded))
+        inp = _viterbi_inputs(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
+        return _compiled_viterbi(inp, None if lengths is not None else inp.lengths.shape[0] * log_emissions.shape[1])
     chain = _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
     T, B, S = chain.emissions.shape
     W, pad = _forward_weights(chain)

@@ -88,7 +88,8 @@ class _Inputs:
         if T == 0:
             raise ValueError(f"{mean_name}: zero frames")
         try:
-            precision = precision.expand(B, T, KD) if precision.dim() <= 3 else None
+            if precision.shape != (B, T, KD):
+                precision = precision.expand(B, T, KD) if precision.dim() <= 3 else None
         except RuntimeError:
             precision = None
         if precision is None:
@@ -99,8 +100,8 @@ class _Inputs:
         dtype = torch.promote_types(mean.dtype, precision.dtype)
         self.dtype = dtype
         self.B, self.T, self.K, self.D = B, T, K, D
-        self.mean = mean.to(dtype).reshape(B, T, K, D)
-        self.precision = precision.to(dtype).reshape(B, T, K, D)
+        self.mean = (mean if mean.dtype == dtype else mean.to(dtype)).reshape(B, T, K, D)
+        self.precision = (precision if precision.dtype == dtype else precision.to(dtype)).reshape(B, T, K, D)
 
         self.lengths = None
         if lengths is not None:
@@ -170,6 +171,15 @@ def _three_taps(windows: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     return taps, np.ascontiguousarray(products), left, right
 
 
+@functools.lru_cache(maxsize=64)
+def _seed_like(windows: tuple) -> bool:
+    """Three windows with the zero products of the seed's (static, Δ with ``w[0] = 0``, any third): the
+    streaming kernel then leaves those terms out (``seed`` of :func:`~torchlip.functional._mlpg_kernel._assemble`)."""
+    _, products, _, _ = _three_taps(windows)
+    return (len(windows) == 3 and not products[0, [0, 1, 2, 3, 5, 7, 8]].any()
+            and not products[1, [1, 4, 5, 6]].any())
+
+
 _NO_MASK = np.ones((1, 1, 1), dtype=np.bool_)  # placeholder: the three-tap kernels read no mask
 
 # The streaming kernel runs one system at a time; with many dimensions the band kernel, which advances the
@@ -177,6 +187,23 @@ _NO_MASK = np.ones((1, 1, 1), dtype=np.bool_)  # placeholder: the three-tap kern
 # B = 10, T = 1000, forward + backward: 2.2x faster streaming at D = 2, 1.2x at D = 12, even at D = 16, the
 # band kernel 3% ahead at D = 24).
 _STREAM_BELOW_D = 16
+
+
+def _f64(x: torch.Tensor) -> torch.Tensor:
+    """``x`` detached, as float64 (no copy, and no cast node, when it is float64 already)."""
+    x = x.detach()
+    return x if x.dtype == torch.float64 else x.to(torch.float64)
+
+
+def _raise_flags(flags: int, mean_name: str, precision_name: str) -> None:
+    """Raise for the input flags of the MLPG kernels (1: non-finite precision, 2: negative precision, 4:
+    non-finite mean, all in used rows; ``flags`` may combine several)."""
+    if flags & 1:
+        raise ValueError(f"{precision_name}: contains NaN or Inf")
+    if flags & 2:
+        raise ValueError(f"{precision_name}: must be non-negative")
+    if flags & 4:
+        raise ValueError(f"{mean_name}: contains NaN or Inf")
 
 
 def _flat(x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -190,11 +217,13 @@ def _flat(x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
 
 
 class _PivotsOnly:
-    """What is left of a factor that was not kept: its relative pivots, for the singularity check."""
+    """What is left of a factor that was not kept: its relative pivots, for the singularity check
+    (``worst``: their minimum when the kernel knows it, see :meth:`BandedSPD.check`)."""
 
-    def __init__(self, relative_pivot: torch.Tensor, shape):
+    def __init__(self, relative_pivot: torch.Tensor, shape, worst: float | None = None):
         self.relative_pivot = relative_pivot
         self.shape = shape
+        self.worst = worst
 
     check = BandedSPD.check
 
@@ -220,14 +249,14 @@ class _System:
         windows = inp.windows
         coef, self.left, self.right, h, self.p = _window_arrays(windows)
         self.h = h
-        coef = coef.to(dev)
+        coef = coef if dev.type == "cpu" else coef.to(dev)
         self.coef = coef  # coef[k, h + s] = w_k[s]
         engine = engine if engine is not None else inp.engine
         self.engine = engine if engine is not None else ("sweep" if dev.type == "cpu" else "cr")
         if self.engine == "sweep" and dev.type != "cpu":
             raise ValueError(f"engine: 'sweep' runs on CPU tensors only, got device {dev}")
-        self.mean = inp.mean.detach().to(f64)  # (B, T, K, D), any strides (a global precision stays a view)
-        self.precision = inp.precision.detach().to(f64)
+        self.mean = _f64(inp.mean)  # (B, T, K, D), any strides (a global precision stays a view)
+        self.precision = _f64(inp.precision)
         self._fac = self._c = self._pe = self._mu = self._ok = self._band = self._rhs = None
         w_ = self.p + 1
 
@@ -236,26 +265,38 @@ class _System:
             # factorisation and solve. The factor is kept only when asked for (gradients, the likelihood, the
             # posterior variance); otherwise it lives in the kernel's scratch space. With three-tap windows (the
             # usual ones) and fewer than _STREAM_BELOW_D dimensions each system streams through registers
-            # (_mlpg_kernel, one system per thread); otherwise the band kernel (_ldl_sweep) advances the D
+            # (_mlpg_kernel, two systems per thread); otherwise the band kernel (_ldl_sweep) advances the D
             # systems of a batch element together (one batch element per thread).
             from torchlip.functional import _ldl_sweep, _mlpg_kernel
 
             self.taps = _three_taps(windows) if h <= 1 and D < _STREAM_BELOW_D else None
             if self.taps is not None:
+                # Per call only what the kernel needs: NumPy views of the inputs (no copies), fresh outputs, and
+                # the kernel's own summary of the input flags and the worst relative pivot (no scans here).
                 lengths = inp.lengths.numpy() if inp.lengths is not None else np.full(B, T, dtype=np.int64)
                 mask = inp.mask.numpy() if inp.mask is not None else _NO_MASK
                 nl = np.empty((B, w_, T, D) if keep_factor else (1, 1, 1, 1))
                 nd = np.empty((B, T, D) if keep_factor else (1, 1, 1))
                 nc = np.empty((B, T, D))
                 nr = np.empty((B, D))
-                status = np.zeros(B * D, dtype=np.int64)
+                status = np.empty(B * D, dtype=np.int64)
                 _, products, left, right = self.taps
                 self._views = (*_flat(self.mean), *_flat(self.precision), np.array((B, T, K, D)))
-                _mlpg_kernel.mlpg_forward(
-                    *self._views, lengths, inp.mask is not None, mask, products, left, right, keep_factor, nl, nd,
-                    nr, nc, status, work=B * T * D, groups=B * D,
+                flags, worst = _mlpg_kernel.mlpg_forward(
+                    *self._views, lengths, inp.mask is not None, mask, products, left, right, _seed_like(windows),
+                    keep_factor, nl, nd, nr, nc, status, work=B * T * D, groups=B * D,
                 )
-                lower, diag, c, rel = (torch.from_numpy(x) for x in (nl, nd, nc, nr))
+                self._lengths, self._mask = lengths, mask
+                self._arrays = (nl, nd, nc)  # the factor and the solution, as the gradient kernel reads them
+                if check_finite:
+                    _raise_flags(flags, mean_name, precision_name)
+                rel = torch.from_numpy(nr)
+                if keep_factor:
+                    self._fac = BandedSPD.from_ldl(torch.from_numpy(nl), torch.from_numpy(nd), rel, worst)
+                else:
+                    self._fac = _PivotsOnly(rel, (B, w_, T, D), worst)
+                self._c = torch.from_numpy(nc)
+                return
             else:
                 lengths = inp.lengths if inp.lengths is not None else torch.full((B,), T, dtype=torch.int64)
                 mask = inp.mask if inp.mask is not None else torch.ones(1, 1, 1, dtype=torch.bool).expand(B, T, D)
@@ -272,13 +313,8 @@ class _System:
                     work=B * T * D, groups=B,
                 )
             self._lengths, self._mask = lengths, mask
-            flags = int(status.max()) if check_finite and status.size else 0
-            if flags & 1:
-                raise ValueError(f"{precision_name}: contains NaN or Inf")
-            if flags & 2:
-                raise ValueError(f"{precision_name}: must be non-negative")
-            if flags & 4:
-                raise ValueError(f"{mean_name}: contains NaN or Inf")
+            if check_finite and status.size:
+                _raise_flags(int(status.max()), mean_name, precision_name)
             self._fac = BandedSPD.from_ldl(lower, diag, rel) if keep_factor else _PivotsOnly(rel, (B, w_, T, D))
             self._c = c
             return
@@ -431,7 +467,8 @@ class _MLPGFunction(torch.autograd.Function):
         sys_ = _System(inp, keep_factor=any(ctx.needs_input_grad[:2]))
         ctx.sys = sys_
         ctx.given_shapes = (tuple(mean.shape), tuple(precision.shape))
-        c = sys_.solution().to(inp.dtype)
+        c = sys_.solution()
+        c = c if c.dtype == inp.dtype else c.to(inp.dtype)
         return c.squeeze(0) if inp.unbatched else c
 
     @staticmethod
@@ -440,32 +477,34 @@ class _MLPGFunction(torch.autograd.Function):
         sys_ = ctx.sys
         if sys_.inp.unbatched:
             grad_c = grad_c.unsqueeze(0)
-        c = sys_.solution()
         if sys_.engine == "sweep":
             from torchlip.functional import _ldl_sweep, _mlpg_kernel
 
             B, T, K, D = sys_.B, sys_.T, sys_.K, sys_.D
-            fac = sys_.fac
             if sys_.taps is not None:
-                g = grad_c.detach().to(torch.float64)  # any strides (a broadcast gradient stays a view)
+                # The factor and solution as the forward kernel left them; the gradients written straight into
+                # (B, T, K*D) arrays (every entry written), returned in the callers' shapes without copies.
+                g = _f64(grad_c)  # any strides (a broadcast gradient stays a view)
                 taps, _, left, right = sys_.taps
-                gm, gp = np.empty((B, T, K, D)), np.empty((B, T, K, D))
+                gm, gp = np.empty((B, T, K * D)), np.empty((B, T, K * D))
                 _mlpg_kernel.mlpg_gradients(
                     *sys_._views, sys_._lengths, sys_.inp.mask is not None, sys_._mask, taps, left, right,
-                    fac._lower.numpy(), fac._diag.numpy(), c.numpy(), g.numpy(), gm, gp,
-                    work=B * T * D, groups=B * D,
+                    *sys_._arrays, g.numpy(), gm.reshape(B, T, K, D), gp.reshape(B, T, K, D), work=B * T * D,
+                    groups=B * D,
                 )
-                gm, gp = torch.from_numpy(gm), torch.from_numpy(gp)
-            else:
-                gm = torch.empty(sys_.mean.shape, dtype=torch.float64)
-                gp = torch.empty(sys_.mean.shape, dtype=torch.float64)
-                g = grad_c.to(torch.float64, copy=True).contiguous()  # overwritten by the kernel
-                _ldl_sweep.mlpg_gradients(
-                    sys_.mean.numpy(), sys_.precision.numpy(), sys_._lengths, sys_._mask, sys_.coef.numpy(),
-                    sys_.left.numpy(), sys_.right.numpy(), fac._lower.numpy(), fac._diag.numpy(), c.numpy(),
-                    g.numpy(), gm.numpy(), gp.numpy(), work=B * T * D, groups=B,
-                )
+                return _as_given(torch.from_numpy(gm), ctx, 0), _as_given(torch.from_numpy(gp), ctx, 1), None
+            c = sys_.solution()
+            fac = sys_.fac
+            gm = torch.empty(sys_.mean.shape, dtype=torch.float64)
+            gp = torch.empty(sys_.mean.shape, dtype=torch.float64)
+            g = grad_c.to(torch.float64, copy=True).contiguous()  # overwritten by the kernel
+            _ldl_sweep.mlpg_gradients(
+                sys_.mean.numpy(), sys_.precision.numpy(), sys_._lengths, sys_._mask, sys_.coef.numpy(),
+                sys_.left.numpy(), sys_.right.numpy(), fac._lower.numpy(), fac._diag.numpy(), c.numpy(),
+                g.numpy(), gm.numpy(), gp.numpy(), work=B * T * D, groups=B,
+            )
             return _as_given(gm.flatten(-2), ctx, 0), _as_given(gp.flatten(-2), ctx, 1), None
+        c = sys_.solution()
         g = grad_c.to(torch.float64) * sys_.valid
         wl = sys_.W(sys_.solve(g))
         grad_mean = _as_given((sys_.pe * wl).flatten(-2), ctx, 0) if ctx.needs_input_grad[0] else None
