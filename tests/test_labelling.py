@@ -46,7 +46,7 @@ def test_labels_are_recognised_once_and_cached(tmp_path):
 
 def test_config_checks():
     cfg = load_config("configs/stem-e2va-phones.toml")
-    assert cfg.units.labels == "pocketsphinx" and cfg.units.inventory == "eVis"
+    assert cfg.units.labels == "pocketsphinx" and cfg.units.inventory == "phone"
     with pytest.raises(ConfigError, match="labels"):
         load_config("configs/stem-e2va.toml", overrides=['units.labels="pocketsphinx"'])
     with pytest.raises(ConfigError, match="labels"):
