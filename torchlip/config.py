@@ -13,13 +13,14 @@ file first (relative to this one) and overrides it key by key, so per-inventory 
                features form the generated stream (names from the lip extractor, e.g. opening, protrusion).
 ``[units]``    the unit inventory (2vis, sVis, pbVis, eVis, phone; or ``motion`` for data-driven units with
                ``motion_units = K``), the phone set of the labels, the silence unit, the context.
-``[model]``    ``kind`` (hmm | neural), states per unit, skips, mixtures per stream.
+``[model]``    ``kind`` (hmm | neural | joint), states per unit, skips, mixtures per stream.
 ``[training]`` the HTS-style recipe's iteration counts, floors, batch size, seed.
 ``[clustering]`` decision-tree state clustering per stream: MDL or a likelihood-gain threshold.
 ``[recognition]`` bigram discount, LM scale, insertion penalty.
 ``[generation]`` MLPG: mixture handling, global variance.
 ``[refine]``   optional MGE / trajectory-likelihood refinement of the lip stream.
 ``[neural]``   the neural lip model (:mod:`torchlip.nn.config`).
+``[joint]``    the joint-density GMM / ergodic joint HMM lip model (:mod:`torchlip.joint.config`).
 """
 
 from __future__ import annotations
@@ -173,6 +174,7 @@ SECTIONS = {
     "generation": GenerationSection,
     "refine": RefineSection,
     "neural": "torchlip.nn.config:NeuralConfig",
+    "joint": "torchlip.joint.config:JointConfig",
 }
 
 _CHOICES = {
@@ -180,7 +182,7 @@ _CHOICES = {
     ("units", "inventory"): ("2vis", "sVis", "pbVis", "eVis", "phone", "motion"),
     ("units", "context"): ("triphone", "none"),
     ("units", "labels"): ("", "pocketsphinx"),
-    ("model", "kind"): ("hmm", "neural"),
+    ("model", "kind"): ("hmm", "neural", "joint"),
     ("clustering", "criterion"): ("mdl", "threshold"),
     ("recognition", "engine"): ("hmm", "pocketsphinx", "auto"),
     ("generation", "mixture"): ("em", "best"),
@@ -235,6 +237,7 @@ class Config:
     generation: GenerationSection = field(default_factory=GenerationSection)
     refine: RefineSection = field(default_factory=RefineSection)
     neural: Any = None
+    joint: Any = None
     source: str = ""
 
     def to_dict(self) -> dict:
@@ -283,8 +286,8 @@ def config_from_dict(data: dict, source: str = "<dict>") -> Config:
     cfg = Config(source=source)
     for name in SECTIONS:
         raw = data.get(name)
-        if raw is None and name == "neural" and (data.get("model") or {}).get("kind") != "neural":
-            continue
+        if raw is None and name in ("neural", "joint") and (data.get("model") or {}).get("kind") != name:
+            continue  # a model kind's own section exists only for that kind (or where the file has one)
         raw = {} if raw is None else raw
         if not isinstance(raw, dict):
             raise ConfigError(f"{source}: [{name}] must be a table")

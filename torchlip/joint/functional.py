@@ -1,0 +1,334 @@
+r"""The joint-density mapping (Toda, Black & Tokuda 2008) as pure tensor functions, float64 throughout.
+
+A full-covariance Gaussian mixture models speech and lips together, ``x_t = [z_t; y_t]``:
+
+.. math:: p(z, y) = \sum_m w_m \, \mathcal N\big([z; y]; \mu_m, \Sigma_m\big), \qquad
+          \Sigma_m = \begin{bmatrix} \Sigma^{zz}_m & \Sigma^{zy}_m \\ \Sigma^{yz}_m & \Sigma^{yy}_m \end{bmatrix}
+
+with ``z`` the speech input (here: PCA of stacked context frames) and ``y`` the lips' static + Δ + Δ² features.
+Conversion uses, per frame and component,
+
+.. math:: P(m \mid z_t) \propto w_m \mathcal N(z_t; \mu^z_m, \Sigma^{zz}_m), \quad
+          E[y \mid z_t, m] = \mu^y_m + \Sigma^{yz}_m (\Sigma^{zz}_m)^{-1} (z_t - \mu^z_m), \quad
+          D_m = \Sigma^{yy}_m - \Sigma^{yz}_m (\Sigma^{zz}_m)^{-1} \Sigma^{zy}_m
+
+and MLPG (:mod:`torchlip.functional.paramgen`) turns the per-frame statistics into a trajectory. The HMM form
+makes the components states of an ergodic HMM: ``P(m | z_{1:T})`` comes from forward-backward on the marginal
+densities ``p(z_t | m)`` (:func:`torchlip.functional.forward_backward`), and Baum-Welch re-estimates the
+transitions (:func:`baum_welch_statistics`).
+
+Shapes: ``N`` frames, ``F`` joint dimensions, ``M`` components, ``P`` speech dimensions, ``Q = F - P`` lip
+dimensions. Densities are evaluated with the Cholesky factor of each *precision* matrix, ``Σ⁻¹ = U Uᵀ``
+(``U`` upper triangular), so that ``log N(x; μ, Σ) = -½ ‖(x - μ) U‖² + Σ log diag U - ½ F log 2π`` is one
+matrix product per component (scikit-learn's ``precisions_cholesky_``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Optional
+
+import torch
+from torch import Tensor
+
+__all__ = ["GMM", "EMResult", "Conditional", "context_frames", "interpolate_unvoiced", "fit_pca", "apply_pca",
+           "precision_cholesky", "gaussian_log_densities", "gmm_e_step", "gmm_m_step", "kmeans_plus_plus",
+           "kmeans", "fit_gmm", "condition", "conditional_statistics", "mixture_statistics",
+           "baum_welch_statistics", "marginal"]
+
+_F64 = torch.float64
+
+
+class GMM(NamedTuple):
+    """A full-covariance Gaussian mixture: ``log_weights (M,)``, ``means (M, F)``, ``covariances (M, F, F)``."""
+
+    log_weights: Tensor
+    means: Tensor
+    covariances: Tensor
+
+
+class EMResult(NamedTuple):
+    """:func:`fit_gmm`'s result: the mixture, the mean log-likelihood per frame after every E-step
+    (``history``, non-decreasing up to rounding), whether the gain fell below the tolerance, the iterations run."""
+
+    gmm: GMM
+    history: list
+    converged: bool
+    iterations: int
+
+
+class Conditional(NamedTuple):
+    """The speech → lips conditionals of a joint mixture (:func:`condition`).
+
+    ``z_means (M, P)``, ``z_precision_cholesky (M, P, P)``: the marginal ``p(z | m)``; ``regression (M, Q, P)``:
+    ``A_m = Σ^{yz}_m (Σ^{zz}_m)⁻¹``; ``y_means (M, Q)``: ``μ^y_m``; ``covariances (M, Q, Q)``: ``D_m``.
+    """
+
+    z_means: Tensor
+    z_precision_cholesky: Tensor
+    regression: Tensor
+    y_means: Tensor
+    covariances: Tensor
+
+
+# --------------------------------------------------------------------------------------------------- inputs
+
+
+def context_frames(x: Tensor, k: int) -> Tensor:
+    """Stack ``±k`` neighbouring frames: ``(..., T, F) → (..., T, (2k + 1) F)``, block ``j`` holding frame
+    ``t + j - k`` (edge frames replicated past the ends)."""
+    if x.dim() < 2:
+        raise ValueError(f"x: expected (..., T, F), got shape {tuple(x.shape)}")
+    if k < 0:
+        raise ValueError(f"k: expected >= 0, got {k}")
+    T = x.shape[-2]
+    if k == 0:
+        return x
+    idx = torch.arange(-k, T + k, device=x.device).clamp_(0, T - 1)
+    xp = x.index_select(-2, idx)
+    return torch.cat([xp[..., j: j + T, :] for j in range(2 * k + 1)], dim=-1)
+
+
+def interpolate_unvoiced(lf0: Tensor, voiced: Tensor) -> Tensor:
+    """Log F0 ``(T,)`` with unvoiced frames filled by linear interpolation between the voiced ones, held
+    constant before the first and after the last (``numpy.interp``); all zeros when nothing is voiced."""
+    lf0 = lf0.to(_F64)
+    v = voiced.bool()
+    T = lf0.shape[0]
+    if not bool(v.any()):
+        return torch.zeros_like(lf0)
+    t = torch.arange(T, dtype=_F64)
+    tv, fv = t[v], lf0[v]
+    j = torch.searchsorted(tv, t).clamp(1, max(len(tv) - 1, 1))
+    if len(tv) == 1:
+        return fv.expand(T).clone()
+    t0, t1, f0, f1 = tv[j - 1], tv[j], fv[j - 1], fv[j]
+    out = f0 + (f1 - f0) * ((t - t0) / (t1 - t0)).clamp(0.0, 1.0)
+    return torch.where(v, lf0, out)
+
+
+def fit_pca(x: Tensor, n: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Principal components of ``x (N, F)`` by ``torch.linalg.svd`` of the centred data.
+
+    Returns ``(mean (F,), components (n, F), scale (n,))``: the projection ``(x - mean) @ componentsᵀ / scale``
+    has unit variance per component (``scale = s / √N``). Signs are fixed so that each component's largest
+    absolute loading is positive (deterministic across runs and machines)."""
+    x = x.to(_F64)
+    N, F = x.shape
+    if not 1 <= n <= min(N, F):
+        raise ValueError(f"n: {n} components of data with {N} frames and {F} dimensions (at most {min(N, F)})")
+    mean = x.mean(0)
+    _, s, vh = torch.linalg.svd(x - mean, full_matrices=False)
+    comp = vh[:n]
+    sign = torch.sign(comp.gather(1, comp.abs().argmax(1, keepdim=True)))
+    comp = comp * torch.where(sign == 0, torch.ones_like(sign), sign)
+    scale = (s[:n] / math.sqrt(N)).clamp_min(1e-12)
+    return mean, comp, scale
+
+
+def apply_pca(x: Tensor, mean: Tensor, components: Tensor, scale: Tensor) -> Tensor:
+    """``(..., F) → (..., n)``: ``(x - mean) @ componentsᵀ / scale`` (see :func:`fit_pca`)."""
+    return ((x.to(_F64) - mean) @ components.T) / scale
+
+
+# --------------------------------------------------------------------------------------------------- densities
+
+
+def precision_cholesky(covariances: Tensor) -> Tensor:
+    """``U (M, F, F)`` upper triangular with ``Σ_m⁻¹ = U_m U_mᵀ``, from ``covariances (M, F, F)``.
+
+    ``Σ = L Lᵀ`` gives ``Σ⁻¹ = L⁻ᵀ L⁻¹``, so ``U = L⁻ᵀ``. A covariance that is not positive definite raises a
+    ``ValueError`` naming the component (raise the covariance floor)."""
+    L, info = torch.linalg.cholesky_ex(covariances.to(_F64))
+    if bool((info > 0).any()):
+        bad = torch.nonzero(info > 0).flatten().tolist()
+        raise ValueError(f"covariances: component(s) {bad[:8]} not positive definite; raise [joint] covariance_floor")
+    eye = torch.eye(covariances.shape[-1], dtype=_F64).expand_as(L)
+    return torch.linalg.solve_triangular(L, eye, upper=False).transpose(-1, -2)
+
+
+def gaussian_log_densities(x: Tensor, means: Tensor, prec_chol: Tensor) -> Tensor:
+    """``log N(x_n; μ_m, Σ_m)`` for every frame and component: ``x (N, F)``, ``means (M, F)``,
+    ``prec_chol (M, F, F)`` (:func:`precision_cholesky`) → ``(N, M)``.
+
+    ``-½ ‖x U_m - μ_m U_m‖² + Σ_i log U_m,ii - ½ F log 2π``: one ``(N, F) @ (F, F)`` product per component."""
+    x = x.to(_F64)
+    N, F = x.shape
+    M = means.shape[0]
+    out = torch.empty(N, M, dtype=_F64, device=x.device)
+    log_det = torch.log(torch.diagonal(prec_chol, dim1=-2, dim2=-1)).sum(-1)  # (M,) = ½ log det Σ⁻¹
+    for m in range(M):
+        y = x @ prec_chol[m] - means[m] @ prec_chol[m]
+        out[:, m] = -0.5 * (y * y).sum(-1) + log_det[m]
+    return out - 0.5 * F * math.log(2.0 * math.pi)
+
+
+def gmm_e_step(x: Tensor, gmm: GMM, prec_chol: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
+    """E-step in log space: ``(log p(x_n) (N,), log responsibilities log γ_nm (N, M))``,
+    ``γ_nm = w_m N(x_n; μ_m, Σ_m) / Σ_k w_k N(x_n; μ_k, Σ_k)``."""
+    U = precision_cholesky(gmm.covariances) if prec_chol is None else prec_chol
+    lp = gaussian_log_densities(x, gmm.means, U) + gmm.log_weights
+    ll = torch.logsumexp(lp, -1)
+    return ll, lp - ll[:, None]
+
+
+def gmm_m_step(x: Tensor, resp: Tensor, floor: float, frame_weights: Optional[Tensor] = None) -> GMM:
+    """M-step: ``N_m = Σ_n γ_nm``, ``w_m = N_m / N``, ``μ_m = Σ_n γ_nm x_n / N_m``,
+    ``Σ_m = Σ_n γ_nm (x_n - μ_m)(x_n - μ_m)ᵀ / N_m + floor · I`` (scikit-learn's ``reg_covar``).
+
+    ``x (N, F)``, ``resp (N, M)`` responsibilities (not logs); ``frame_weights (N,)`` optional. A component with
+    no occupancy keeps a zero mean and a ``floor · I`` covariance (and weight ~0)."""
+    x = x.to(_F64)
+    r = resp.to(_F64)
+    if frame_weights is not None:
+        r = r * frame_weights.to(_F64)[:, None]
+    N, F = x.shape
+    nk = r.sum(0) + 10 * torch.finfo(_F64).eps  # (M,)
+    means = (r.T @ x) / nk[:, None]
+    M = r.shape[1]
+    cov = torch.empty(M, F, F, dtype=_F64, device=x.device)
+    eye = torch.eye(F, dtype=_F64, device=x.device)
+    for m in range(M):
+        d = x - means[m]
+        cov[m] = (r[:, m, None] * d).T @ d / nk[m] + floor * eye
+    cov = 0.5 * (cov + cov.transpose(-1, -2))
+    return GMM(torch.log(nk / nk.sum()), means, cov)
+
+
+# --------------------------------------------------------------------------------------------------- fitting
+
+
+def kmeans_plus_plus(x: Tensor, M: int, generator: torch.Generator) -> Tensor:
+    """``M`` seed centres ``(M, F)`` from the rows of ``x (N, F)`` by k-means++ (Arthur & Vassilvitskii 2007):
+    each next centre drawn with probability proportional to the squared distance to the nearest one so far."""
+    x = x.to(_F64)
+    N = x.shape[0]
+    first = int(torch.randint(N, (1,), generator=generator))
+    centres = [x[first]]
+    d2 = ((x - x[first]) ** 2).sum(-1)
+    for _ in range(1, M):
+        p = d2 / d2.sum() if float(d2.sum()) > 0 else torch.full_like(d2, 1.0 / N)
+        i = int(torch.multinomial(p, 1, generator=generator))
+        centres.append(x[i])
+        d2 = torch.minimum(d2, ((x - x[i]) ** 2).sum(-1))
+    return torch.stack(centres)
+
+
+def kmeans(x: Tensor, centres: Tensor, iterations: int = 50) -> Tensor:
+    """Lloyd iterations from ``centres (M, F)`` on ``x (N, F)``; returns the hard assignment ``(N,)`` long
+    (stops when it no longer changes). A centre that loses all its points stays where it was."""
+    x = x.to(_F64)
+    c = centres.to(_F64).clone()
+    xx = (x * x).sum(-1, keepdim=True)
+    assign = None
+    for _ in range(max(1, iterations)):
+        d = xx - 2.0 * x @ c.T + (c * c).sum(-1)
+        new = d.argmin(-1)
+        if assign is not None and torch.equal(new, assign):
+            break
+        assign = new
+        counts = torch.bincount(assign, minlength=c.shape[0]).to(_F64)
+        sums = torch.zeros_like(c).index_add_(0, assign, x)
+        c = torch.where(counts[:, None] > 0, sums / counts.clamp_min(1)[:, None], c)
+    return assign
+
+
+def fit_gmm(x: Tensor, components: int, *, floor: float = 1e-3, iterations: int = 200, tolerance: float = 1e-3,
+            seed: int = 0, kmeans_iterations: int = 50, init: Optional[GMM] = None) -> EMResult:
+    r"""Maximum-likelihood full-covariance GMM of ``x (N, F)`` by EM, float64.
+
+    Initialisation (scikit-learn's ``init_params="kmeans"``): k-means++ seeds from a generator seeded with
+    ``seed``, Lloyd iterations, then one M-step on the hard assignment; or ``init``. Each iteration is an
+    E-step (:func:`gmm_e_step`, log space) and an M-step (:func:`gmm_m_step` with the covariance ``floor``
+    added to every diagonal, scikit-learn's ``reg_covar``). With ``floor = 0`` this is plain EM and the
+    log-likelihood cannot decrease; the floor (which keeps every covariance positive definite) makes the
+    M-step a slightly shrunk ML estimate, so the guarantee holds only up to a term of the order of the floor.
+    Stops when the mean log-likelihood per frame gains less than ``tolerance``.
+    ``history`` holds the mean log-likelihood per frame of every E-step and of the final parameters.
+    """
+    x = x.to(_F64)
+    N, F = x.shape
+    if components < 1:
+        raise ValueError(f"components: expected >= 1, got {components}")
+    if N < components:
+        raise ValueError(f"x: {N} frames for {components} components")
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError("x: contains NaN or inf")
+    if init is None:
+        g = torch.Generator().manual_seed(int(seed))
+        assign = kmeans(x, kmeans_plus_plus(x, components, g), kmeans_iterations)
+        resp = torch.nn.functional.one_hot(assign, components).to(_F64)
+        gmm = gmm_m_step(x, resp, floor)
+    else:
+        gmm = GMM(*(t.to(_F64) for t in init))
+    history = []
+    converged = False
+    it = 0
+    for it in range(1, iterations + 1):
+        ll, log_resp = gmm_e_step(x, gmm)
+        history.append(float(ll.mean()))
+        gmm = gmm_m_step(x, log_resp.exp(), floor)
+        if len(history) > 1 and abs(history[-1] - history[-2]) < tolerance:
+            converged = True
+            break
+    ll, _ = gmm_e_step(x, gmm)
+    history.append(float(ll.mean()))
+    return EMResult(gmm, history, converged, it)
+
+
+# --------------------------------------------------------------------------------------------------- conversion
+
+
+def marginal(gmm: GMM, dims: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The marginal mixture of the first ``dims`` dimensions: ``(log_weights (M,), means (M, dims),
+    covariances (M, dims, dims))`` — a joint Gaussian's marginal is its sub-block."""
+    return gmm.log_weights, gmm.means[:, :dims], gmm.covariances[:, :dims, :dims]
+
+
+def condition(gmm: GMM, dims: int) -> Conditional:
+    """Condition a joint mixture over ``[z (dims); y]`` on ``z`` (Toda et al. 2008, eq. 10–12):
+    ``A_m = Σ^{yz}_m (Σ^{zz}_m)⁻¹`` (a Cholesky solve, no inverse), ``D_m = Σ^{yy}_m - A_m Σ^{zy}_m``."""
+    P = dims
+    S = gmm.covariances.to(_F64)
+    Szz, Syz, Syy = S[:, :P, :P], S[:, P:, :P], S[:, P:, P:]
+    L, info = torch.linalg.cholesky_ex(Szz)
+    if bool((info > 0).any()):
+        raise ValueError("covariances: a speech block is not positive definite")
+    A = torch.cholesky_solve(Syz.transpose(-1, -2), L).transpose(-1, -2)  # (M, Q, P): Σzz⁻¹ Σzy, transposed
+    D = Syy - A @ Syz.transpose(-1, -2)
+    D = 0.5 * (D + D.transpose(-1, -2))
+    return Conditional(gmm.means[:, :P].to(_F64), precision_cholesky(Szz), A, gmm.means[:, P:].to(_F64), D)
+
+
+def conditional_statistics(z: Tensor, cond: Conditional) -> tuple[Tensor, Tensor]:
+    """Per frame and component: ``means (T, M, Q) = μ^y_m + A_m (z_t - μ^z_m)`` and the diagonal conditional
+    variances ``(M, Q) = diag D_m`` (the same at every frame)."""
+    d = z.to(_F64)[:, None, :] - cond.z_means[None]  # (T, M, P)
+    mean = cond.y_means[None] + torch.einsum("mqp,tmp->tmq", cond.regression, d)
+    return mean, torch.diagonal(cond.covariances, dim1=-2, dim2=-1)
+
+
+def mixture_statistics(posteriors: Tensor, means: Tensor, variances: Tensor) -> tuple[Tensor, Tensor]:
+    """One Gaussian per frame from the component posteriors (the MLPG inputs of the posterior-weighted
+    approximation): ``P̄_t = Σ_m γ_tm D_m⁻¹``, ``mū_t = P̄_t⁻¹ Σ_m γ_tm D_m⁻¹ μ_tm`` (diagonal, per dimension).
+
+    ``posteriors (T, M)``, ``means (T, M, Q)``, ``variances (M, Q)`` → ``(mean (T, Q), precision (T, Q))``."""
+    prec = 1.0 / variances  # (M, Q)
+    pbar = posteriors @ prec
+    mbar = torch.einsum("tm,mq,tmq->tq", posteriors, prec, means) / pbar
+    return mbar, pbar
+
+
+def baum_welch_statistics(log_emissions: Tensor, log_transitions: Tensor, log_initial: Tensor,
+                          lengths: Optional[Tensor] = None):
+    """One Baum-Welch E-step of an ergodic HMM over a padded batch: ``log_emissions (B, T, S)``,
+    ``log_transitions (S, S)``, ``log_initial (S,)`` → ``(log_likelihood (B,), gamma (B, T, S),
+    xi (S, S) = Σ_b Σ_t ξ_t(i, j), first (S,) = Σ_b γ_0)``, from :func:`torchlip.functional.forward_backward`.
+
+    The M-step is ``a_ij = ξ(i, j) / Σ_j ξ(i, j)`` and ``π_j = first_j / B``; the emissions' M-step is
+    :func:`gmm_m_step` with ``γ`` as the responsibilities."""
+    from torchlip.functional import forward_backward
+
+    fb = forward_backward(log_emissions.to(_F64), log_transitions.to(_F64), log_initial.to(_F64), lengths,
+                          return_transitions=True)
+    return fb.log_likelihood, fb.state_posteriors, fb.transition_posteriors.sum(0), fb.state_posteriors[:, 0].sum(0)

@@ -1,0 +1,211 @@
+"""Training of the joint-density model: :func:`train_joint` (``[model] kind = "joint"``).
+
+Recipe (all settings in ``[joint]``, :class:`~torchlip.joint.config.JointConfig`):
+
+1. open ``[corpus]``, split it with ``test_glob`` (the test split is only scored at the end), compute/cache the
+   features (:class:`~torchlip.corpus.FeatureCache`) and screen them as the other kinds do;
+2. speech statics per frame (:func:`~torchlip.joint.model.speech_statics`), standardised over all training
+   frames, ``±context`` frames stacked, PCA to ``pca`` whitened components (``torch.linalg.svd``): ``z``;
+   the lips ``y`` = the ``[features] motion`` columns, static + Δ + Δ², standardised over the usable frames —
+   frames whose lip features are valid (no sensor dropout, every window's frames valid);
+3. a ``components``-component full-covariance GMM on ``[z; y]`` of the usable frames by EM
+   (:func:`~torchlip.joint.functional.fit_gmm`: k-means++ seeded with ``seed``, covariance floor);
+4. ``transitions = "ergodic"``: the components become the states of an ergodic HMM (initial and transition
+   probabilities start at the mixture weights, which is the GMM exactly); ``hmm_iterations`` Baum-Welch
+   iterations re-estimate the transitions (and, with ``hmm_emissions``, the Gaussians) with the joint
+   emission densities, and the speech-only marginal density on frames without valid lips;
+5. the global-variance statistics of the training utterances' static lips (:func:`torchlip.functional.gv_statistics`);
+6. score the test split (``evaluate.py``'s summary), write the model directory ``OUT`` (``model.json`` +
+   ``model.safetensors``) atomically.
+
+Training is deterministic (float64, seeded); there are no intermediate checkpoints (a run takes about a
+minute), so ``resume`` trains again from the start and ends with the same model.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+from torchlip.features.lips import lip_calibration, motion_columns
+from torchlip.joint import functional as JF
+from torchlip.joint.config import JointConfig
+from torchlip.joint.model import JointDensityModel, speech_statics
+from torchlip.joint.persistence import save_model_files
+from torchlip.joint.synthesizer import JointLipSynthesizer
+from torchlip.nn.model import torch_threads
+from torchlip.windows import window_mask
+
+__all__ = ["train_joint", "joint_items"]
+
+_F64 = torch.float64
+
+
+def joint_items(feats, motion, windows, n_ceps: int) -> list:
+    """Per utterance: ``id``; the front end's ``speech``, ``lf0``, ``voiced`` (what synthesis reads); ``x``
+    ``(T, n_ceps + 3)`` speech statics; ``y`` ``(T, K·D)`` the motion columns (zeros where not valid);
+    ``valid (T,)`` frames with valid lip features; ``usable (T,)`` valid frames whose every window reads only
+    valid frames (the training frames of the mixture)."""
+    out = []
+    for f in feats:
+        cols = motion_columns(f.lip_names, motion)
+        y = f.lips[:, cols].to(_F64)
+        valid = f.lips_valid.bool() & torch.isfinite(y).all(-1)
+        usable = window_mask(valid, windows, dim=0).all(-1) & valid
+        out.append({"id": f.id, "speech": f.speech.float(), "lf0": f.lf0.float(), "voiced": f.lf0_voiced.bool(),
+                    "x": speech_statics(f.speech, f.lf0, f.lf0_voiced, n_ceps),
+                    "y": torch.where(valid[:, None], y, torch.zeros_like(y)), "valid": valid, "usable": usable})
+    return out
+
+
+def _moments(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    return x.mean(0), x.std(0, unbiased=False).clamp_min(1e-5)
+
+
+def _emissions(items, zs, ys, gmm: JF.GMM, P: int):
+    """Padded ``(B, T, M)`` log emissions of the ergodic HMM: the joint density on usable frames, the speech
+    marginal elsewhere; and the lengths."""
+    U = JF.precision_cholesky(gmm.covariances)
+    Uz = JF.precision_cholesky(gmm.covariances[:, :P, :P])
+    T = max(z.shape[0] for z in zs)
+    M = gmm.means.shape[0]
+    le = torch.zeros(len(items), T, M, dtype=_F64)
+    for b, (it, z, y) in enumerate(zip(items, zs, ys)):
+        e = JF.gaussian_log_densities(z, gmm.means[:, :P], Uz)
+        u = it["usable"]
+        if bool(u.any()):
+            e[u] = JF.gaussian_log_densities(torch.cat([z[u], y[u]], 1), gmm.means, U)
+        le[b, : z.shape[0]] = e
+    return le, torch.tensor([z.shape[0] for z in zs])
+
+
+def _normalise(p: torch.Tensor, floor: float) -> torch.Tensor:
+    p = p / p.sum(-1, keepdim=True).clamp_min(1e-300)
+    p = p.clamp_min(floor)
+    return torch.log(p / p.sum(-1, keepdim=True))
+
+
+def train_joint(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None] = print) -> Path:
+    """Train the joint-density model of ``cfg`` (a :class:`torchlip.config.Config`) into the model directory
+    ``out_dir`` (see the module docstring); returns ``out_dir``."""
+    from torchlip import __version__
+    from torchlip.functional import gv_statistics
+    from torchlip.io import atomic_dir
+    from torchlip.nn.train import _json_safe, _load_features, evaluate_split
+    from torchlip.synthesis import MODEL_FORMAT, MODEL_VERSION
+
+    out_dir = Path(out_dir)
+    if cfg.model.kind != "joint":
+        raise ValueError(f"{cfg.source}: [model] kind = {cfg.model.kind!r}; train_joint needs kind = \"joint\"")
+    jc = cfg.joint if cfg.joint is not None else JointConfig()
+    jc.validate()
+    if resume:
+        log("resume: the joint model keeps no checkpoints (training is deterministic); training from the start")
+    motion = list(cfg.features.motion)
+    corpus, train_c, test_c, fc, train_f, test_f, screening = _load_features(cfg, log)
+    windows = fc.windows
+    items = joint_items(train_f, motion, windows, fc.n_ceps)
+    test_items = joint_items(test_f, motion, windows, fc.n_ceps)
+    fit = [it for it in items if int(it["usable"].sum()) > 0]
+    if len(fit) < max(1, cfg.corpus.min_utterances):
+        raise ValueError(f"{cfg.source}: {len(fit)} of {len(items)} training utterances have frames with valid lip "
+                         f"motion ({', '.join(it['id'] for it in items[:8])}{' ...' if len(items) > 8 else ''}); "
+                         f"the joint model needs at least {max(1, cfg.corpus.min_utterances)}")
+    D, K = len(motion), len(windows)
+    t0 = time.perf_counter()
+    with torch_threads(jc.threads):
+        model = JointDensityModel(D, jc, fit[0]["x"].shape[1], windows)
+        X = torch.cat([it["x"] for it in fit])
+        in_mean, in_std = _moments(X)
+        ctx = [JF.context_frames((it["x"] - in_mean) / in_std, jc.context) for it in fit]
+        Cx = torch.cat(ctx)
+        if jc.pca > Cx.shape[1]:
+            raise ValueError(f"{cfg.source}: [joint] pca = {jc.pca}: the stacked speech frames have only "
+                             f"{Cx.shape[1]} dimensions ((2 context + 1) x {X.shape[1]})")
+        pca_mean, pca_comp, pca_scale = JF.fit_pca(Cx, jc.pca)
+        zs = [JF.apply_pca(c, pca_mean, pca_comp, pca_scale) for c in ctx]
+        Y = torch.cat([it["y"][it["usable"]] for it in fit])
+        out_mean, out_std = _moments(Y)
+        ys = [(it["y"] - out_mean) / out_std for it in fit]
+        J = torch.cat([torch.cat([z[it["usable"]], y[it["usable"]]], 1) for it, z, y in zip(fit, zs, ys)])
+        need = max(jc.components, J.shape[1] + 1)
+        if J.shape[0] < need:
+            raise ValueError(f"{cfg.source}: {J.shape[0]} training frames with valid lip motion; a "
+                             f"{jc.components}-component mixture of {J.shape[1]} dimensions needs at least {need}")
+        log(f"joint: {len(fit)} utterances, {J.shape[0]} training frames of {sum(z.shape[0] for z in zs)}; "
+            f"z = PCA-{jc.pca} of +-{jc.context} frames x {X.shape[1]} statics, y = {K} x {motion}")
+        em = JF.fit_gmm(J, jc.components, floor=jc.covariance_floor, iterations=jc.iterations,
+                        tolerance=jc.tolerance, seed=jc.seed, kmeans_iterations=jc.kmeans_iterations)
+        gmm = em.gmm
+        log(f"joint: GMM EM {em.iterations} iterations ({'converged' if em.converged else 'not converged'}), "
+            f"log-likelihood per frame {em.history[0]:.3f} -> {em.history[-1]:.3f}  ({time.perf_counter() - t0:.1f}s)")
+        log_trans = gmm.log_weights[None].expand(jc.components, -1).clone()
+        log_init = gmm.log_weights.clone()
+        bw = []
+        if jc.transitions == "ergodic" and jc.hmm_iterations > 0:
+            P = jc.pca
+            for i in range(jc.hmm_iterations + 1):
+                le, lengths = _emissions(fit, zs, ys, gmm, P)
+                ll, gamma, xi, first = JF.baum_welch_statistics(le, log_trans, log_init, lengths)
+                bw.append(float(ll.sum() / lengths.sum()))
+                if i == jc.hmm_iterations:
+                    break  # the log-likelihood of the final parameters
+                log_trans = _normalise(xi, jc.transition_floor)
+                log_init = _normalise(first, jc.transition_floor)
+                if jc.hmm_emissions:
+                    resp = torch.cat([g[: z.shape[0]][it["usable"]] for g, z, it in zip(gamma, zs, fit)])
+                    gmm = JF.gmm_m_step(J, resp, jc.covariance_floor)
+            stay = torch.diagonal(log_trans.exp()).mean()
+            log(f"joint: Baum-Welch {jc.hmm_iterations} iterations, log-likelihood per frame {bw[0]:.3f} -> "
+                f"{bw[-1]:.3f}; mean self-transition {float(stay):.3f}")
+        statics = [it["y"][it["valid"], :D] for it in fit]
+        gv_mean, gv_var = gv_statistics(statics)
+        for name, value in (("in_mean", in_mean), ("in_std", in_std), ("pca_mean", pca_mean),
+                            ("pca_components", pca_comp), ("pca_scale", pca_scale), ("out_mean", out_mean),
+                            ("out_std", out_std), ("log_weights", gmm.log_weights), ("means", gmm.means),
+                            ("covariances", gmm.covariances), ("log_transitions", log_trans),
+                            ("log_initial", log_init), ("gv_mean", gv_mean), ("gv_variance", gv_var)):
+            getattr(model, name).copy_(value)
+        model.refresh().eval()
+        seconds = time.perf_counter() - t0
+        frame_rate = 1.0 / fc.frame_shift
+        synth = JointLipSynthesizer(model, fc, motion, frame_rate)
+        metrics = evaluate_split(synth, test_items)
+
+    key = "opening" if "opening" in motion else motion[0]
+    if metrics:
+        log(f"held-out test split ({metrics['n_utterances']} utterances): {key} RMSE {metrics['rmse'][key]:.3f}, "
+            f"r {metrics['correlation'][key]:.3f} (mean per utterance "
+            f"{metrics['per_utterance_mean']['correlation'][key]:.3f}); closure score {metrics['closure_score']:.1f} "
+            f"(F1 {100 * metrics['closure_f1']:.1f})")
+    else:
+        log("held-out test split: no utterance with lip motion to score")
+    meta = {
+        "format": MODEL_FORMAT,
+        "version": MODEL_VERSION,
+        "kind": "joint",
+        "torchlip_version": __version__,
+        "config": cfg.to_dict(),
+        "features": json.loads(fc.to_json()),
+        "lip_names": list(motion),
+        "frame_rate": frame_rate,
+        "corpus": {"root": str(cfg.corpus.root), "layout": cfg.corpus.layout or corpus.layout,
+                   "test_glob": list(cfg.corpus.test_glob), "train_ids": [f.id for f in train_f],
+                   "test_ids": [u.id for u in test_c]},
+        "screening": screening,
+        "training": {"seconds": round(seconds, 2), "frames": int(J.shape[0]), "fit_ids": [it["id"] for it in fit],
+                     "em_iterations": em.iterations, "em_converged": em.converged,
+                     "em_log_likelihood": em.history, "baum_welch_log_likelihood": bw},
+        "metrics": {"test": _json_safe(metrics)},
+        "n_static": D,
+        "input_dim": int(X.shape[1]),
+        "lip_calibration": lip_calibration(statics, motion),
+    }
+    with atomic_dir(out_dir) as tmp:
+        save_model_files(tmp, model, meta)
+    log(f"model written to {out_dir}")
+    return out_dir
