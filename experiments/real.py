@@ -7,7 +7,7 @@ what the recipe's config can change, the finals on the test texts, and a joint-d
     python experiments/real.py final NAME.. # the chosen variants trained on texts 01-13, scored on texts 14-16
     python experiments/real.py gmm [--split val|test] [--components 32 --context 5 --pca 40 --gv 1 --seed 0]
     python experiments/real.py table        # reports/study/real.md from every result so far
-    python experiments/real.py study        # all of the above as this study ran it (about 25 min on 2 cores)
+    python experiments/real.py study        # all of the above as this study ran it (about 45 min on 2 cores)
 
 Splits. "test": train on texts 01-13 (the configs' own split), score on texts 14-16. "val": train on texts
 01-11 of a copy of the corpus that holds texts 01-13 only (models/study/data-val, symlinks), score on texts
@@ -315,6 +315,10 @@ def build(name: str, split: str) -> Path:
         kind, _, seed = name.partition("-seed")
         sets = ("neural.progress=false",) + ((f"neural.seed={int(seed)}",) if seed else ())
         return train(name, split, f"{kind}.toml", sets)
+    if name.split("-seed")[0] in ("joint", "joint-ergodic"):  # [model] kind = "joint" (configs/stem-e2va-joint.toml)
+        base, _, seed = name.partition("-seed")
+        sets = ('joint.transitions="ergodic"',) if base == "joint-ergodic" else ()
+        return train(name, split, "stem-e2va-joint.toml", sets + ((f"joint.seed={int(seed)}",) if seed else ()))
     if name == "study-config":  # configs/stem-e2va-study.toml as written (must equal hmm-k12-mge-ip10)
         return train(name, split, "stem-e2va-study.toml")
     if "-seed" in name:  # an HMM variant with another training.seed (the motion units' k-means)
@@ -574,6 +578,12 @@ def study() -> None:
     gmm("val", 16, 5, 40, True)
     for seed in (0, 1, 2):
         gmm("test", 32, 3, 30, True, seed)
+    # direction 2: the labelled-data recipe on pocketsphinx's phones
+    search(["ps-evis", "ps-phone", "ps-evis-ps", "ps-phone-ps", "ps-phone-mge"])
+    final(["ps-phone"])
+    # direction 3 as a model kind: the joint-density GMM and its ergodic-HMM form, 3 seeds each
+    search(["joint", "joint-seed1", "joint-seed2", "joint-ergodic", "joint-ergodic-seed1", "joint-ergodic-seed2"])
+    final(["joint", "joint-seed1", "joint-seed2", "joint-ergodic", "joint-ergodic-seed1", "joint-ergodic-seed2"])
 
 
 def main(argv=None) -> int:

@@ -5,6 +5,8 @@ reports/experiments; finished models are reused, interrupted trainings resume):
     python experiments/run.py ablations    # GV on/off, mixtures 1/2/4 (eVis, demo corpus)
     python experiments/run.py refine       # ML vs MGE vs trajectory-likelihood refinement (demo and STEM-E2VA)
     python experiments/run.py baselines    # neural model with an MLPG head vs plain BiLSTM regression vs the HMM system
+    python experiments/run.py real         # real speech (STEM-E2VA CXY): every direction tried, validation choices,
+                                           # 3 seeds on the test texts (experiments/real.py study; reports/study/real.md)
     python experiments/run.py all
 
 Each writes a markdown table (``reports/experiments/<name>.md``) from the evaluation reports.
@@ -131,11 +133,23 @@ def baselines() -> None:
     write("baselines", "HMM system vs neural models (held-out utterances)", rows)
 
 
+def real() -> None:
+    """The real-speech ablation table (experiments/real.py study, then its table in reports/study/real.md)."""
+    if not STEM.is_dir():
+        print(f"{STEM}: not present; the real-speech study needs STEM-E2VA speaker CXY")
+        return
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import real as study
+
+    study.study()
+    study.table()
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("experiment", choices=["table1", "ablations", "refine", "baselines", "all"])
+    ap.add_argument("experiment", choices=["table1", "ablations", "refine", "baselines", "real", "all"])
     args = ap.parse_args(argv)
-    todo = ["table1", "ablations", "refine", "baselines"] if args.experiment == "all" else [args.experiment]
+    todo = ["table1", "ablations", "refine", "baselines", "real"] if args.experiment == "all" else [args.experiment]
     for name in todo:
         globals()[name]()
     return 0
