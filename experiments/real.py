@@ -315,9 +315,10 @@ def build(name: str, split: str) -> Path:
         kind, _, seed = name.partition("-seed")
         sets = ("neural.progress=false",) + ((f"neural.seed={int(seed)}",) if seed else ())
         return train(name, split, f"{kind}.toml", sets)
-    if name.split("-seed")[0] in ("joint", "joint-ergodic"):  # [model] kind = "joint" (configs/stem-e2va-joint.toml)
+    if name.split("-seed")[0] in ("joint", "joint-ergodic", "joint-cmn"):  # [model] kind = "joint"
         base, _, seed = name.partition("-seed")
-        sets = ('joint.transitions="ergodic"',) if base == "joint-ergodic" else ()
+        sets = {"joint": (), "joint-ergodic": ('joint.transitions="ergodic"',),
+                "joint-cmn": ('joint.normalise="utterance"',)}[base]
         return train(name, split, "stem-e2va-joint.toml", sets + ((f"joint.seed={int(seed)}",) if seed else ()))
     if name == "study-config":  # configs/stem-e2va-study.toml as written (must equal hmm-k12-mge-ip10)
         return train(name, split, "stem-e2va-study.toml")

@@ -434,3 +434,23 @@ def test_stem_speaker_tiny(tmp_path):
     meta = json.loads((tmp_path / "m" / "model.json").read_text())
     assert meta["lip_names"] == ["opening", "width"]
     assert meta["metrics"]["test"]["per_utterance_mean"]["correlation"]["opening"] > 0.0
+
+
+def test_utterance_normalisation_of_the_speech_statics():
+    from torchlip.config import ConfigError, load_config
+    from torchlip.joint.model import speech_statics
+
+    g = torch.Generator().manual_seed(0)
+    T = 50
+    speech = torch.randn(T, 39, generator=g) + 3.0
+    lf0 = torch.randn(T, 3, generator=g) + 5.0
+    voiced = torch.ones(T, 3, dtype=torch.bool)
+    voiced[10:20] = False
+    plain = speech_statics(speech, lf0, voiced, 12)
+    cmn = speech_statics(speech, lf0, voiced, 12, "utterance")
+    assert cmn.shape == plain.shape == (T, 15)
+    torch.testing.assert_close(cmn[:, :-1].mean(0), torch.zeros(14, dtype=torch.float64), atol=1e-12, rtol=0)
+    torch.testing.assert_close(cmn[:, :-1], plain[:, :-1] - plain[:, :-1].mean(0))
+    assert torch.equal(cmn[:, -1], plain[:, -1])  # the voicing flag is kept as it is
+    with pytest.raises(ConfigError, match="normalise"):
+        load_config("configs/stem-e2va-joint.toml", overrides=['joint.normalise="speaker"'])

@@ -14,6 +14,7 @@ from torchlip.nn.config import NeuralConfig
 __all__ = ["JointConfig", "TRANSITIONS", "MIXTURE"]
 
 TRANSITIONS = ("none", "ergodic")
+NORMALISE = ("none", "utterance")
 MIXTURE = ("weighted", "em")
 
 
@@ -22,6 +23,7 @@ class JointConfig:
     # speech input z: standardised statics (mel-cepstra + energy, interpolated log F0, voicing) with context, PCA
     context: int = 5  # +-frames stacked around each frame
     pca: int = 40  # principal components of the stacked, standardised frames (whitened)
+    normalise: str = "none"  # "utterance": each utterance's mean taken out of its cepstra, energy and log F0
     # the mixture on [z; y], y = lips static + delta + delta-delta (standardised)
     components: int = 32
     covariance_floor: float = 1e-3  # added to every covariance diagonal (standardised units; sklearn's reg_covar)
@@ -55,6 +57,7 @@ class JointConfig:
         need(self.tolerance >= 0.0, "tolerance", "must be >= 0")
         need(self.kmeans_iterations >= 1, "kmeans_iterations", "must be >= 1")
         need(self.transitions in TRANSITIONS, "transitions", f"expected one of {list(TRANSITIONS)}")
+        need(self.normalise in NORMALISE, "normalise", f"expected one of {list(NORMALISE)}")
         need(self.hmm_iterations >= 0, "hmm_iterations", "must be >= 0")
         need(0.0 < self.transition_floor < 0.1, "transition_floor", "must be in (0, 0.1)")
         need(self.mixture in MIXTURE, "mixture", f"expected one of {list(MIXTURE)}")

@@ -33,13 +33,20 @@ class JointOutput(NamedTuple):
     precision: Tensor
 
 
-def speech_statics(speech: Tensor, lf0: Tensor, voiced: Tensor, n_ceps: int) -> Tensor:
+def speech_statics(speech: Tensor, lf0: Tensor, voiced: Tensor, n_ceps: int, normalise: str = "none") -> Tensor:
     """The speech statics the joint model reads, ``(T, n_ceps + 3)`` float64: the ``n_ceps`` mel-cepstra and the
     energy (the static columns of the front end's ``speech`` stream), log F0 with unvoiced frames interpolated
-    (:func:`~torchlip.joint.functional.interpolate_unvoiced`) and the voicing flag (0 / 1)."""
+    (:func:`~torchlip.joint.functional.interpolate_unvoiced`) and the voicing flag (0 / 1).
+
+    ``normalise = "utterance"``: the utterance's own mean is subtracted from the cepstra, the energy and the
+    log F0 (cepstral mean normalisation, with the F0 level and loudness of the utterance taken out), so that
+    the mixture sees the speech relative to its speaker's and recording's level; the voicing flag is kept."""
     v = voiced[:, 0].bool()
-    return torch.cat([speech[:, : n_ceps + 1].to(_F64), JF.interpolate_unvoiced(lf0[:, 0], v)[:, None],
-                      v.to(_F64)[:, None]], dim=1)
+    x = torch.cat([speech[:, : n_ceps + 1].to(_F64), JF.interpolate_unvoiced(lf0[:, 0], v)[:, None],
+                   v.to(_F64)[:, None]], dim=1)
+    if normalise == "utterance":
+        x = torch.cat([x[:, :-1] - x[:, :-1].mean(0, keepdim=True), x[:, -1:]], dim=1)
+    return x
 
 
 class JointDensityModel(nn.Module):
