@@ -34,7 +34,7 @@ from torch import Tensor
 
 from torchlip.corpus.labels import Segment
 
-__all__ = ["Synthesis", "LipSynthesizer", "ModelFormatError", "MODEL_FORMAT", "MODEL_VERSION", "read_model_json",
+__all__ = ["Synthesis", "LipSynthesizer", "ModelFormatError", "MODEL_FORMAT", "MODEL_VERSION", "read_model_json", "save_module_files", "meta_field",
            "register_kind"]
 
 MODEL_FORMAT = "torchlip.model"
@@ -88,6 +88,32 @@ class Synthesis:
     @property
     def n_frames(self) -> int:
         return int(self.trajectory.shape[0])
+
+
+def save_module_files(model_dir: Union[str, os.PathLike], module, meta: dict, kind: str) -> None:
+    """Write a single-module model directory atomically: ``model.safetensors`` (``module``'s state dict, plain
+    tensors) and ``model.json`` (``meta``); the format of the ``neural`` and ``joint`` kinds."""
+    import json
+
+    from safetensors.torch import save_file
+
+    from torchlip.io import atomic_path, atomic_write_text
+
+    model_dir = Path(model_dir)
+    model_dir.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().contiguous().clone() for k, v in module.state_dict().items()}
+    with atomic_path(model_dir / "model.safetensors") as tmp:
+        save_file(tensors, str(tmp), metadata={"format": MODEL_FORMAT, "kind": kind})
+    atomic_write_text(model_dir / "model.json", json.dumps(meta, indent=2, sort_keys=True) + "\n")
+
+
+def meta_field(meta: dict, key: str, typ, path, kind: str):
+    """``meta[key]``, or :class:`ModelFormatError` naming ``path`` when it is missing or not of ``typ``."""
+    if key not in meta:
+        raise ModelFormatError(f"{path}: {kind} model without {key!r}")
+    if not isinstance(meta[key], typ):
+        raise ModelFormatError(f"{path}: {key!r} has the wrong type ({type(meta[key]).__name__})")
+    return meta[key]
 
 
 def read_model_json(model_dir: Union[str, os.PathLike]) -> dict:

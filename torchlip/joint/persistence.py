@@ -4,36 +4,22 @@ atomically, checked when read, never unpickled — the neural kind's format (:mo
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from torchlip.joint.config import JointConfig
 from torchlip.joint.model import JointDensityModel
-from torchlip.synthesis import ModelFormatError
+from torchlip.synthesis import ModelFormatError, meta_field, save_module_files
 
 __all__ = ["save_model_files", "load_model_files"]
 
 
 def save_model_files(model_dir: Path, model: JointDensityModel, meta: dict) -> None:
     """Write ``model.safetensors`` (the state dict) and ``model.json`` (``meta``) into ``model_dir``."""
-    from safetensors.torch import save_file
-
-    from torchlip.io import atomic_path, atomic_write_text
-
-    model_dir = Path(model_dir)
-    model_dir.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
-    with atomic_path(model_dir / "model.safetensors") as tmp:
-        save_file(tensors, str(tmp), metadata={"format": "torchlip.model", "kind": "joint"})
-    atomic_write_text(model_dir / "model.json", json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    save_module_files(model_dir, model, meta, "joint")
 
 
 def _need(meta: dict, key: str, typ, path: Path):
-    if key not in meta:
-        raise ModelFormatError(f"{path}: joint model without {key!r}")
-    if not isinstance(meta[key], typ):
-        raise ModelFormatError(f"{path}: {key!r} has the wrong type ({type(meta[key]).__name__})")
-    return meta[key]
+    return meta_field(meta, key, typ, path, "joint")
 
 
 def load_model_files(model_dir: Path, meta: dict) -> tuple[JointDensityModel, object]:

@@ -3,12 +3,11 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from torchlip.nn.config import NeuralConfig
 from torchlip.nn.model import NeuralLipModel
-from torchlip.synthesis import ModelFormatError
+from torchlip.synthesis import ModelFormatError, meta_field, save_module_files
 
 __all__ = ["save_model_files", "load_model_files", "feature_config_from_dict"]
 
@@ -22,24 +21,11 @@ def feature_config_from_dict(d: dict):
 
 def save_model_files(model_dir: Path, model: NeuralLipModel, meta: dict) -> None:
     """Write ``model.safetensors`` (the state dict) and ``model.json`` (``meta``) into ``model_dir``."""
-    from safetensors.torch import save_file
-
-    from torchlip.io import atomic_path, atomic_write_text
-
-    model_dir = Path(model_dir)
-    model_dir.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
-    with atomic_path(model_dir / "model.safetensors") as tmp:
-        save_file(tensors, str(tmp), metadata={"format": "torchlip.model", "kind": "neural"})
-    atomic_write_text(model_dir / "model.json", json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    save_module_files(model_dir, model, meta, "neural")
 
 
 def _need(meta: dict, key: str, typ, path: Path):
-    if key not in meta:
-        raise ModelFormatError(f"{path}: neural model without {key!r}")
-    if not isinstance(meta[key], typ):
-        raise ModelFormatError(f"{path}: {key!r} has the wrong type ({type(meta[key]).__name__})")
-    return meta[key]
+    return meta_field(meta, key, typ, path, "neural")
 
 
 def load_model_files(model_dir: Path, meta: dict) -> tuple[NeuralLipModel, object]:
