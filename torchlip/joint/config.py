@@ -7,7 +7,7 @@ against the defaults and rejects unknown keys; :meth:`JointConfig.validate` chec
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from torchlip.nn.config import NeuralConfig
 
@@ -16,6 +16,7 @@ __all__ = ["JointConfig", "TRANSITIONS", "MIXTURE"]
 TRANSITIONS = ("none", "ergodic")
 NORMALISE = ("none", "utterance")
 MIXTURE = ("weighted", "em")
+REFINE_PARAMETERS = ("means", "variances", "regression")  # torchlip.joint.refine.PARAMETERS
 
 
 @dataclass
@@ -36,6 +37,11 @@ class JointConfig:
     hmm_iterations: int = 5  # Baum-Welch iterations after the GMM EM (transitions = "ergodic")
     hmm_emissions: bool = False  # Baum-Welch re-estimates the emission Gaussians too
     transition_floor: float = 1e-5  # floor of every transition probability (kept ergodic)
+    # minimum generation error refinement of the conditionals (torchlip.joint.refine), after the ML training
+    refine_epochs: int = 0  # full-batch Adam steps through MLPG (0: the ML mixture as it is)
+    refine_lr: float = 0.01
+    # which conditionals are refined: "means" (mu^y_m), "variances" (diag D_m, by scales), "regression" (A_m)
+    refine_parameters: list = field(default_factory=lambda: ["means", "variances", "regression"])
     # generation
     mixture: str = "weighted"  # weighted: MLPG of the posterior-weighted statistics; em: MLPG over the mixture by EM
     em_iterations: int = 10  # mixture = "em"
@@ -60,6 +66,10 @@ class JointConfig:
         need(self.normalise in NORMALISE, "normalise", f"expected one of {list(NORMALISE)}")
         need(self.hmm_iterations >= 0, "hmm_iterations", "must be >= 0")
         need(0.0 < self.transition_floor < 0.1, "transition_floor", "must be in (0, 0.1)")
+        need(self.refine_epochs >= 0, "refine_epochs", "must be >= 0")
+        need(self.refine_lr > 0.0, "refine_lr", "must be > 0")
+        need(bool(self.refine_parameters) and set(self.refine_parameters) <= set(REFINE_PARAMETERS),
+             "refine_parameters", f"expected a non-empty subset of {list(REFINE_PARAMETERS)}")
         need(self.mixture in MIXTURE, "mixture", f"expected one of {list(MIXTURE)}")
         need(self.em_iterations >= 1, "em_iterations", "must be >= 1")
         need(self.gv_weight >= 0.0, "gv_weight", "must be >= 0")

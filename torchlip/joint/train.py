@@ -14,8 +14,10 @@ Recipe (all settings in ``[joint]``, :class:`~torchlip.joint.config.JointConfig`
    probabilities start at the mixture weights, which is the GMM exactly); ``hmm_iterations`` Baum-Welch
    iterations re-estimate the transitions (and, with ``hmm_emissions``, the Gaussians) with the joint
    emission densities, and the speech-only marginal density on frames without valid lips;
-5. the global-variance statistics of the training utterances' static lips (:func:`torchlip.functional.gv_statistics`);
-6. score the test split (``evaluate.py``'s summary), write the model directory ``OUT`` (``model.json`` +
+5. ``refine_epochs > 0``: minimum generation error refinement of the speech → lips conditionals through MLPG
+   (:func:`~torchlip.joint.refine.refine_conditional`), written back into the mixture's lip block;
+6. the global-variance statistics of the training utterances' static lips (:func:`torchlip.functional.gv_statistics`);
+7. score the test split (``evaluate.py``'s summary), write the model directory ``OUT`` (``model.json`` +
    ``model.safetensors``) atomically.
 
 Training is deterministic (float64, seeded); there are no intermediate checkpoints (a run takes about a
@@ -36,6 +38,7 @@ from torchlip.joint import functional as JF
 from torchlip.joint.config import JointConfig
 from torchlip.joint.model import JointDensityModel, speech_statics
 from torchlip.joint.persistence import save_model_files
+from torchlip.joint.refine import joint_from_conditional, refine_conditional
 from torchlip.joint.synthesizer import JointLipSynthesizer
 from torchlip.nn.model import torch_threads
 from torchlip.windows import window_mask
@@ -171,6 +174,19 @@ def train_joint(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None
                             ("log_initial", log_init), ("gv_mean", gv_mean), ("gv_variance", gv_var)):
             getattr(model, name).copy_(value)
         model.refresh().eval()
+        mge = []
+        if jc.refine_epochs > 0:
+            post = [model.posteriors(z) for z in zs]
+            ref = refine_conditional(model.conditional, zs, post, [y[:, :D] for y in ys],
+                                     [it["valid"] for it in fit], windows, epochs=jc.refine_epochs,
+                                     lr=jc.refine_lr, parameters=jc.refine_parameters, log=log)
+            mge = ref.history
+            gmm = joint_from_conditional(model.gmm, ref.conditional, jc.pca)
+            model.means.copy_(gmm.means)
+            model.covariances.copy_(gmm.covariances)
+            model.refresh().eval()
+            log(f"joint: MGE {jc.refine_epochs} epochs, generation error {mge[0]:.4f} -> {mge[-1]:.4f}  "
+                f"({time.perf_counter() - t0:.1f}s)")
         seconds = time.perf_counter() - t0
         frame_rate = 1.0 / fc.frame_shift
         synth = JointLipSynthesizer(model, fc, motion, frame_rate)
@@ -199,7 +215,8 @@ def train_joint(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None
         "screening": screening,
         "training": {"seconds": round(seconds, 2), "frames": int(J.shape[0]), "fit_ids": [it["id"] for it in fit],
                      "em_iterations": em.iterations, "em_converged": em.converged,
-                     "em_log_likelihood": em.history, "baum_welch_log_likelihood": bw},
+                     "em_log_likelihood": em.history, "baum_welch_log_likelihood": bw,
+                     "mge_error": mge},
         "metrics": {"test": _json_safe(metrics)},
         "n_static": D,
         "input_dim": int(X.shape[1]),
