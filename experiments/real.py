@@ -2,7 +2,7 @@
 what the recipe's config can change, the finals on the test texts, and a joint-density GMM mapping.
 
     python experiments/real.py prepare      # models/study/data-val: symlinks to texts 01-13 only (no test text)
-    python experiments/real.py baselines    # HMM K=6 (configs/stem-e2va.toml), neural + MLPG, BiLSTM: test texts 14-16
+    python experiments/real.py baselines    # HMM K=6 (configs/stem-e2va-units.toml), neural + MLPG, BiLSTM: test texts 14-16
     python experiments/real.py search       # recipe variants trained on texts 01-11, scored on texts 12-13
     python experiments/real.py final NAME.. # the chosen variants trained on texts 01-13, scored on texts 14-16
     python experiments/real.py gmm [--split val|test] [--components 32 --context 5 --pca 40 --gv 1 --seed 0]
@@ -74,7 +74,7 @@ def names(split: str) -> tuple[list, list]:
 # ------------------------------------------------------------------------------------------------ training
 
 
-def train(name: str, split: str, config: str = "stem-e2va.toml", sets=()) -> Path:
+def train(name: str, split: str, config: str = "stem-e2va-units.toml", sets=()) -> Path:
     """Train ``configs/<config>`` with ``--set``s on a split; the wall-clock time goes to <out>/../<name>.time."""
     out = MODELS / f"{split}-{name}"
     tfile = MODELS / f"{split}-{name}.time.json"
@@ -268,12 +268,12 @@ def _line(r: dict) -> str:
 
 
 def baselines() -> list:
-    return [score(train("hmm-k6", "test"), "test", "HMM K=6 (configs/stem-e2va.toml)"),
+    return [score(train("hmm-k6", "test"), "test", "HMM K=6 (configs/stem-e2va-units.toml)"),
             score(train("neural", "test", "neural.toml"), "test", "neural + MLPG head (configs/neural.toml)"),
             score(train("bilstm", "test", "bilstm.toml"), "test", "BiLSTM regression (configs/bilstm.toml)")]
 
 
-# name -> (--set overrides of configs/stem-e2va.toml) for a retrained variant, or (base name, {section: {k: v}})
+# name -> (--set overrides of configs/stem-e2va-units.toml) for a retrained variant, or (base name, {section: {k: v}})
 # for a synthesis-time variant of a trained model (no retraining)
 VARIANTS = {
     "hmm-k6": (),
@@ -310,16 +310,26 @@ for _inv in ("eVis", "phone"):
     VARIANTS[f"{_n}-mge"] = VARIANTS[_n] + ('refine.method="mge"',)
 
 
+# direction 3 as a model kind ([model] kind = "joint", configs/stem-e2va.toml) and what was tried on it:
+# per-utterance normalisation (direction 4 on one speaker) and MGE refinement of its conditionals (direction 5)
+JOINT = {
+    "joint": (),
+    "joint-ergodic": ('joint.transitions="ergodic"',),
+    "joint-cmn": ('joint.normalise="utterance"',),
+    "joint-mge": ("joint.refine_epochs=20", "joint.refine_lr=0.002"),
+    "joint-mge-mv": ("joint.refine_epochs=30", "joint.refine_lr=0.003", 'joint.refine_parameters=["means","variances"]'),
+}
+
+
 def build(name: str, split: str) -> Path:
     if name.split("-seed")[0] in ("neural", "bilstm"):  # neural, bilstm, bilstm-seed1, ...
         kind, _, seed = name.partition("-seed")
         sets = ("neural.progress=false",) + ((f"neural.seed={int(seed)}",) if seed else ())
         return train(name, split, f"{kind}.toml", sets)
-    if name.split("-seed")[0] in ("joint", "joint-ergodic", "joint-cmn"):  # [model] kind = "joint"
+    if name.split("-seed")[0] in JOINT:  # [model] kind = "joint"
         base, _, seed = name.partition("-seed")
-        sets = {"joint": (), "joint-ergodic": ('joint.transitions="ergodic"',),
-                "joint-cmn": ('joint.normalise="utterance"',)}[base]
-        return train(name, split, "stem-e2va-joint.toml", sets + ((f"joint.seed={int(seed)}",) if seed else ()))
+        sets = JOINT[base]
+        return train(name, split, "stem-e2va.toml", sets + ((f"joint.seed={int(seed)}",) if seed else ()))
     if name == "study-config":  # configs/stem-e2va-study.toml as written (must equal hmm-k12-mge-ip10)
         return train(name, split, "stem-e2va-study.toml")
     if "-seed" in name:  # an HMM variant with another training.seed (the motion units' k-means)
@@ -327,12 +337,12 @@ def build(name: str, split: str) -> Path:
         spec = VARIANTS[base]
         if len(spec) == 2 and isinstance(spec[1], dict):
             return variant(build(f"{spec[0]}-seed{seed}", split), f"{split}-{name}", **spec[1])
-        return train(name, split, "stem-e2va.toml", tuple(spec) + (f"training.seed={int(seed)}",))
+        return train(name, split, "stem-e2va-units.toml", tuple(spec) + (f"training.seed={int(seed)}",))
     spec = VARIANTS[name]
     if len(spec) == 2 and isinstance(spec[1], dict):
         base = build(spec[0], split)
         return variant(base, f"{split}-{name}", **spec[1])
-    return train(name, split, "stem-e2va.toml", spec)
+    return train(name, split, "stem-e2va-units.toml", spec)
 
 
 def search(todo) -> list:
@@ -585,6 +595,9 @@ def study() -> None:
     # direction 3 as a model kind: the joint-density GMM and its ergodic-HMM form, 3 seeds each
     search(["joint", "joint-seed1", "joint-seed2", "joint-ergodic", "joint-ergodic-seed1", "joint-ergodic-seed2"])
     final(["joint", "joint-seed1", "joint-seed2", "joint-ergodic", "joint-ergodic-seed1", "joint-ergodic-seed2"])
+    # direction 4 (per-utterance normalisation) and direction 5 (MGE) on the joint model, validation split
+    search(["joint-cmn", "joint-cmn-seed1", "joint-cmn-seed2", "joint-mge", "joint-mge-seed1", "joint-mge-seed2",
+            "joint-mge-mv", "joint-mge-mv-seed1", "joint-mge-mv-seed2"])
 
 
 def main(argv=None) -> int:

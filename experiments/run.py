@@ -91,7 +91,7 @@ def table1() -> None:
         rows.append(_row(f"demo corpus, {inv}", evaluate(train(inv, f"{inv}.toml"))))
     if STEM.is_dir():
         for k in (2, 6, 9, 19):
-            m = train(f"stem-k{k}", "stem-e2va.toml", f"units.motion_units={k}")
+            m = train(f"stem-k{k}", "stem-e2va-units.toml", f"units.motion_units={k}")
             rows.append(_row(f"STEM-E2VA CXY, K = {k} motion units", evaluate(m)))
     write("table1", "Table 1: lip-closure scores per unit set (held-out utterances, ±2 frames)", rows)
 
@@ -110,7 +110,7 @@ def ablations() -> None:
 def refine() -> None:
     rows = []
     for label, name, cfg, extra in (("demo eVis", "evis", "evis.toml", ()),
-                                    ("STEM K = 6", "stem-k6", "stem-e2va.toml", ("units.motion_units=6",))):
+                                    ("STEM K = 6", "stem-k6", "stem-e2va-units.toml", ("units.motion_units=6",))):
         if cfg.startswith("stem") and not STEM.is_dir():
             continue
         rows.append(_row(f"{label}, ML", evaluate(train(name, cfg, *extra))))
@@ -127,7 +127,7 @@ def baselines() -> None:
     if STEM.is_dir():
         stem = (f"corpus.root={json.dumps(str(STEM))}", 'corpus.test_glob=["*1[4-6]"]',
                 'features.motion=["opening", "width"]')
-        rows += [_row("STEM K = 6: HMM system (ML)", evaluate(train("stem-k6", "stem-e2va.toml", "units.motion_units=6"))),
+        rows += [_row("STEM K = 6: HMM system (ML)", evaluate(train("stem-k6", "stem-e2va-units.toml", "units.motion_units=6"))),
                  _row("STEM: neural + MLPG head", evaluate(train("neural-stem", "neural.toml", *stem))),
                  _row("STEM: BiLSTM regression (no MLPG)", evaluate(train("bilstm-stem", "bilstm.toml", *stem)))]
     write("baselines", "HMM system vs neural models (held-out utterances)", rows)

@@ -83,7 +83,7 @@ def stem_model(tmp_path_factory):
     sets = ["training.init_iterations=1", "training.embedded_iterations=2", "training.tied_iterations=1",
             "training.mixup_iterations=0", "model.mixtures={speech = 1, lf0 = 1, lips = 1}",
             "model.recognition_mixtures={speech = 1, lf0 = 1}", f'features.cache="{tmp / "cache"}"']
-    cmd = [sys.executable, str(REPO / "train.py"), "--config", str(REPO / "configs" / "stem-e2va.toml"), "--data",
+    cmd = [sys.executable, str(REPO / "train.py"), "--config", str(REPO / "configs" / "stem-e2va-units.toml"), "--data",
            str(root), "--out", str(tmp / "model"), "--quiet", "--no-eval"]
     for s in sets:
         cmd += ["--set", s]

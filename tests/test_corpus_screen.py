@@ -179,7 +179,7 @@ def defective_stem(tmp_path_factory):
 def test_train_py_trains_on_the_rest_and_records_what_it_left_out(defective_stem):
     tmp, root, d = defective_stem
     out = tmp / "model"
-    res = _run(["train.py", "--config", "configs/stem-e2va.toml", "--data", str(root), "--out", str(out), "--quiet",
+    res = _run(["train.py", "--config", "configs/stem-e2va-units.toml", "--data", str(root), "--out", str(out), "--quiet",
                 "--set", f"features.cache=\"{tmp / 'cache'}\"", *TINY])
     assert res.returncode == 0, res.stderr[-3000:] + res.stdout[-3000:]
     log = res.stdout
@@ -214,7 +214,7 @@ def test_train_py_trains_on_the_rest_and_records_what_it_left_out(defective_stem
 def test_train_py_strict_names_every_defect_at_once(defective_stem):
     tmp, root, d = defective_stem
     out = tmp / "strict"
-    res = _run(["train.py", "--config", "configs/stem-e2va.toml", "--data", str(root), "--out", str(out), "--quiet",
+    res = _run(["train.py", "--config", "configs/stem-e2va-units.toml", "--data", str(root), "--out", str(out), "--quiet",
                 "--strict", "--set", f"features.cache=\"{tmp / 'cache'}\"", *TINY])
     assert res.returncode == 2 and not out.exists()
     assert "Traceback" not in res.stderr

@@ -48,7 +48,7 @@ def test_config_checks():
     cfg = load_config("configs/stem-e2va-phones.toml")
     assert cfg.units.labels == "pocketsphinx" and cfg.units.inventory == "phone"
     with pytest.raises(ConfigError, match="labels"):
-        load_config("configs/stem-e2va.toml", overrides=['units.labels="pocketsphinx"'])
+        load_config("configs/stem-e2va-units.toml", overrides=['units.labels="pocketsphinx"'])
     with pytest.raises(ConfigError, match="labels"):
         load_config("configs/default.toml", overrides=['units.labels="whisper"'])
 

@@ -1,6 +1,6 @@
 """``[joint]``: the joint-density GMM / ergodic joint HMM lip model (read by :func:`torchlip.config.load_config`).
 
-Every key has a default; ``configs/stem-e2va-joint.toml`` documents each one. The config loader checks the types
+Every key has a default; ``configs/stem-e2va.toml`` documents each one. The config loader checks the types
 against the defaults and rejects unknown keys; :meth:`JointConfig.validate` checks the values.
 """
 
