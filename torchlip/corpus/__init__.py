@@ -26,7 +26,8 @@ from torchlip.corpus.readers import (
     read_xrmb_txy,
 )
 from torchlip.corpus.c3d import read_c3d, write_c3d
-from torchlip.corpus.screen import Finding, ScreenError, ScreenPolicy, ScreenReport, judge, screen_features
+from torchlip.corpus.screen import (Finding, ScreenError, ScreenPolicy, ScreenReport, judge, screen_features,
+                                    screened_splits)
 from torchlip.corpus.cache import (CACHE_VERSION, FeatureCache, FeatureConfig, SpeechStreams, UtteranceFeatures,
                                    extract_features, waveform_features)
 
@@ -37,6 +38,6 @@ __all__ = [
     "open_corpus", "read_generic", "read_haskins", "read_mocha", "read_mocha_ema", "read_stem_e2va", "read_xrmb",
     "read_xrmb_txy", "read_c3d", "write_c3d",
     "DEMO_CORPUS", "open_demo_corpus", "SpeechStreams", "waveform_features",
-    "Finding", "ScreenError", "ScreenPolicy", "ScreenReport", "judge", "screen_features",
+    "Finding", "ScreenError", "ScreenPolicy", "ScreenReport", "judge", "screen_features", "screened_splits",
     "CACHE_VERSION", "FeatureCache", "FeatureConfig", "UtteranceFeatures", "extract_features",
 ]

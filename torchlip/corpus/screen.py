@@ -32,7 +32,8 @@ from typing import Callable, Iterable, List, Optional, Sequence, Tuple
 
 from torchlip.corpus.base import Corpus, CorpusError, Utterance
 
-__all__ = ["ScreenPolicy", "Finding", "ScreenReport", "ScreenError", "judge", "screen_features", "ACTIONS"]
+__all__ = ["ScreenPolicy", "Finding", "ScreenReport", "ScreenError", "judge", "screen_features", "screened_splits",
+           "ACTIONS"]
 
 ACTIONS = ("exclude", "mask", "warn")
 
@@ -243,3 +244,41 @@ def screen_features(corpus: Corpus, get: Callable, policy: ScreenPolicy = Screen
         if not any(a == "exclude" for a, _ in decisions):
             feats.append(f)
     return feats, report
+
+
+def screened_splits(cfg, log: Callable[[str], None] = print):
+    """The screened features of a config's training and test splits, for the trainers that need no labels
+    (the neural and joint kinds; the HMM recipe screens inside :class:`torchlip.system.recipe.Recipe`).
+
+    ``cfg``: a :class:`torchlip.config.Config` (``[corpus]`` root, layout, ``test_glob``, ``max_utterances``,
+    the screening keys; ``[features]``). Opens the corpus, splits it by ``test_glob``, computes or reads the
+    cached features (:class:`torchlip.corpus.FeatureCache`) and screens both splits (:func:`screen_features`),
+    logging one summary per split; raises :class:`ScreenError` when too few training utterances are usable.
+
+    Returns ``(corpus, train utterances, test utterances, FeatureConfig, train features, test features,
+    {"train": report, "test": report})`` with the reports as dicts (what ``model.json`` records).
+    """
+    import time
+
+    from torchlip.corpus.cache import FeatureCache
+    from torchlip.corpus.readers import open_corpus
+
+    corpus = open_corpus(cfg.corpus.root, cfg.corpus.layout or None)
+    if not cfg.corpus.test_glob:
+        raise ValueError(f"{cfg.source}: [corpus] test_glob: name the held-out utterances (e.g. [\"vtl013?\"])")
+    train_c, test_c = corpus.split(cfg.corpus.test_glob)
+    if cfg.corpus.max_utterances > 0:
+        train_c = train_c[: cfg.corpus.max_utterances]
+    fc = cfg.features.feature_config()
+    policy = cfg.corpus.screen_policy(fc.tolerance)
+    cache = FeatureCache(cfg.features.cache, fc)
+    t0 = time.perf_counter()
+    train_f, train_r = screen_features(train_c, cache.get, policy, split="train")
+    test_f, test_r = screen_features(test_c, cache.get, policy, split="test")
+    for r in (train_r, test_r):
+        if r.findings:
+            log(r.summary())
+    train_r.require(policy, str(corpus.root))
+    log(f"features: {len(train_f)} training + {len(test_f)} test utterances of {corpus.name} "
+        f"({cache.hits} cached, {cache.misses} computed, {time.perf_counter() - t0:.1f}s)")
+    return corpus, train_c, test_c, fc, train_f, test_f, {"train": train_r.to_dict(), "test": test_r.to_dict()}

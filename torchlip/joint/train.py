@@ -98,7 +98,9 @@ def train_joint(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None
     from torchlip import __version__
     from torchlip.functional import gv_statistics
     from torchlip.io import atomic_dir
-    from torchlip.nn.train import _json_safe, _load_features, evaluate_split
+    from torchlip.corpus.screen import screened_splits
+    from torchlip.evaluation.report import to_json
+    from torchlip.nn.train import evaluate_split
     from torchlip.synthesis import MODEL_FORMAT, MODEL_VERSION
 
     out_dir = Path(out_dir)
@@ -109,7 +111,7 @@ def train_joint(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None
     if resume:
         log("resume: the joint model keeps no checkpoints (training is deterministic); training from the start")
     motion = list(cfg.features.motion)
-    corpus, train_c, test_c, fc, train_f, test_f, screening = _load_features(cfg, log)
+    corpus, train_c, test_c, fc, train_f, test_f, screening = screened_splits(cfg, log)
     windows = fc.windows
     items = joint_items(train_f, motion, windows, fc.n_ceps, jc.normalise)
     test_items = joint_items(test_f, motion, windows, fc.n_ceps, jc.normalise)
@@ -217,7 +219,7 @@ def train_joint(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None
                      "em_iterations": em.iterations, "em_converged": em.converged,
                      "em_log_likelihood": em.history, "baum_welch_log_likelihood": bw,
                      "mge_error": mge},
-        "metrics": {"test": _json_safe(metrics)},
+        "metrics": {"test": to_json(metrics)},
         "n_static": D,
         "input_dim": int(X.shape[1]),
         "lip_calibration": lip_calibration(statics, motion),

@@ -178,12 +178,6 @@ def evaluate_split(synth: NeuralLipSynthesizer, items: List[dict], batch_size: i
     return evaluate_pairs(pairs)["summary"] if pairs else None
 
 
-def _json_safe(summary):
-    from torchlip.evaluation.report import to_json
-
-    return None if summary is None else to_json(summary)  # NaN (e.g. no closings) as null
-
-
 # ---------------------------------------------------------------------------------------------------------
 # Checkpoints
 
@@ -264,37 +258,14 @@ def _load_checkpoint(path: Path, model, opt, fingerprint: dict):
 # Training
 
 
-def _load_features(cfg, log):
-    """Screened features of the training and test splits (:func:`torchlip.corpus.screen_features`)."""
-    from torchlip.corpus import FeatureCache, open_corpus, screen_features
-
-    corpus = open_corpus(cfg.corpus.root, cfg.corpus.layout or None)
-    if not cfg.corpus.test_glob:
-        raise ValueError(f"{cfg.source}: [corpus] test_glob: name the held-out utterances (e.g. [\"vtl013?\"])")
-    train_c, test_c = corpus.split(cfg.corpus.test_glob)
-    if cfg.corpus.max_utterances > 0:
-        train_c = train_c[: cfg.corpus.max_utterances]
-    fc = cfg.features.feature_config()
-    policy = cfg.corpus.screen_policy(fc.tolerance)
-    cache = FeatureCache(cfg.features.cache, fc)
-    t0 = time.perf_counter()
-    train_f, train_r = screen_features(train_c, cache.get, policy, split="train")
-    test_f, test_r = screen_features(test_c, cache.get, policy, split="test")
-    for r in (train_r, test_r):
-        if r.findings:
-            log(r.summary())
-    train_r.require(policy, str(corpus.root))
-    log(f"features: {len(train_f)} training + {len(test_f)} test utterances of {corpus.name} "
-        f"({cache.hits} cached, {cache.misses} computed, {time.perf_counter() - t0:.1f}s)")
-    return corpus, train_c, test_c, fc, train_f, test_f, {"train": train_r.to_dict(), "test": test_r.to_dict()}
-
-
 def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None] = print) -> Path:
     """Train the neural lip model of ``cfg`` (a :class:`torchlip.config.Config`) into the model directory
     ``out_dir`` (see the module docstring); returns ``out_dir``."""
     from tqdm import tqdm
 
     from torchlip import __version__
+    from torchlip.corpus.screen import screened_splits
+    from torchlip.evaluation.report import to_json
     from torchlip.io import atomic_dir
     from torchlip.synthesis import MODEL_FORMAT, MODEL_VERSION
 
@@ -304,7 +275,7 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
     ncfg = cfg.neural if cfg.neural is not None else NeuralConfig()
     ncfg.validate()
     motion = list(cfg.features.motion)
-    corpus, train_c, test_c, fc, train_f, test_f, screening = _load_features(cfg, log)
+    corpus, train_c, test_c, fc, train_f, test_f, screening = screened_splits(cfg, log)
     items = _items(train_f, motion)
     test_items = _items(test_f, motion)
 
@@ -426,7 +397,7 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
                      "early_stopped": state["stopped"], "fit_ids": fingerprint["train_ids"],
                      "valid_ids": fingerprint["valid_ids"], "history": state["history"],
                      "seconds": round(sum(h["seconds"] for h in state["history"]), 2)},
-        "metrics": {"test": _json_safe(metrics)},
+        "metrics": {"test": to_json(metrics)},
         "n_static": D,
         "lip_calibration": lip_calibration([it["y"][it["valid"], :D] for it in fit_items], motion),
         "input_dim": fc.speech_dim + 2 * fc.lf0_dim,
