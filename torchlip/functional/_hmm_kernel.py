@@ -378,21 +378,28 @@ def _sum(x, n):
     return s
 
 
-_EM_BLOCK = 8  # frames per block of transposed emissions in the Viterbi lanes (a few kB: stays in L1)
-
-
 @njit(cache=True)
 def _viterbi_group(em, lengths, b0, G, init, final, ilo, inn, wf, paths, best, status):
-    """Viterbi of the ``G`` sequences ``b0 .. b0 + G - 1`` side by side (the lane loop innermost, so the
-    ``(max, +)`` step is a vector operation over sequences); same recursion, ties and outputs as
-    :func:`_one_viterbi`. Per state the lanes share the union of their predecessor ranges (weights ``-inf``
-    outside a lane's own range); lanes whose sequence has ended are computed on the padding and never read.
+    """Viterbi of the ``G`` sequences ``b0 .. b0 + G - 1`` of ``em (B, T, S)`` side by side (the lane loop
+    innermost, so the ``(max, +)`` step is a vector operation over sequences); same recursion, ties and outputs
+    as :func:`_one_viterbi`: writes ``paths[b0 : b0 + G]`` (rows of ``(B, T)``) and ``best``, ``status`` of
+    those sequences.
 
-    The emissions are transposed block by block (``_EM_BLOCK`` frames, lanes innermost) before the recursion
-    reads them: read in place, every lane is a strided load from another sequence. A state with two
-    predecessors (left-to-right, whether the matrix came dense or banded) takes the branch-free step
-    ``delta_t(j) = max(delta_{t-1}(lo) + w_0, delta_{t-1}(lo+1) + w_1) + e_t(j)`` (ties to ``lo``); ``delta``
-    alternates between two rows."""
+    Per state the lanes share the union ``ulo_j .. ulo_j + n_j - 1`` of their predecessor ranges, with weights
+    ``w (S, Ku, G)`` ``[j, k, g] = log a_{ulo_j + k, j}`` of lane ``g`` (``-inf`` outside the lane's own range);
+    lanes whose sequence has ended are computed on the padding and never read. The emissions are read in
+    place, ``e_t(j, g) = em[b0 + g, t, j]`` (one strided load per lane: cheaper than transposing them into
+    lanes first). Every case of the step is a branch-free loop over lanes that the compiler vectorises::
+
+        n_j = 1:  delta_t(j, g) = delta_{t-1}(ulo_j, g) + w(j, 0, g) + e_t(j, g)
+        n_j = 2:  delta_t(j, g) = max(delta_{t-1}(ulo_j, g) + w(j, 0, g),
+                                      delta_{t-1}(ulo_j + 1, g) + w(j, 1, g)) + e_t(j, g)
+        n_j > 2:  the same maximum over k, kept with its argument in the rows ``run``, ``arg (G,)``
+        n_j = 0:  delta_t(j, g) = -inf + e_t(j, g)
+
+    (ties to the lowest ``k``; a left-to-right model, dense or banded, has only ``n_j <= 2``). ``delta (2, S,
+    G)`` alternates between two rows; the backpointers ``back (Tg - 1, S, G)`` int8 hold the winning ``k``
+    (the caller keeps ``Ku <= 127``)."""
     B, T, S = em.shape
     si = 1 if init.shape[0] > 1 else 0
     sf = 1 if final.shape[0] > 1 else 0
@@ -421,8 +428,9 @@ def _viterbi_group(em, lengths, b0, G, init, final, ilo, inn, wf, paths, best, s
             for k in range(inn[bt, j]):
                 w[j, ilo[bt, j] + k - ulo[j], g] = wf[bt, j, k]
     delta = np.empty((2, S, G))  # delta_{t-1} and delta_t, alternating
-    ebuf = np.empty((_EM_BLOCK, S, G))  # a block of frames' emissions, lanes innermost
-    back = np.empty((max(Tg - 1, 1), S, G), np.int8)  # winning k (Ku <= 127, see the caller)
+    back = np.empty((max(Tg - 1, 1), S, G), np.int8)  # [t - 1, j, g]: the winning k of delta_t(j, g)
+    run = np.empty(G)  # a state with more than two predecessors: the best score so far per lane ...
+    arg = np.empty(G)  # ... and its offset k (float64: selects of one width vectorise)
     fbest = np.full(G, neg)
     farg = np.full(G, -1, np.int64)
     order = np.argsort(lengths[b0 : b0 + G], kind="mergesort")  # lanes by length
@@ -444,62 +452,65 @@ def _viterbi_group(em, lengths, b0, G, init, final, ilo, inn, wf, paths, best, s
             bad_inf |= v == np.inf
         nan[g] = bad_nan
         inf[g] = bad_inf
-    # frames past a lane's end are computed on whatever the padding holds and never read back
-    for t0 in range(0, Tg, _EM_BLOCK):
-        t1 = min(t0 + _EM_BLOCK, Tg)
-        for g in range(G):  # the block's emissions, transposed once (the recursion then reads them contiguously)
-            e = em[b0 + g]
-            for t in range(t0, t1):
-                for j in range(S):
-                    ebuf[t - t0, j, g] = np.float64(e[t, j])
-        for t in range(t0, t1):
-            q = t & 1
-            if t == 0:
+    # the group's emissions, lane g = sequence b0 + g: indexed from 0, the lane index is known non-negative
+    # (em[b0 + g] would need a wraparound select per load, which stops the vectoriser)
+    eg = em[b0 : b0 + G]
+    for j in range(S):
+        for g in range(G):
+            delta[0, j, g] = init[(b0 + g) * si, j] + np.float64(eg[g, 0, j])
+    # frames past a lane's end are computed on whatever the padding holds and never read back; frame 0 (set
+    # above) only has its lanes of length 1 closed
+    for t in range(Tg):
+        q = t & 1
+        p = 1 - q
+        for j in range(S if t > 0 else 0):
+            lo = ulo[j]
+            n = uhi[j] - lo + 1
+            if n == 2:
                 for g in range(G):
-                    bi = (b0 + g) * si
-                    for j in range(S):
-                        delta[0, j, g] = init[bi, j] + ebuf[0, j, g]
-            else:
-                p = 1 - q
-                for j in range(S):
-                    lo = ulo[j]
-                    n = uhi[j] - lo + 1
-                    if n == 2:  # the left-to-right case: stay or come from the state before, branch free
-                        for g in range(G):
-                            c0 = delta[p, lo, g] + w[j, 0, g]
-                            c1 = delta[p, lo + 1, g] + w[j, 1, g]
-                            up = c1 > c0
-                            delta[q, j, g] = (c1 if up else c0) + ebuf[t - t0, j, g]
-                            back[t - 1, j, g] = 1 if up else 0
-                    else:
-                        for g in range(G):
-                            delta[q, j, g] = neg
-                            back[t - 1, j, g] = 0
-                        for k in range(n):
-                            kk = np.int8(k)
-                            for g in range(G):
-                                c = delta[p, lo + k, g] + w[j, k, g]
-                                better = c > delta[q, j, g]
-                                delta[q, j, g] = c if better else delta[q, j, g]
-                                back[t - 1, j, g] = kk if better else back[t - 1, j, g]
-                        for g in range(G):
-                            delta[q, j, g] += ebuf[t - t0, j, g]
-            while done < G and lengths[b0 + order[done]] == t + 1:  # lanes whose last frame this is
-                g = order[done]
-                done += 1
-                bf = (b0 + g) * sf
-                for j in range(S):
-                    c = delta[q, j, g] + final[bf, j]
-                    if c > fbest[g]:
-                        fbest[g] = c
-                        farg[g] = j
+                    c0 = delta[p, lo, g] + w[j, 0, g]
+                    c1 = delta[p, lo + 1, g] + w[j, 1, g]
+                    up = c1 > c0
+                    delta[q, j, g] = (c1 if up else c0) + np.float64(eg[g, t, j])
+                    back[t - 1, j, g] = up
+            elif n == 1:
+                for g in range(G):
+                    delta[q, j, g] = delta[p, lo, g] + w[j, 0, g] + np.float64(eg[g, t, j])
+                    back[t - 1, j, g] = 0
+            elif n == 0:  # no predecessor in any lane
+                for g in range(G):
+                    delta[q, j, g] = neg + np.float64(eg[g, t, j])
+                    back[t - 1, j, g] = 0
+            else:  # the running max over k in rows of their own (vectorised over lanes, like the cases above)
+                for g in range(G):
+                    run[g] = delta[p, lo, g] + w[j, 0, g]
+                    arg[g] = 0.0
+                for k in range(1, n):
+                    kf = np.float64(k)
+                    for g in range(G):
+                        c = delta[p, lo + k, g] + w[j, k, g]
+                        better = c > run[g]
+                        run[g] = c if better else run[g]
+                        arg[g] = kf if better else arg[g]
+                for g in range(G):
+                    delta[q, j, g] = run[g] + np.float64(eg[g, t, j])
+                    back[t - 1, j, g] = np.int8(arg[g])
+        while done < G and lengths[b0 + order[done]] == t + 1:  # lanes whose last frame this is
+            g = order[done]
+            done += 1
+            bf = (b0 + g) * sf
+            for j in range(S):
+                c = delta[q, j, g] + final[bf, j]
+                if c > fbest[g]:
+                    fbest[g] = c
+                    farg[g] = j
     # backtrack, all lanes together (independent chains of dependent loads overlap)
-    arg = np.empty(G, np.int64)
+    state = np.empty(G, np.int64)
     for g in range(G):
         b = b0 + g
         status[b] = 1 if nan[g] else (2 if inf[g] else 0)
         best[b] = fbest[g]
-        arg[g] = farg[g]
+        state[g] = farg[g]
         for t in range(lengths[b], T):
             paths[b, t] = -1
         if farg[g] < 0:
@@ -508,12 +519,12 @@ def _viterbi_group(em, lengths, b0, G, init, final, ilo, inn, wf, paths, best, s
     for t in range(Tg - 1, -1, -1):
         for g in range(G):
             b = b0 + g
-            a = arg[g]
+            a = state[g]
             if a < 0 or t >= lengths[b]:
                 continue
             paths[b, t] = a
             if t > 0:
-                arg[g] = ulo[a] + back[t - 1, a, g]
+                state[g] = ulo[a] + back[t - 1, a, g]
 
 
 @njit(cache=True)
@@ -535,7 +546,8 @@ def _union_width(ilo, inn, b0, G):
 
 
 def viterbi_batch(em, lengths, init, final, ilo, inn, wf, lanes, paths, best, status):
-    """Every sequence of ``em (B, T, S)``: ``paths (B, T)`` int64, ``best (B,)``, ``status (B,)`` (zero on entry).
+    """Every sequence of ``em (B, T, S)``: ``paths (B, T)`` int64, ``best (B,)`` (float64, or float32: the float64
+    scores rounded), ``status (B,)`` (zero on entry).
 
     ``lanes > 1``: groups of ``lanes`` sequences decoded side by side (:func:`_viterbi_group`, int8
     backpointers: every state must have at most 127 predecessors), one group per thread; ``lanes = 1``: one

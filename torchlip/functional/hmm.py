@@ -37,6 +37,7 @@ posteriors the kernel computed (the same gradients as the tensor path, up to rou
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 from typing import NamedTuple, Optional, Sequence, Union
 
@@ -451,38 +452,73 @@ def _as_np64(x: Tensor, batched_dims: int):
     return a.reshape(1, *a.shape) if a.ndim < batched_dims else a
 
 
-_STRUCTURE_CACHE: dict = {}
-_STRUCTURE_CACHE_SIZE = 32
-_STRUCTURE_CACHE_ELEMENTS = 1 << 12  # larger transition arrays are analysed on every call
+_MODEL_CACHE: dict = {}
+_MODEL_CACHE_SIZE = 32
+_MODEL_CACHE_ELEMENTS = 1 << 12  # larger models (all their arrays together) are converted and analysed every call
 
 
-def _transition_structure(A_np, banded: bool):
-    """:func:`_hmm_kernel.transition_structure`, remembered for small transition arrays (keyed by their
-    values: a model decoded batch after batch is analysed once). The arrays returned are shared: read only."""
+def _viterbi_model(initial: Tensor, final: Optional[Tensor], A: Tensor, banded: bool, S: int) -> tuple:
+    """The model arrays the Viterbi kernel reads: float64 ``init (Bi, S)``, ``final (Bf, S)`` (zeros ``(1, S)``
+    for a free end) and the predecessor structure ``(ilo, inn, wf)`` of ``A`` (see
+    ``_hmm_kernel.transition_structure``, which skips, and does not check, the banded entries leaving the chain).
+
+    ``initial``, ``final`` and ``A`` are tensors of one dtype with valid shapes. Raises for NaN / +inf. A small
+    float32 / float64 model is remembered by value (a model decoded batch after batch is converted, checked
+    and analysed once): the arrays returned are shared, read only."""
+    import numpy as np
+
     from torchlip.functional import _hmm_kernel
 
-    if A_np.size > _STRUCTURE_CACHE_ELEMENTS:
-        return _hmm_kernel.transition_structure(A_np, banded)
-    key = (A_np.shape, banded, A_np.tobytes())
-    hit = _STRUCTURE_CACHE.get(key)
-    if hit is None:
-        hit = _hmm_kernel.transition_structure(A_np, banded)
-        if len(_STRUCTURE_CACHE) >= _STRUCTURE_CACHE_SIZE:
-            _STRUCTURE_CACHE.pop(next(iter(_STRUCTURE_CACHE)))
-        _STRUCTURE_CACHE[key] = hit
-    return hit
+    key = None
+    size = A.numel() + initial.numel() + (0 if final is None else final.numel())
+    if size <= _MODEL_CACHE_ELEMENTS and A.dtype in (torch.float32, torch.float64):
+        key = (A.dtype, banded, A.shape, initial.shape, None if final is None else final.shape,
+               A.detach().numpy().tobytes(), initial.detach().numpy().tobytes(),
+               None if final is None else final.detach().numpy().tobytes())
+        hit = _MODEL_CACHE.get(key)
+        if hit is not None:
+            return hit
+    # copies (_as_np64 may return a view of the caller's tensor, which may change after it is remembered)
+    init_np = _np_values_checked("log_initial", _as_np64(initial, 2).copy())
+    final_np = np.zeros((1, S)) if final is None else _np_values_checked("log_final", _as_np64(final, 2).copy())
+    ilo, inn, wf, bad = _hmm_kernel.transition_structure(_as_np64(A, 3), banded)
+    if bad:
+        _raise_bad("log_transitions", bad)
+    arrays = (init_np, final_np, ilo, inn, wf)
+    if key is not None:
+        if len(_MODEL_CACHE) >= _MODEL_CACHE_SIZE:
+            _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
+        _MODEL_CACHE[key] = arrays
+    return arrays
 
 
-def _viterbi_inputs(log_emissions, log_transitions, log_initial, lengths, log_final, banded) -> _KernelInputs:
-    """:func:`_kernel_inputs` for :func:`viterbi` (the same checks and arrays), with fewer tensor operations
-    per call: no casts or copies of inputs that are float64 and contiguous already, and the predecessor
-    structure of a small transition array remembered between calls."""
+@functools.lru_cache(maxsize=16)
+def _full_lengths(B: int, T: int):
+    """``(B,)`` int64 array of ``T`` (shared, read only): the lengths when none are given."""
     import numpy as np
+
+    return np.full(B, T, dtype=np.int64)
+
+
+def _compiled_viterbi(log_emissions, log_transitions, log_initial, lengths, log_final, banded) -> "Viterbi":
+    """The CPU path of :func:`viterbi`: the checks of :func:`_kernel_inputs` (the kernel checks the emissions it
+    reads, frames ``t < L``, for NaN / +inf), then the same recursion, compiled (see ``_hmm_kernel``).
+
+    Few tensor operations per call: inputs already in the emissions' dtype with valid shapes are not converted,
+    and a small model's arrays are remembered between calls (:func:`_viterbi_model`)."""
+    import numpy as np
+
+    from torchlip.functional import _hmm_kernel
 
     _check_emissions(log_emissions)
     B, T, S = log_emissions.shape
     dtype, device = log_emissions.dtype, log_emissions.device
-    lengths_np = np.full(B, T, dtype=np.int64) if lengths is None else check_lengths(lengths, B, T, device).numpy()
+    if lengths is None:
+        lengths_np = _full_lengths(B, T)
+        frames = B * T
+    else:
+        lengths_np = check_lengths(lengths, B, T, device).numpy()
+        frames = int(lengths_np.sum())
     ready = lambda x: isinstance(x, Tensor) and x.dtype == dtype and x.device == device  # noqa: E731
     # tensors already in the emissions' dtype and device with valid shapes need no conversion; anything else
     # goes through the checks (and messages) of _check_vector / _check_transitions
@@ -498,33 +534,13 @@ def _viterbi_inputs(log_emissions, log_transitions, log_initial, lengths, log_fi
     if not (ready(A) and A.dim() in (2, 3) and A.shape[-2] == S and (A.dim() == 2 or A.shape[0] == B)
             and (A.shape[-1] >= 1 if banded else A.shape[-1] == S)):
         A = _check_transitions(log_transitions, B, S, dtype, device, banded, finite=False)
-    init_np = _np_values_checked("log_initial", _as_np64(initial, 2))
-    final_np = np.zeros((1, S)) if final is None else _np_values_checked("log_final", _as_np64(final, 2))
-    A_np = _as_np64(A, 3)
-    # the kernels read the transitions through this structure only; it skips (and does not check) the banded
-    # entries leaving the chain, i + k >= S
-    ilo, inn, wf, bad = _transition_structure(A_np, banded)
-    if bad:
-        _raise_bad("log_transitions", bad)
-    return _KernelInputs(log_emissions, lengths_np, initial, final, A, banded, (init_np, final_np, A_np, ilo, inn, wf))
-
-
-def _compiled_viterbi(inp: _KernelInputs, frames: Optional[int] = None) -> "Viterbi":
-    """The CPU path of :func:`viterbi`: the same recursion, compiled (see ``_hmm_kernel``); ``frames``: the
-    total of ``inp.lengths`` when the caller knows it."""
-    import numpy as np
-
-    from torchlip.functional import _hmm_kernel
-
-    B, T, S = inp.emissions.shape
-    dtype = inp.emissions.dtype
-    em = inp.emissions.detach()
-    em = (em if em.dtype in (torch.float32, torch.float64) else em.to(torch.float64)).contiguous().numpy()
-    init, final, A, ilo, inn, wf = inp.arrays
+    init, final_np, ilo, inn, wf = _viterbi_model(initial, final, A, banded, S)
+    em = log_emissions.detach()
+    em = (em if dtype in (torch.float32, torch.float64) else em.to(torch.float64)).contiguous().numpy()
     paths = np.empty((B, T), dtype=np.int64)
-    best = np.empty(B)
+    best = np.empty(B, dtype=em.dtype)  # the kernel's float64 scores, rounded to the emissions' dtype
     status = np.zeros(B, dtype=np.int64)
-    work = (int(inp.lengths.sum()) if frames is None else frames) * wf.shape[-1] * S
+    work = frames * wf.shape[-1] * S
     # lanes: sequences decoded side by side (vectorised over the batch); their backpointers (T S lanes int8)
     # are kept within ~32 MB. The lane kernel stores the winning offset in int8: up to 127 predecessors.
     threads = _kernel_threads("viterbi", B, work)
@@ -533,11 +549,11 @@ def _compiled_viterbi(inp: _KernelInputs, frames: Optional[int] = None) -> "Vite
     else:
         lanes = min(_VITERBI_LANES, -(-B // threads), max(1, (1 << 25) // max(1, T * S)))
     threads = _kernel_threads("viterbi", -(-B // lanes), work)
-    if _hmm_kernel.viterbi_batch(em, inp.lengths, init, final, ilo, inn, wf, lanes, paths, best, status,
+    if _hmm_kernel.viterbi_batch(em, lengths_np, init, final_np, ilo, inn, wf, lanes, paths, best, status,
                                  threads=threads):
         _raise_status(status)
     best = torch.from_numpy(best)
-    return Viterbi(best if dtype == torch.float64 else best.to(dtype), torch.from_numpy(paths))
+    return Viterbi(best if best.dtype == dtype else best.to(dtype), torch.from_numpy(paths))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -975,8 +991,7 @@ def viterbi(
     ``"tensor"``; both give the same paths.
     """
     if _engine(engine, log_emissions):
-        inp = _viterbi_inputs(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
-        return _compiled_viterbi(inp, None if lengths is not None else inp.lengths.shape[0] * log_emissions.shape[1])
+        return _compiled_viterbi(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
     chain = _prepare(log_emissions, log_transitions, log_initial, lengths, log_final, banded)
     T, B, S = chain.emissions.shape
     W, pad = _forward_weights(chain)
