@@ -59,6 +59,30 @@ def test_log_densities_match_torch_distributions(known):
     torch.testing.assert_close(got, ref, atol=1e-10, rtol=1e-10)
 
 
+def test_m_step_and_densities_against_per_component_formulas():
+    """The blocked second-moment forms (all components in one product, about a reference point) against the
+    textbook per-component sums, on data far from the origin (a 1000-unit offset and a 1e-3 spread must not
+    cancel) and across more frames than one block."""
+    g = torch.Generator().manual_seed(3)
+    N, F, M = 9000, 5, 4
+    x = 1000.0 + torch.randn(N, F, generator=g, dtype=F64) * torch.tensor([1.0, 0.5, 2.0, 1e-3, 1.0], dtype=F64)
+    resp = torch.softmax(torch.randn(N, M, generator=g, dtype=F64), -1)
+    fw = torch.rand(N, generator=g, dtype=F64)
+    got = JF.gmm_m_step(x, resp, 1e-6, frame_weights=fw)
+    r = resp * fw[:, None]
+    for m in range(M):
+        nk = r[:, m].sum()
+        mu = (r[:, m, None] * x).sum(0) / nk
+        d = x - mu
+        cov = (r[:, m, None] * d).T @ d / nk + 1e-6 * torch.eye(F, dtype=F64)
+        torch.testing.assert_close(got.means[m], mu, atol=1e-9, rtol=1e-12)
+        torch.testing.assert_close(got.covariances[m], cov, atol=1e-12, rtol=1e-7)
+    ll = JF.gaussian_log_densities(x[:3000], got.means, JF.precision_cholesky(got.covariances))
+    ref = torch.stack([torch.distributions.MultivariateNormal(got.means[m], got.covariances[m]).log_prob(x[:3000])
+                       for m in range(M)], 1)
+    torch.testing.assert_close(ll, ref, atol=1e-7, rtol=1e-9)
+
+
 def test_em_log_likelihood_is_non_decreasing(known):
     x = known[3]
     for floor in (1e-12, 1e-3):

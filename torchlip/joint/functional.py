@@ -147,19 +147,52 @@ def precision_cholesky(covariances: Tensor) -> Tensor:
     return torch.linalg.solve_triangular(L, eye, upper=False).transpose(-1, -2)
 
 
+_CHUNK = 4096  # frames per block of the second-moment products (bounds the (chunk, F(F+1)/2) temporary)
+
+
+def _second_moments(x: Tensor, out: Optional[Tensor] = None) -> Tensor:
+    """``(n, F) → (F(F+1)/2, n)``: the products ``x_i x_j``, ``i ≤ j`` in :func:`torch.triu_indices` order,
+    of every row, frames along the columns (one strided multiply per ``i``; ``out`` reuses a buffer)."""
+    n, F = x.shape
+    xt = x.T.contiguous()
+    if out is None or out.shape != (F * (F + 1) // 2, n):
+        out = torch.empty(F * (F + 1) // 2, n, dtype=x.dtype, device=x.device)
+    o = 0
+    for i in range(F):
+        torch.mul(xt[i: i + 1], xt[i:], out=out[o: o + F - i])
+        o += F - i
+    return out
+
+
 def gaussian_log_densities(x: Tensor, means: Tensor, prec_chol: Tensor) -> Tensor:
-    """``log N(x_n; μ_m, Σ_m)`` for every frame and component: ``x (N, F)``, ``means (M, F)``,
+    r"""``log N(x_n; μ_m, Σ_m)`` for every frame and component: ``x (N, F)``, ``means (M, F)``,
     ``prec_chol (M, F, F)`` (:func:`precision_cholesky`) → ``(N, M)``.
 
-    ``-½ ‖x U_m - μ_m U_m‖² + Σ_i log U_m,ii - ½ F log 2π``: one ``(N, F) @ (F, F)`` product per component."""
+    With ``Λ_m = U_m U_mᵀ = Σ_m⁻¹`` and every vector taken relative to the mean of the means ``c`` (so that
+    the expansion does not cancel large offsets),
+
+    .. math:: (x - μ)ᵀ Λ (x - μ) = \sum_{i \le j} (2 - δ_{ij}) Λ_{ij} x_i x_j - 2 (Λ μ)ᵀ x + μᵀ Λ μ,
+
+    i.e. one ``(N, F(F+1)/2) @ (F(F+1)/2, M)`` product for all components at once (blocks of frames), plus
+    ``Σ_i log U_m,ii - ½ F log 2π``."""
     x = x.to(_F64)
     N, F = x.shape
-    M = means.shape[0]
-    out = torch.empty(N, M, dtype=_F64, device=x.device)
-    log_det = torch.log(torch.diagonal(prec_chol, dim1=-2, dim2=-1)).sum(-1)  # (M,) = ½ log det Σ⁻¹
-    for m in range(M):
-        y = x @ prec_chol[m] - means[m] @ prec_chol[m]
-        out[:, m] = -0.5 * (y * y).sum(-1) + log_det[m]
+    U = prec_chol.to(_F64)
+    c = means.to(_F64).mean(0)
+    mc = means.to(_F64) - c
+    lam = U @ U.transpose(-1, -2)  # (M, F, F)
+    iu = torch.triu_indices(F, F, device=x.device)
+    w = lam[:, iu[0], iu[1]] * torch.where(iu[0] == iu[1], 1.0, 2.0).to(_F64)  # (M, F(F+1)/2)
+    b = torch.einsum("mij,mj->mi", lam, mc)  # Λ μ
+    k = (mc * b).sum(-1)  # μᵀ Λ μ
+    log_det = torch.log(torch.diagonal(U, dim1=-2, dim2=-1)).sum(-1)  # (M,) = ½ log det Σ⁻¹
+    out = torch.empty(N, means.shape[0], dtype=_F64, device=x.device)
+    buf = None
+    for i in range(0, N, _CHUNK):
+        xc = x[i: i + _CHUNK] - c
+        buf = _second_moments(xc, buf)
+        quad = w @ buf - 2.0 * (b @ xc.T) + k[:, None]  # (M, n)
+        out[i: i + _CHUNK] = (-0.5 * quad + log_det[:, None]).T
     return out - 0.5 * F * math.log(2.0 * math.pi)
 
 
@@ -173,8 +206,12 @@ def gmm_e_step(x: Tensor, gmm: GMM, prec_chol: Optional[Tensor] = None) -> tuple
 
 
 def gmm_m_step(x: Tensor, resp: Tensor, floor: float, frame_weights: Optional[Tensor] = None) -> GMM:
-    """M-step: ``N_m = Σ_n γ_nm``, ``w_m = N_m / N``, ``μ_m = Σ_n γ_nm x_n / N_m``,
+    r"""M-step: ``N_m = Σ_n γ_nm``, ``w_m = N_m / N``, ``μ_m = Σ_n γ_nm x_n / N_m``,
     ``Σ_m = Σ_n γ_nm (x_n - μ_m)(x_n - μ_m)ᵀ / N_m + floor · I`` (scikit-learn's ``reg_covar``).
+
+    The scatter is accumulated as second moments about the data mean ``c`` for all components at once,
+    ``S_m = Σ_n γ_nm (x_n - c)(x_n - c)ᵀ`` (one ``(M, N) @ (N, F(F+1)/2)`` product per block of frames), and
+    ``Σ_m = S_m / N_m - (μ_m - c)(μ_m - c)ᵀ + floor · I``.
 
     ``x (N, F)``, ``resp (N, M)`` responsibilities (not logs); ``frame_weights (N,)`` optional. A component with
     no occupancy keeps a zero mean and a ``floor · I`` covariance (and weight ~0)."""
@@ -183,16 +220,25 @@ def gmm_m_step(x: Tensor, resp: Tensor, floor: float, frame_weights: Optional[Te
     if frame_weights is not None:
         r = r * frame_weights.to(_F64)[:, None]
     N, F = x.shape
-    nk = r.sum(0) + 10 * torch.finfo(_F64).eps  # (M,)
-    means = (r.T @ x) / nk[:, None]
     M = r.shape[1]
-    cov = torch.empty(M, F, F, dtype=_F64, device=x.device)
-    eye = torch.eye(F, dtype=_F64, device=x.device)
-    for m in range(M):
-        d = x - means[m]
-        cov[m] = (r[:, m, None] * d).T @ d / nk[m] + floor * eye
+    nk = r.sum(0) + 10 * torch.finfo(_F64).eps  # (M,)
+    c = x.mean(0)
+    iu = torch.triu_indices(F, F, device=x.device)
+    first = torch.zeros(M, F, dtype=_F64, device=x.device)
+    second = torch.zeros(M, iu[0].shape[0], dtype=_F64, device=x.device)
+    buf = None
+    for i in range(0, N, _CHUNK):
+        xc, rc = x[i: i + _CHUNK] - c, r[i: i + _CHUNK]
+        first += rc.T @ xc
+        buf = _second_moments(xc, buf)
+        second += (buf @ rc).T
+    mc = first / nk[:, None]  # μ_m - c
+    S = torch.zeros(M, F, F, dtype=_F64, device=x.device)
+    S[:, iu[0], iu[1]] = second / nk[:, None]
+    S = S + torch.triu(S, 1).transpose(-1, -2)
+    cov = S - mc[:, :, None] * mc[:, None, :] + floor * torch.eye(F, dtype=_F64, device=x.device)
     cov = 0.5 * (cov + cov.transpose(-1, -2))
-    return GMM(torch.log(nk / nk.sum()), means, cov)
+    return GMM(torch.log(nk / nk.sum()), mc + c, cov)
 
 
 # --------------------------------------------------------------------------------------------------- fitting
