@@ -169,6 +169,13 @@ def test_context_frames_and_interpolation():
     c = JF.context_frames(x, 1)
     torch.testing.assert_close(c[:, 0], torch.tensor([0, 0, 1, 2, 3], dtype=F64))
     torch.testing.assert_close(c[:, 2], torch.tensor([1, 2, 3, 4, 4], dtype=F64))
+    # stride: block j holds frame t + (j - k) * stride, clamped to the ends
+    c2 = JF.context_frames(torch.arange(7, dtype=F64)[:, None], 2, stride=3)
+    T = torch.arange(7)
+    for j in range(5):
+        torch.testing.assert_close(c2[:, j], (T + (j - 2) * 3).clamp(0, 6).to(F64))
+    with pytest.raises(ValueError, match="stride"):
+        JF.context_frames(x, 1, stride=0)
     lf0 = torch.tensor([0.0, 5.0, 0.0, 0.0, 6.5, 0.0])
     v = torch.tensor([False, True, False, False, True, False])
     ref = np.interp(np.arange(6), np.flatnonzero(v.numpy()), lf0.numpy()[v.numpy()])

@@ -23,6 +23,7 @@ REFINE_PARAMETERS = ("means", "variances", "regression")  # torchlip.joint.refin
 class JointConfig:
     # speech input z: standardised statics (mel-cepstra + energy, interpolated log F0, voicing) with context, PCA
     context: int = 5  # +-frames stacked around each frame
+    context_stride: int = 1  # frames between the stacked frames (the window spans +-context * context_stride)
     pca: int = 40  # principal components of the stacked, standardised frames (whitened)
     normalise: str = "none"  # "utterance": each utterance's mean taken out of its cepstra, energy and log F0
     # the mixture on [z; y], y = lips static + delta + delta-delta (standardised)
@@ -56,6 +57,7 @@ class JointConfig:
                 raise ValueError(f"{key} = {getattr(self, key)!r}: {msg}")
 
         need(self.context >= 0, "context", "must be >= 0")
+        need(self.context_stride >= 1, "context_stride", "must be >= 1")
         need(self.pca >= 1, "pca", "must be >= 1")
         need(self.components >= 1, "components", "must be >= 1")
         need(0.0 < self.covariance_floor < 1.0, "covariance_floor", "must be in (0, 1)")

@@ -74,19 +74,22 @@ class Conditional(NamedTuple):
 # --------------------------------------------------------------------------------------------------- inputs
 
 
-def context_frames(x: Tensor, k: int) -> Tensor:
-    """Stack ``±k`` neighbouring frames: ``(..., T, F) → (..., T, (2k + 1) F)``, block ``j`` holding frame
-    ``t + j - k`` (edge frames replicated past the ends)."""
+def context_frames(x: Tensor, k: int, stride: int = 1) -> Tensor:
+    """Stack ``2k + 1`` frames around each frame, ``stride`` frames apart: ``(..., T, F) → (..., T, (2k + 1) F)``,
+    block ``j`` holding frame ``t + (j - k)·stride`` (edge frames replicated past the ends)."""
     if x.dim() < 2:
         raise ValueError(f"x: expected (..., T, F), got shape {tuple(x.shape)}")
     if k < 0:
         raise ValueError(f"k: expected >= 0, got {k}")
+    if stride < 1:
+        raise ValueError(f"stride: expected >= 1, got {stride}")
     T = x.shape[-2]
     if k == 0:
         return x
-    idx = torch.arange(-k, T + k, device=x.device).clamp_(0, T - 1)
+    h = k * stride
+    idx = torch.arange(-h, T + h, device=x.device).clamp_(0, T - 1)
     xp = x.index_select(-2, idx)
-    return torch.cat([xp[..., j: j + T, :] for j in range(2 * k + 1)], dim=-1)
+    return torch.cat([xp[..., j * stride: j * stride + T, :] for j in range(2 * k + 1)], dim=-1)
 
 
 def interpolate_unvoiced(lf0: Tensor, voiced: Tensor) -> Tensor:

@@ -107,9 +107,10 @@ class JointDensityModel(nn.Module):
     # ------------------------------------------------------------------------------------------------ the maths
 
     def project(self, x: Tensor) -> Tensor:
-        """Speech statics ``(T, S)`` → ``z (T, P)``: standardised, ``±context`` frames stacked, PCA (whitened)."""
+        """Speech statics ``(T, S)`` → ``z (T, P)``: standardised, ``±context`` frames ``context_stride`` apart
+        stacked, PCA (whitened)."""
         xs = (x.to(_F64) - self.in_mean) / self.in_std
-        return JF.apply_pca(JF.context_frames(xs, self.config.context), self.pca_mean, self.pca_components,
+        return JF.apply_pca(JF.context_frames(xs, self.config.context, self.config.context_stride), self.pca_mean, self.pca_components,
                             self.pca_scale)
 
     def speech_log_densities(self, z: Tensor) -> Tensor:

@@ -126,7 +126,7 @@ def train_joint(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None
         model = JointDensityModel(D, jc, fit[0]["x"].shape[1], windows)
         X = torch.cat([it["x"] for it in fit])
         in_mean, in_std = _moments(X)
-        ctx = [JF.context_frames((it["x"] - in_mean) / in_std, jc.context) for it in fit]
+        ctx = [JF.context_frames((it["x"] - in_mean) / in_std, jc.context, jc.context_stride) for it in fit]
         Cx = torch.cat(ctx)
         if jc.pca > Cx.shape[1]:
             raise ValueError(f"{cfg.source}: [joint] pca = {jc.pca}: the stacked speech frames have only "
@@ -142,7 +142,7 @@ def train_joint(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None
             raise ValueError(f"{cfg.source}: {J.shape[0]} training frames with valid lip motion; a "
                              f"{jc.components}-component mixture of {J.shape[1]} dimensions needs at least {need}")
         log(f"joint: {len(fit)} utterances, {J.shape[0]} training frames of {sum(z.shape[0] for z in zs)}; "
-            f"z = PCA-{jc.pca} of +-{jc.context} frames x {X.shape[1]} statics, y = {K} x {motion}")
+            f"z = PCA-{jc.pca} of +-{jc.context} frames (stride {jc.context_stride}) x {X.shape[1]} statics, y = {K} x {motion}")
         em = JF.fit_gmm(J, jc.components, floor=jc.covariance_floor, iterations=jc.iterations,
                         tolerance=jc.tolerance, seed=jc.seed, kmeans_iterations=jc.kmeans_iterations)
         gmm = em.gmm
