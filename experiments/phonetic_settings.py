@@ -21,9 +21,11 @@ The speaker reads Mandarin, so this measures the timing of lip closings and open
 real speech of an unknown speaker, which is what the English default relies on; it is not an English phone
 error rate (``experiments/english_recognition.py`` reports that).
 
-Measured (60 utterances, 199 s, the default model): pocketsphinx's own phone-LM weight 6.5: closing F1 13.0
+Measured (60 utterances, 199 s, the default model, every frame scored as pocketsphinx does by default): pocketsphinx's own phone-LM weight 6.5: closing F1 13.0
 (recall 9.0, precision 23.0); 2.0: 15.4; **0.8 (Rhubarb's phonetic setting, torchlip's default): 18.8**
 (14.5 / 26.8; Rhubarb's wider beams change nothing); 10: 10.8; a uniform phone loop: 17.9 (14.5 / 23.4).
+Scoring every second frame (pocketsphinx's ``-ds 2``, now the default, ``PHONE_FRAME_STEP``): F1 **22.1**
+(17.3 / 30.8) at recognition RTF 0.035 against 0.049 in the same run; ``topn`` 2: 19.1 (RTF 0.045); both: 16.6.
 The opening's r is near 0 for every setting on this speaker (Mandarin, emotional speech).
 """
 
@@ -40,7 +42,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 # name -> PocketSphinxRecognizer keyword arguments ("default": torchlip's, phone-LM weight 0.8; "lw6.5":
 # pocketsphinx's own)
 SETTINGS = {
-    "default": {},
+    "default": {},  # PHONE_LM_WEIGHT 0.8, PHONE_FRAME_STEP 2
+    "ds1": {"ds": 1},  # every frame scored (the weight-0.8 figures above were measured so)
     "lw6.5": {"lw": 6.5},
     "rhubarb": {"allphone_ci": True, "lw": 0.8, "beam": 1e-20, "pbeam": 1e-20},
     "lw2": {"lw": 2.0},
@@ -48,6 +51,8 @@ SETTINGS = {
     "no-lm": {"phone_lm": False},
     "rhubarb-cd": {"allphone_ci": False, "lw": 0.8, "beam": 1e-20, "pbeam": 1e-20},
     "rhubarb-topn2": {"allphone_ci": True, "lw": 0.8, "beam": 1e-20, "pbeam": 1e-20, "topn": 2},
+    "topn2": {"topn": 2},
+    "ds2-topn2": {"ds": 2, "topn": 2},  # = default + topn 2
 }
 
 

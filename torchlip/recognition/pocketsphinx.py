@@ -34,7 +34,7 @@ import torch
 from torchlip.corpus.labels import Segment
 from torchlip.recognition.base import RecognizerError, Speech
 
-__all__ = ["PHONE_LM_WEIGHT", "POCKETSPHINX_DEFAULTS", "PocketSphinxRecognizer", "RHUBARB_PHONETIC",
+__all__ = ["PHONE_FRAME_STEP", "PHONE_LM_WEIGHT", "POCKETSPHINX_DEFAULTS", "PocketSphinxRecognizer", "RHUBARB_PHONETIC",
            "load_pocketsphinx", "words_of"]
 
 INSTALL_HINT = "pip install 'torchlip[english]' (or pip install 'pocketsphinx>=5')"
@@ -47,8 +47,11 @@ FRAME_RATE = 100.0  # pocketsphinx's -frate
 RHUBARB_PHONETIC = {"allphone_ci": True, "lw": 0.8, "beam": 1e-20, "pbeam": 1e-20}
 # The phone bigram's weight in phone recognition (pocketsphinx's -lw; its own default 6.5 is tuned for words).
 PHONE_LM_WEIGHT = 0.8
+# Phone recognition scores every second frame (pocketsphinx's -ds 2): on real lip closings it found more of them
+# (closing F1 22.1 against 18.8, experiments/phonetic_settings.py) at 0.7x the recognition time.
+PHONE_FRAME_STEP = 2
 # pocketsphinx's own phone-recognition settings, for comparison: PocketSphinxRecognizer(**POCKETSPHINX_DEFAULTS)
-POCKETSPHINX_DEFAULTS = {"lw": 6.5}
+POCKETSPHINX_DEFAULTS = {"lw": 6.5, "ds": 1}
 
 
 def load_pocketsphinx():
@@ -114,7 +117,7 @@ class PocketSphinxRecognizer:
         """The pocketsphinx ``Decoder`` of phone recognition (built on first use: loading the model takes
         about half a second)."""
         if "phones" not in self._decoders:
-            d = self._new_decoder({"lw": PHONE_LM_WEIGHT})
+            d = self._new_decoder({"lw": PHONE_LM_WEIGHT, "ds": PHONE_FRAME_STEP})
             ps = load_pocketsphinx()
             d.add_allphone_file("phones", ps.get_model_path("en-us/en-us-phone.lm.bin") if self.phone_lm else None)
             d.activate_search("phones")
