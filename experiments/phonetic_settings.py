@@ -26,6 +26,7 @@ Measured (60 utterances, 199 s, the default model, every frame scored as pockets
 (14.5 / 26.8; Rhubarb's wider beams change nothing); 10: 10.8; a uniform phone loop: 17.9 (14.5 / 23.4).
 Scoring every second frame (pocketsphinx's ``-ds 2``, now the default, ``PHONE_FRAME_STEP``): F1 **22.1**
 (17.3 / 30.8) at recognition RTF 0.035 against 0.049 in the same run; ``topn`` 2: 19.1 (RTF 0.045); both: 16.6.
+With ``-ds 2``, a stronger insertion penalty loses: ``wip`` 0.1 18.8, 0.01 20.1; ``pip`` changes nothing.
 The opening's r is near 0 for every setting on this speaker (Mandarin, emotional speech).
 """
 
@@ -53,6 +54,10 @@ SETTINGS = {
     "rhubarb-topn2": {"allphone_ci": True, "lw": 0.8, "beam": 1e-20, "pbeam": 1e-20, "topn": 2},
     "topn2": {"topn": 2},
     "ds2-topn2": {"ds": 2, "topn": 2},  # = default + topn 2
+    "wip0.1": {"wip": 0.1},  # word/phone insertion penalties (pocketsphinx's defaults: wip 0.65, pip 1.0)
+    "wip0.01": {"wip": 0.01},
+    "pip0.1": {"pip": 0.1},
+    "pip0.01": {"pip": 0.01},
 }
 
 
