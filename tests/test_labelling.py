@@ -44,6 +44,30 @@ def test_labels_are_recognised_once_and_cached(tmp_path):
         recognised_labels(utt, "nonsense", tmp_path)
 
 
+def test_cache_is_keyed_by_the_settings_recognition_runs_with(tmp_path, monkeypatch):
+    """A changed default of this version (phone-LM weight, frame step) must not return labels cached under the
+    old one."""
+    from torchlip.recognition import pocketsphinx as P
+
+    class Counting(P.PocketSphinxRecognizer):
+        calls = 0
+
+        def recognise(self, speech):
+            Counting.calls += 1
+            return [Segment(0.0, speech.duration, "AA")]
+
+    rec = Counting()
+    assert rec.phone_options == {"lw": P.PHONE_LM_WEIGHT, "ds": P.PHONE_FRAME_STEP, "phone_lm": True}
+    assert Counting(lw=6.5, ds=1).phone_options["lw"] == 6.5
+    utt = open_corpus("demo")[0]
+    recognised_labels(utt, "pocketsphinx", tmp_path, recognizer=rec)
+    recognised_labels(utt, "pocketsphinx", tmp_path, recognizer=rec)
+    assert Counting.calls == 1
+    monkeypatch.setattr(P, "PHONE_FRAME_STEP", 1)
+    recognised_labels(utt, "pocketsphinx", tmp_path, recognizer=rec)
+    assert Counting.calls == 2 and len(list((tmp_path / "labels-pocketsphinx").glob("*.json"))) == 2
+
+
 def test_config_checks():
     cfg = load_config("configs/stem-e2va-phones.toml")
     assert cfg.units.labels == "pocketsphinx" and cfg.units.inventory == "phone"

@@ -41,8 +41,10 @@ def recognised_labels(utt, labeller: str, cache_dir: Optional[os.PathLike] = Non
     from torchlip.recognition.base import Speech
 
     rec = recognizer if recognizer is not None else _recognizer(labeller)
-    settings = json.dumps({"labeller": labeller, "options": getattr(rec, "decoder_options", {}),
-                           "phone_lm": getattr(rec, "phone_lm", None)}, sort_keys=True, default=str)
+    options = getattr(rec, "phone_options", None)
+    if options is None:
+        options = {**getattr(rec, "decoder_options", {}), "phone_lm": getattr(rec, "phone_lm", None)}
+    settings = json.dumps({"labeller": labeller, "options": options}, sort_keys=True, default=str)
     path = None
     if cache_dir is not None:
         key = hashlib.sha256((utt.digest() + settings).encode()).hexdigest()[:32]

@@ -85,7 +85,8 @@ class PocketSphinxRecognizer:
     that the CMU dictionary lacks; ``phone_lm``: use pocketsphinx's phone bigram in phone recognition
     (``False``: a uniform phone loop); ``**decoder_options``: pocketsphinx ``Config`` settings, e.g.
     :data:`RHUBARB_PHONETIC`, :data:`POCKETSPHINX_DEFAULTS`, or ``topn=2`` to trade accuracy for speed;
-    phone recognition takes ``lw`` = :data:`PHONE_LM_WEIGHT` unless they set it.
+    phone recognition takes ``lw`` = :data:`PHONE_LM_WEIGHT` and ``ds`` = :data:`PHONE_FRAME_STEP` unless they
+    set them (:attr:`phone_options`).
     """
 
     name = "pocketsphinx"
@@ -97,6 +98,13 @@ class PocketSphinxRecognizer:
         self.decoder_options = dict(decoder_options)
         self._decoders = {}
         self._initial_cmn = {}
+
+    @property
+    def phone_options(self) -> dict:
+        """The pocketsphinx settings phone recognition runs with: the defaults of this version
+        (:data:`PHONE_LM_WEIGHT`, :data:`PHONE_FRAME_STEP`) under the ``decoder_options`` given, and whether the
+        phone bigram is used (what a cache of recognised labels must be keyed by)."""
+        return {"lw": PHONE_LM_WEIGHT, "ds": PHONE_FRAME_STEP, **self.decoder_options, "phone_lm": self.phone_lm}
 
     # -- the decoders -----------------------------------------------------------------------------------------
 
