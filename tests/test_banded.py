@@ -64,3 +64,19 @@ def test_bad_arguments():
         BandedSPD(torch.ones(3, 4))
     with pytest.raises(ValueError, match="engine"):
         BandedSPD(torch.ones(1, 1, 4, 1), engine="magic")
+
+
+@pytest.mark.parametrize("lanes", [1, 6])  # the few-lane and the lane-vector branches of the factor
+def test_relative_pivot_keeps_a_nan_once_seen(lanes):
+    """A NaN pivot must stay in the running minimum even when finite rows follow it: a diagonal system (no
+    coupling, so the NaN does not spread to later rows) with a NaN at t = 2 of lane 0."""
+    from torchlip.functional.banded import BandedSPD
+
+    band = torch.ones(1, 1, 6, lanes, dtype=torch.float64)
+    band[0, 0, 2, 0] = float("nan")
+    rel = BandedSPD(band, engine="sweep").relative_pivot
+    assert torch.isnan(rel[0, 0])
+    assert bool((rel[0, 1:] == 1.0).all())
+    band2 = torch.ones(1, 2, 6, lanes, dtype=torch.float64) * torch.tensor([2.0, 0.0], dtype=torch.float64).view(1, 2, 1, 1)
+    band2[0, 0, 5, 0] = float("nan")  # the last row of a tridiagonal system
+    assert torch.isnan(BandedSPD(band2, engine="sweep").relative_pivot[0, 0])

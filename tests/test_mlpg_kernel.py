@@ -277,3 +277,18 @@ def test_kernel_reports_flags_and_worst_pivot():
     assert not (sys_._fac.worst > 0)
     with pytest.raises(SingularSystemError):
         sys_.factor()
+
+
+@pytest.mark.parametrize("D", [2, 3, 24])  # the paired and single streaming kernels, and the band sweep
+@pytest.mark.parametrize("t", [5, 19])
+def test_relative_pivot_records_a_nan_row_without_the_finite_check(D, t):
+    """With ``check_finite=False`` (what ``mlpg_em`` runs) a NaN precision must still reach the relative pivot,
+    also in the last frame, whose NaN diagonal no later row inherits."""
+    from torchlip.functional.paramgen import _Inputs, _System
+    from torchlip.windows import DELTA_WINDOWS
+
+    m = torch.zeros(1, 20, 3 * D, dtype=torch.float64)
+    p = torch.ones_like(m)
+    p[0, t, 0] = float("nan")
+    rel = _System(_Inputs(m, p, DELTA_WINDOWS, None, None), check_finite=False, keep_factor=False)._fac.relative_pivot
+    assert torch.isnan(rel[0, 0]) and bool((rel[0, 1:] > 0).all())

@@ -80,8 +80,8 @@ def _factor_rows(a, adiag, diag, worst, j0, j1):
                 kmax = min(w - 1, T - 1 - j)
                 dj = a[0, j, l]
                 d0 = adiag[j, l]
-                r = dj / d0 if d0 > 0 else (dj if dj <= 0 else np.inf)
-                wl = r if not (r >= wl) else wl  # NaN-propagating minimum
+                r = dj / d0 if d0 > 0 else (np.inf if dj > 0 else dj)  # NaN or <= 0: kept
+                wl = r if (wl == wl and not (r >= wl)) else wl  # NaN-sticky minimum: once NaN, stays NaN
                 diag[j, l] = dj
                 a[0, j, l] = 1.0
                 inv = 1.0 / dj if dj > 0 else 0.0
@@ -101,8 +101,9 @@ def _factor_rows(a, adiag, diag, worst, j0, j1):
         for l in range(L):
             dj = a[0, j, l]
             d0 = adiag[j, l]
-            r = dj / d0 if d0 > 0 else (dj if dj <= 0 else np.inf)
-            worst[l] = r if not (r >= worst[l]) else worst[l]
+            r = dj / d0 if d0 > 0 else (np.inf if dj > 0 else dj)  # NaN or <= 0: kept
+            wl = worst[l]
+            worst[l] = r if (wl == wl and not (r >= wl)) else wl
             diag[j, l] = dj
             a[0, j, l] = 1.0
             inv[l] = 1.0 / dj if dj > 0 else 0.0

@@ -142,11 +142,13 @@ def _forward_system(mf, ms, pf, ps, T, cf, left, right, length, has_mask, mask, 
             a00 = p00 if ex_m else p00 + 1.0
             dj = (a00 - l2_2 * d_2 * l2_2) - l1_1 * d_1 * l1_1
             a01 = p01 - l1_1 * d_1 * l2_1
-            if a00 > 0:
+            if wn != wn:  # a NaN pivot so far: it stays
+                pass
+            elif a00 > 0:
                 if not (dj * wd >= wn * a00):  # d_u / R[u, u] below the smallest so far (or NaN)
                     wn = dj
                     wd = a00
-            elif dj <= 0 and not (dj * wd >= wn):  # no diagonal to compare with: a non-positive pivot
+            elif not (dj > 0) and not (dj * wd >= wn):  # no diagonal to compare with: a NaN or non-positive pivot
                 wn = dj
                 wd = 1.0
             inv = 1.0 / dj if dj > 0 else 0.0
@@ -284,11 +286,13 @@ def _factor_solve_two(T, band_a, l1a, l2a, da, ya, band_b, l1b, l2b, db, yb):
         a00 = band_a[0, u]
         dj = (a00 - al2_2 * ad_2 * al2_2) - al1_1 * ad_1 * al1_1
         a01 = band_a[1, u] - al1_1 * ad_1 * al2_1
-        if a00 > 0:
+        if wna != wna:  # a NaN pivot so far: it stays
+            pass
+        elif a00 > 0:
             if not (dj * wda >= wna * a00):
                 wna = dj
                 wda = a00
-        elif dj <= 0 and not (dj * wda >= wna):
+        elif not (dj > 0) and not (dj * wda >= wna):  # a NaN or non-positive pivot
             wna = dj
             wda = 1.0
         inv = 1.0 / dj if dj > 0 else 0.0
@@ -304,11 +308,13 @@ def _factor_solve_two(T, band_a, l1a, l2a, da, ya, band_b, l1b, l2b, db, yb):
         b00 = band_b[0, u]
         dj = (b00 - bl2_2 * bd_2 * bl2_2) - bl1_1 * bd_1 * bl1_1
         b01 = band_b[1, u] - bl1_1 * bd_1 * bl2_1
-        if b00 > 0:
+        if wnb != wnb:  # a NaN pivot so far: it stays
+            pass
+        elif b00 > 0:
             if not (dj * wdb >= wnb * b00):
                 wnb = dj
                 wdb = b00
-        elif dj <= 0 and not (dj * wdb >= wnb):
+        elif not (dj > 0) and not (dj * wdb >= wnb):  # a NaN or non-positive pivot
             wnb = dj
             wdb = 1.0
         inv = 1.0 / dj if dj > 0 else 0.0
