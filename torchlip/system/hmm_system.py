@@ -128,8 +128,9 @@ class HMMSystem:
         })
         return meta
 
-    def write(self, folder: Path) -> None:
-        """Write the model files into an existing (temporary) ``folder``."""
+    def write(self, folder: Path, readable: bool = True) -> None:
+        """Write the model files into an existing (temporary) ``folder``; ``readable = False`` writes
+        ``model.json`` without indentation (Python's C encoder, about 5x faster: what checkpoints use)."""
         from safetensors.torch import save_file
 
         folder = Path(folder)
@@ -145,7 +146,7 @@ class HMMSystem:
             save_file(tensors, str(folder / "tied.safetensors"), metadata={"format": "torchlip.tied/1"})
         if self.lm is not None:
             self.lm.to_arpa(folder / "units.arpa")
-        (folder / "model.json").write_text(json.dumps(self.model_json(), indent=1, sort_keys=True))
+        (folder / "model.json").write_text(json.dumps(self.model_json(), indent=1 if readable else None, sort_keys=True))
 
     def save(self, model_dir) -> Path:
         """Write the model directory whole or not at all."""

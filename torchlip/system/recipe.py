@@ -544,7 +544,7 @@ class Trainer:
         from safetensors.torch import save_file
 
         with atomic_dir(self.ckpt) as tmp:
-            self.system.write(tmp)
+            self.system.write(tmp, readable=False)
             prog = {"done": self.done, "history": self.history, "config": self.cfg.to_dict(),
                     "seconds": self._seconds()}
             if self.cd_stats is not None:
@@ -553,7 +553,7 @@ class Trainer:
                           str(tmp / "cd_stats.safetensors"))
             if self.refine_state:
                 save_file({k: v.contiguous() for k, v in self.refine_state.items()}, str(tmp / "refine_state.safetensors"))
-            (tmp / "progress.json").write_text(json.dumps(prog, indent=1))
+            (tmp / "progress.json").write_text(json.dumps(prog))
 
     def _load_checkpoint(self) -> bool:
         from safetensors.torch import load_file
