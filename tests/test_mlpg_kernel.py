@@ -1,4 +1,4 @@
-"""The streaming three-tap MLPG kernel (CPU, fewer than 16 dimensions) against the band kernel, the tensor
+"""The streaming three-tap MLPG kernel (CPU, fewer than 8 dimensions) against the band kernel, the tensor
 path (cyclic reduction) and dense oracles: values, gradients, ragged and masked batches, bad input."""
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def kernel_calls(monkeypatch):
 
 
 def band_kernel(monkeypatch):
-    """Route every CPU solve through the band kernel (the streaming one is used below 16 dimensions)."""
+    """Route every CPU solve through the band kernel (the streaming one is used below 8 dimensions)."""
     monkeypatch.setattr(paramgen, "_STREAM_BELOW_D", 0)
 
 
@@ -66,7 +66,7 @@ def values_and_gradients(mean, prec, windows, weights, **kw):
 
 @pytest.mark.parametrize("name", list(THREE_TAP))
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("B,T,D", [(1, 1, 1), (1, 2, 2), (1, 40, 2), (6, 37, 2), (9, 300, 3), (3, 61, 15)])
+@pytest.mark.parametrize("B,T,D", [(1, 1, 1), (1, 2, 2), (1, 40, 2), (6, 37, 2), (9, 300, 3), (3, 61, 7)])
 def test_streaming_kernel_matches_band_kernel_tensor_path_and_dense(name, dtype, B, T, D, kernel_calls, monkeypatch):
     windows = THREE_TAP[name]
     K = len(windows)
@@ -136,12 +136,12 @@ def test_broadcast_upstream_gradient_equals_an_explicit_one():
 
 
 def test_wide_batches_and_wide_windows_take_the_band_kernel(kernel_calls):
-    mean, prec = random_problem(2, 30, 3, 16)
+    mean, prec = random_problem(2, 30, 3, paramgen._STREAM_BELOW_D)
     mlpg(mean, prec)
     five = [(0, 0, [1.0]), (2, 2, [-0.2, -0.1, 0.0, 0.1, 0.2])]
     mlpg(*random_problem(2, 30, 2, 2), five)
     assert kernel_calls["forward"] == 0
-    mlpg(*random_problem(2, 30, 3, 15))
+    mlpg(*random_problem(2, 30, 3, paramgen._STREAM_BELOW_D - 1))
     assert kernel_calls["forward"] == 1
 
 
@@ -228,7 +228,7 @@ def general_path(mean, prec, windows, w):
 
 
 @pytest.mark.parametrize("name", list(THREE_TAP))
-@pytest.mark.parametrize("B,T,D", [(1, 1, 1), (1, 2, 2), (3, 3, 1), (2, 40, 3), (5, 33, 2), (2, 17, 15)])
+@pytest.mark.parametrize("B,T,D", [(1, 1, 1), (1, 2, 2), (3, 3, 1), (2, 40, 3), (5, 33, 2), (2, 17, 7)])
 def test_paired_systems_equal_the_general_path_bit_for_bit(name, B, T, D):
     # Complete systems go through the kernel two at a time (assembly, then factor and solve side by side);
     # the arithmetic is the same as the one-system path's, so the results are identical, not just close.

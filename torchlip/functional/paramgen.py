@@ -182,11 +182,11 @@ def _seed_like(windows: tuple) -> bool:
 
 _NO_MASK = np.ones((1, 1, 1), dtype=np.bool_)  # placeholder: the three-tap kernels read no mask
 
-# The streaming kernel runs one system at a time; with many dimensions the band kernel, which advances the
-# D systems of a batch element side by side over contiguous lanes, catches up (measured on 2 shared cores,
-# B = 10, T = 1000, forward + backward: 2.2x faster streaming at D = 2, 1.2x at D = 12, even at D = 16, the
-# band kernel 3% ahead at D = 24).
-_STREAM_BELOW_D = 16
+# The streaming kernel runs one system at a time (two when complete); with many dimensions the band kernel,
+# which advances the D systems of a batch element side by side over contiguous lanes, catches up. Measured
+# with one thread, B = 10, T = 1000, band time / streaming time, forward + backward (forward alone): D = 2 2.1-3.2,
+# D = 3 1.9, D = 4 1.6, D = 6 1.3 (1.5), D = 8 1.0 (1.05), D = 10 0.86, D = 12 0.73 (0.81), D = 24 0.60-0.75.
+_STREAM_BELOW_D = 8
 
 
 def _f64(x: torch.Tensor) -> torch.Tensor:
@@ -234,7 +234,7 @@ class _System:
     Everything stays in the natural layout: ``(B, T, K, D)`` rows, ``(B, T, D)`` frames, and the band of
     ``R`` by diagonals as ``(B, p+1, T, D)``; float64, on the input's device. On CPU one compiled kernel assembles,
     factors and solves (:mod:`~torchlip.functional._mlpg_kernel` streams each system for three-tap windows and
-    fewer than 16 dimensions, :mod:`~torchlip.functional._ldl_sweep` otherwise); elsewhere the tensor
+    fewer than 8 dimensions, :mod:`~torchlip.functional._ldl_sweep` otherwise); elsewhere the tensor
     expressions below assemble and cyclic reduction solves (the same equations; the tests check the kernels
     and engines against each other and against dense solves).
     """
