@@ -27,6 +27,11 @@ Measured (60 utterances, 199 s, the default model, every frame scored as pockets
 Scoring every second frame (pocketsphinx's ``-ds 2``, now the default, ``PHONE_FRAME_STEP``): F1 **22.1**
 (17.3 / 30.8) at recognition RTF 0.035 against 0.049 in the same run; ``topn`` 2: 19.1 (RTF 0.045); both: 16.6.
 With ``-ds 2``, a stronger insertion penalty loses: ``wip`` 0.1 18.8, 0.01 20.1; ``pip`` changes nothing.
+All of the above were measured with the synthesizer realigning the recognised units with the model's speech
+streams. Keeping the recogniser's spans instead (``[recognition] realign = "transcript"``, now the default, for
+speech without a transcript): default (``-ds 2``) F1 **27.6** (22.7 / 35.2), r 0.247, recognition RTF 0.035;
+``ds1`` 31.1 (25.1 / 41.0), r 0.213, RTF 0.050. ``-ds 2`` stays: every frame scored takes the speech →
+trajectory RTF past 0.05 (0.057 on the English clips of ``benchmarks/bench_english.py``).
 The opening's r is near 0 for every setting on this speaker (Mandarin, emotional speech).
 """
 

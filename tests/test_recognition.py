@@ -172,6 +172,15 @@ class FixedPhones:
         return list(self.segments)
 
 
+def synth_streams(synth, audio):
+    from torchlip.corpus.cache import waveform_features
+    from torchlip.system.data import make_streams
+
+    sp = waveform_features(synth.resample(audio.waveform[0], audio.sample_rate), synth.feature_config.model_rate,
+                           synth.feature_config)
+    return make_streams(sp.speech, sp.lf0, sp.lf0_voiced)
+
+
 def test_a_recogniser_drives_the_models_lip_gaussians(hmm_model):
     from torchlip import LipSynthesizer
     from torchlip.corpus import open_corpus
@@ -188,14 +197,23 @@ def test_a_recogniser_drives_the_models_lip_gaussians(hmm_model):
     assert [s.label for s in out.units] == ["sil", "V_open", "C_bilabial", "V_open", "sil"]
     assert out.phones == fixed.segments and out.phone_set == "arpabet"
     assert abs(out.units[2].start - 0.6) <= 0.01 and abs(out.units[2].end - 0.9) <= 0.01
-    # the lip Gaussians are the tied states of these units in context, force-aligned to the speech in blocks
-    # between the recogniser's boundaries (so the speech may move a boundary): every unit is traversed
+    # the lip Gaussians are the tied states of these units in context on the recogniser's spans (no transcript:
+    # realign = "transcript" keeps them), each unit's states spread evenly: every unit is traversed
     names = [s.label for s in out.units]
     leaves = synth.system.tree_leaves(contexts(names, synth.system.silence))["lips"]
     assert set(out.states.tolist()) <= set(leaves.flatten().tolist()) and len(out.states) == out.n_frames
     assert all(set(leaves[k].tolist()) & set(out.states.tolist()) for k in range(len(names)))
     op = out.trajectory[:, 0]
     assert float(op[62:88].min()) < float(op[25:55].mean()) - 1.0  # the lips close for B between the vowels
+    rec = [(synth.system.unit_index(u.label), round(u.start * synth.frame_rate), round(u.end * synth.frame_rate))
+           for u in out.units]
+    assert torch.equal(out.states, synth.span_states(rec))
+    # "always": the model's speech streams realign them (forced alignment in blocks between the boundaries)
+    synth.recognition.realign = "always"
+    realigned = synth.synth(a.waveform, a.sample_rate)
+    assert torch.equal(realigned.states, synth.align(synth_streams(synth, a), rec))
+    assert not torch.equal(realigned.states, out.states)
+    synth.recognition.realign = "transcript"
     with pytest.raises(RecognizerError, match="takes no transcript"):
         LipSynthesizer.load(hmm_model).synth(a.waveform, a.sample_rate, text="hello")
     with pytest.raises(TypeError, match="recognizer"):

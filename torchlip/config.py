@@ -138,6 +138,9 @@ class ClusteringSection:
 @dataclass
 class RecognitionSection:
     engine: str = "hmm"  # hmm | pocketsphinx | auto (see torchlip.recognition)
+    # an external recogniser's units: realigned by the model's speech streams only when a transcript gave them
+    # ("transcript"), always, or never (its spans kept, each unit's states spread evenly)
+    realign: str = "transcript"
     fit_margin: float = 15.0  # auto: the own recogniser where speech is within this (nats/frame) of the training fit
     discount: float = -1.0  # < 0: estimated (n1 / (n1 + 2 n2))
     lm_scale: float = 5.0
@@ -185,6 +188,7 @@ _CHOICES = {
     ("model", "kind"): ("hmm", "neural", "joint"),
     ("clustering", "criterion"): ("mdl", "threshold"),
     ("recognition", "engine"): ("hmm", "pocketsphinx", "auto"),
+    ("recognition", "realign"): ("transcript", "always", "never"),
     ("generation", "mixture"): ("em", "best"),
     ("refine", "method"): ("none", "mge", "trajectory"),
 }

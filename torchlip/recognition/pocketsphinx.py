@@ -47,8 +47,10 @@ FRAME_RATE = 100.0  # pocketsphinx's -frate
 RHUBARB_PHONETIC = {"allphone_ci": True, "lw": 0.8, "beam": 1e-20, "pbeam": 1e-20}
 # The phone bigram's weight in phone recognition (pocketsphinx's -lw; its own default 6.5 is tuned for words).
 PHONE_LM_WEIGHT = 0.8
-# Phone recognition scores every second frame (pocketsphinx's -ds 2): on real lip closings it found more of them
-# (closing F1 22.1 against 18.8, experiments/phonetic_settings.py) at 0.7x the recognition time.
+# Phone recognition scores every second frame (pocketsphinx's -ds 2) at 0.7x the recognition time. On real lip
+# closings (experiments/phonetic_settings.py), with the synthesizer's realignment it found more of them (F1 22.1
+# against 18.8); on the recogniser's own spans (realign = "transcript", the default) fewer (27.6 against 31.1)
+# with a better opening (r 0.25 against 0.21), and only it keeps speech -> trajectory within RTF 0.05.
 PHONE_FRAME_STEP = 2
 # pocketsphinx's own phone-recognition settings, for comparison: PocketSphinxRecognizer(**POCKETSPHINX_DEFAULTS)
 POCKETSPHINX_DEFAULTS = {"lw": 6.5, "ds": 1}

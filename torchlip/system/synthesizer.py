@@ -15,10 +15,15 @@ For each utterance:
    ``[static | Δ | Δ²]``, and MLPG (seed eq. 9–11) generates the static trajectory — mixtures by EM
    (:func:`~torchlip.functional.mlpg_em`), global variance on by config (:func:`~torchlip.functional.mlpg_gv`).
 
-With an external recogniser (pocketsphinx) step 3 is the same: the units it gives, mapped to the model's,
-are aligned in blocks of 12 between its unit boundaries. (Aligning each unit on its own span instead, so
-that the model's speech streams, trained on another voice, only place the states inside a unit, closed the
-lips at 4 instead of 5 of the 6 bilabials of ``benchmarks/bench_english.py``.)
+With an external recogniser (pocketsphinx) step 3 depends on ``[recognition] realign``. With a transcript
+(``"transcript"``, the default) the units it gives, mapped to the model's, are aligned in blocks of 12 between
+its unit boundaries as above: the sequence is right, and the model's speech streams refine the timing (each
+unit's states spread evenly over pocketsphinx's spans closed the lips at 4 instead of 5 of the 6 bilabials of
+``benchmarks/bench_english.py``). Without one the recognised sequence has errors, and letting the model's
+speech streams, trained on another voice, move the boundaries of wrong units costs more than it gains: the
+recogniser's spans are kept and each unit's states spread evenly over its span (on 60 utterances of a speaker
+no model here heard, ``experiments/phonetic_settings.py``: lip-closing F1 27.6 against 22.1, opening r 0.25
+against 0.09). ``"always"`` and ``"never"`` apply one rule to both.
 With ``engine = "auto"`` the choice is made per utterance: the model's own recogniser where the speech fits
 the voice it was trained on (:meth:`torchlip.recognition.HMMRecognizer.fits`), pocketsphinx otherwise and
 whenever a transcript is given.
@@ -181,10 +186,7 @@ class HMMLipSynthesizer(LipSynthesizer):
         so the cost is ``O(T x block x states)`` instead of growing with the utterance's unit count; a block
         that cannot be traversed keeps the recogniser's spans with states spread evenly.
         """
-        names = [self.system.units[u] for u, _, _ in rec]
-        boundary = self.system.silence or "#"
-        ctx_mode = self.config.units.context
-        ctxs = [(n, n, n) for n in names] if ctx_mode == "none" else contexts(names, boundary)
+        ctxs = self._contexts(rec)
         model = self.system.cd_model(ctxs)
         model.set_stream_weights(**{s: (1.0 if s in SPEECH_STREAMS else 0.0) for s in model.stream_names})
         lips_of = model.state_to_pool("lips")
@@ -238,7 +240,9 @@ class HMMLipSynthesizer(LipSynthesizer):
             t0 = clock()
             rec, phones = self.recognise_units(Speech(waveform, rate, text, features=streams), T)
             t1 = clock()
-            pool_ids.append(self.align(streams, rec))
+            mode = self.recognition.realign
+            realign = mode == "always" or (mode == "transcript" and text is not None)
+            pool_ids.append(self.align(streams, rec) if realign else self.span_states(rec))
             times["recognition"] += t1 - t0
             times["alignment"] += clock() - t1
             segments = [Segment(s * shift, e * shift, self.system.units[u]) for u, s, e in rec]
@@ -272,6 +276,18 @@ class HMMLipSynthesizer(LipSynthesizer):
 
             cache[sample_rate] = torchaudio.transforms.Resample(int(sample_rate), rate, dtype=torch.float32, **RESAMPLE_OPTIONS)
         return cache[sample_rate](waveform.float())
+
+    def _contexts(self, rec: Sequence[tuple]) -> list:
+        """The recognised units in context: ``(left, unit, right)`` per unit (or the unit alone, ``context = "none"``)."""
+        names = [self.system.units[u] for u, _, _ in rec]
+        if self.config.units.context == "none":
+            return [(n, n, n) for n in names]
+        return contexts(names, self.system.silence or "#")
+
+    def span_states(self, rec: Sequence[tuple]) -> Tensor:
+        """Lip-pool ids ``(T,)`` of the recognised units in context on the recogniser's own spans, each unit's
+        states spread evenly over its span (no alignment to the speech)."""
+        return self._segment_states(rec, self._contexts(rec))
 
     def _segment_states(self, rec, ctxs) -> Tensor:
         """Lip-pool ids from unit spans alone: each unit's states spread evenly over its span."""
