@@ -319,6 +319,7 @@ JOINT = {
     "joint-mge": ("joint.refine_epochs=20", "joint.refine_lr=0.002"),
     "joint-mge-mv": ("joint.refine_epochs=30", "joint.refine_lr=0.003", 'joint.refine_parameters=["means","variances"]'),
     "joint-ceps24": ("features.n_ceps=24", "features.n_mels=40"),
+    "joint-opening": ('features.motion=["opening"]',),
     "joint-stride2": ("joint.context_stride=2",),
     "joint-stride3": ("joint.context_stride=3",),
 }
@@ -602,7 +603,8 @@ def study() -> None:
     search(["joint-cmn", "joint-cmn-seed1", "joint-cmn-seed2", "joint-mge", "joint-mge-seed1", "joint-mge-seed2",
             "joint-mge-mv", "joint-mge-mv-seed1", "joint-mge-mv-seed2"])
     # richer cepstra (24 from 40 mel bands) and wider speech windows (context frames 2 or 3 apart)
-    search([f"{b}{s}" for b in ("joint-ceps24", "joint-stride2", "joint-stride3") for s in ("", "-seed1", "-seed2")])
+    search([f"{b}{s}" for b in ("joint-ceps24", "joint-stride2", "joint-stride3", "joint-opening")
+            for s in ("", "-seed1", "-seed2")])
 
 
 def main(argv=None) -> int:
