@@ -312,16 +312,24 @@ for _inv in ("eVis", "phone"):
 
 # direction 3 as a model kind ([model] kind = "joint", configs/stem-e2va.toml) and what was tried on it:
 # per-utterance normalisation (direction 4 on one speaker) and MGE refinement of its conditionals (direction 5)
+# Every variant names its covariance floor: the study ran with 0.001 until the floor itself was searched (0.01
+# won and is configs/stem-e2va.toml's since), so the earlier variants keep 0.001 and their results stay valid.
+_F = ("joint.covariance_floor=0.001",)
 JOINT = {
-    "joint": (),
-    "joint-ergodic": ('joint.transitions="ergodic"',),
-    "joint-cmn": ('joint.normalise="utterance"',),
-    "joint-mge": ("joint.refine_epochs=20", "joint.refine_lr=0.002"),
-    "joint-mge-mv": ("joint.refine_epochs=30", "joint.refine_lr=0.003", 'joint.refine_parameters=["means","variances"]'),
-    "joint-ceps24": ("features.n_ceps=24", "features.n_mels=40"),
-    "joint-opening": ('features.motion=["opening"]',),
-    "joint-stride2": ("joint.context_stride=2",),
-    "joint-stride3": ("joint.context_stride=3",),
+    "joint": _F,
+    "joint-ergodic": _F + ('joint.transitions="ergodic"',),
+    "joint-cmn": _F + ('joint.normalise="utterance"',),
+    "joint-mge": _F + ("joint.refine_epochs=20", "joint.refine_lr=0.002"),
+    "joint-mge-mv": _F + ("joint.refine_epochs=30", "joint.refine_lr=0.003",
+                          'joint.refine_parameters=["means","variances"]'),
+    "joint-ceps24": _F + ("features.n_ceps=24", "features.n_mels=40"),
+    "joint-opening": _F + ('features.motion=["opening"]',),
+    "joint-stride2": _F + ("joint.context_stride=2",),
+    "joint-stride3": _F + ("joint.context_stride=3",),
+    "joint-floor01": ("joint.covariance_floor=0.01",),  # = configs/stem-e2va.toml as shipped
+    "joint-floor05": ("joint.covariance_floor=0.05",),
+    "joint-floor10": ("joint.covariance_floor=0.1",),
+    "joint-floor20": ("joint.covariance_floor=0.2",),
 }
 
 
@@ -605,6 +613,9 @@ def study() -> None:
     # richer cepstra (24 from 40 mel bands) and wider speech windows (context frames 2 or 3 apart)
     search([f"{b}{s}" for b in ("joint-ceps24", "joint-stride2", "joint-stride3", "joint-opening")
             for s in ("", "-seed1", "-seed2")])
+    # the covariance floor (0.001 until then): 0.01 won all three validation figures, then the finals
+    search([f"joint-floor{f}{s}" for f in ("01", "05", "10", "20") for s in ("", "-seed1", "-seed2")])
+    final(["joint-floor01", "joint-floor01-seed1", "joint-floor01-seed2"])
 
 
 def main(argv=None) -> int:
