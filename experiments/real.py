@@ -330,6 +330,10 @@ JOINT = {
     "joint-floor05": ("joint.covariance_floor=0.05",),
     "joint-floor10": ("joint.covariance_floor=0.1",),
     "joint-floor20": ("joint.covariance_floor=0.2",),
+    "joint-m64": ("joint.components=64",),  # with the shipped floor 0.01
+    "joint-pca60": ("joint.pca=60",),
+    "joint-pca80": ("joint.pca=80",),
+    "joint-pca60-floor02": ("joint.pca=60", "joint.covariance_floor=0.02"),
 }
 
 
@@ -616,6 +620,9 @@ def study() -> None:
     # the covariance floor (0.001 until then): 0.01 won all three validation figures, then the finals
     search([f"joint-floor{f}{s}" for f in ("01", "05", "10", "20") for s in ("", "-seed1", "-seed2")])
     final(["joint-floor01", "joint-floor01-seed1", "joint-floor01-seed2"])
+    # with the floor 0.01: more components, more principal components
+    search([f"{b}{s}" for b in ("joint-m64", "joint-pca60", "joint-pca80", "joint-pca60-floor02")
+            for s in ("", "-seed1", "-seed2")])
 
 
 def main(argv=None) -> int:
