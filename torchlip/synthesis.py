@@ -34,7 +34,7 @@ from torch import Tensor
 
 from torchlip.corpus.labels import Segment
 
-__all__ = ["Synthesis", "LipSynthesizer", "ModelFormatError", "MODEL_FORMAT", "MODEL_VERSION", "read_model_json", "save_module_files", "meta_field",
+__all__ = ["Synthesis", "LipSynthesizer", "FrameSynthesizer", "ModelFormatError", "MODEL_FORMAT", "MODEL_VERSION", "read_model_json", "save_module_files", "meta_field",
            "register_kind"]
 
 MODEL_FORMAT = "torchlip.model"
@@ -224,6 +224,26 @@ class LipSynthesizer:
     def synthesize(self, *args, **kwargs) -> Synthesis:
         _renamed("synthesize", "synth_file")
         return self.synth_file(*args, **kwargs)
+
+
+class FrameSynthesizer(LipSynthesizer):
+    """A :class:`LipSynthesizer` whose model maps the front end's speech streams straight to lips (the neural
+    and joint kinds): ``synth`` runs the shared front end (:func:`torchlip.corpus.waveform_features`) on each
+    waveform with ``self.threads`` torch threads, then ``self.synth_features(speech, lf0, voiced)``."""
+
+    threads: int = 0
+
+    def synth_features(self, speech: List[Tensor], lf0: List[Tensor], voiced: List[Tensor]) -> List[Synthesis]:
+        raise NotImplementedError
+
+    def _synth_batch(self, waveforms: List[Tensor], sample_rate: int) -> List[Synthesis]:
+        from torchlip.corpus.cache import waveform_features
+        from torchlip.nn.model import torch_threads
+
+        with torch_threads(self.threads):
+            streams = [waveform_features(w, sample_rate, self.feature_config) for w in waveforms]
+            return self.synth_features([s.speech for s in streams], [s.lf0 for s in streams],
+                                       [s.lf0_voiced for s in streams])
 
 
 def _renamed(old: str, new: str) -> None:

@@ -11,12 +11,12 @@ from torch import Tensor
 from torchlip.joint.model import JointDensityModel, speech_statics
 from torchlip.joint.persistence import load_model_files
 from torchlip.nn.model import torch_threads
-from torchlip.synthesis import LipSynthesizer, Synthesis
+from torchlip.synthesis import FrameSynthesizer, Synthesis
 
 __all__ = ["JointLipSynthesizer"]
 
 
-class JointLipSynthesizer(LipSynthesizer):
+class JointLipSynthesizer(FrameSynthesizer):
     """:class:`~torchlip.synthesis.LipSynthesizer` for ``kind = "joint"`` model directories.
 
     ``synth(waveform, sr)`` runs the shared speech front end (:func:`torchlip.corpus.waveform_features`), the
@@ -70,11 +70,3 @@ class JointLipSynthesizer(LipSynthesizer):
                                      frame_rate=self.frame_rate, states=out.posteriors.argmax(-1),
                                      variance=var.float().clone()))
         return res
-
-    def _synth_batch(self, waveforms: List[Tensor], sample_rate: int) -> List[Synthesis]:
-        from torchlip.corpus.cache import waveform_features
-
-        with torch_threads(self.threads):
-            streams = [waveform_features(w, sample_rate, self.feature_config) for w in waveforms]
-        return self.synth_features([s.speech for s in streams], [s.lf0 for s in streams],
-                                   [s.lf0_voiced for s in streams])

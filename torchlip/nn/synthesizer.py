@@ -11,12 +11,12 @@ from torch import Tensor, nn
 from torchlip.functional.paramgen import mlpg_variance
 from torchlip.nn.model import MLPG_ENGINE, NeuralLipModel, torch_threads
 from torchlip.nn.persistence import load_model_files
-from torchlip.synthesis import LipSynthesizer, Synthesis
+from torchlip.synthesis import FrameSynthesizer, Synthesis
 
 __all__ = ["NeuralLipSynthesizer"]
 
 
-class NeuralLipSynthesizer(LipSynthesizer):
+class NeuralLipSynthesizer(FrameSynthesizer):
     """:class:`~torchlip.synthesis.LipSynthesizer` for ``kind = "neural"`` model directories.
 
     ``synth(waveform, sr)`` runs the shared speech front end (:func:`torchlip.corpus.waveform_features`), the
@@ -69,11 +69,3 @@ class NeuralLipSynthesizer(LipSynthesizer):
                                  frame_rate=self.frame_rate,
                                  variance=None if var is None else var[i, :T].float().clone()))
         return res
-
-    def _synth_batch(self, waveforms: List[Tensor], sample_rate: int) -> List[Synthesis]:
-        from torchlip.corpus.cache import waveform_features
-
-        with torch_threads(self.threads):
-            streams = [waveform_features(w, sample_rate, self.feature_config) for w in waveforms]
-            return self.synth_features([s.speech for s in streams], [s.lf0 for s in streams],
-                                       [s.lf0_voiced for s in streams])
