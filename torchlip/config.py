@@ -13,7 +13,7 @@ file first (relative to this one) and overrides it key by key, so per-inventory 
                features form the generated stream (names from the lip extractor, e.g. opening, protrusion).
 ``[units]``    the unit inventory (2vis, sVis, pbVis, eVis, phone; or ``motion`` for data-driven units with
                ``motion_units = K``), the phone set of the labels, the silence unit, the context.
-``[model]``    ``kind`` (hmm | neural | joint), states per unit, skips, mixtures per stream.
+``[model]``    ``kind`` (hmm | neural | joint | ensemble), states per unit, skips, mixtures per stream.
 ``[training]`` the HTS-style recipe's iteration counts, floors, batch size, seed.
 ``[clustering]`` decision-tree state clustering per stream: MDL or a likelihood-gain threshold.
 ``[recognition]`` bigram discount, LM scale, insertion penalty.
@@ -21,6 +21,7 @@ file first (relative to this one) and overrides it key by key, so per-inventory 
 ``[refine]``   optional MGE / trajectory-likelihood refinement of the lip stream.
 ``[neural]``   the neural lip model (:mod:`torchlip.nn.config`).
 ``[joint]``    the joint-density GMM / ergodic joint HMM lip model (:mod:`torchlip.joint.config`).
+``[ensemble]`` an ensemble of joint and neural models whose trajectories are fused (:mod:`torchlip.ensemble.config`).
 """
 
 from __future__ import annotations
@@ -178,6 +179,7 @@ SECTIONS = {
     "refine": RefineSection,
     "neural": "torchlip.nn.config:NeuralConfig",
     "joint": "torchlip.joint.config:JointConfig",
+    "ensemble": "torchlip.ensemble.config:EnsembleConfig",
 }
 
 _CHOICES = {
@@ -185,7 +187,7 @@ _CHOICES = {
     ("units", "inventory"): ("2vis", "sVis", "pbVis", "eVis", "phone", "motion"),
     ("units", "context"): ("triphone", "none"),
     ("units", "labels"): ("", "pocketsphinx"),
-    ("model", "kind"): ("hmm", "neural", "joint"),
+    ("model", "kind"): ("hmm", "neural", "joint", "ensemble"),
     ("clustering", "criterion"): ("mdl", "threshold"),
     ("recognition", "engine"): ("hmm", "pocketsphinx", "auto"),
     ("recognition", "realign"): ("transcript", "always", "never"),
@@ -242,6 +244,7 @@ class Config:
     refine: RefineSection = field(default_factory=RefineSection)
     neural: Any = None
     joint: Any = None
+    ensemble: Any = None
     source: str = ""
 
     def to_dict(self) -> dict:
@@ -288,9 +291,14 @@ def config_from_dict(data: dict, source: str = "<dict>") -> Config:
     if unknown:
         raise ConfigError(f"{source}: unknown section(s) {unknown}; known sections are {sorted(SECTIONS)}")
     cfg = Config(source=source)
+    kind = (data.get("model") or {}).get("kind")
+    own = {kind}
+    if kind == "ensemble":  # an ensemble's member kinds have their sections too
+        members = (data.get("ensemble") or {}).get("members", ["joint", "neural"])
+        own |= set(members) if isinstance(members, list) and all(isinstance(m, str) for m in members) else set()
     for name in SECTIONS:
         raw = data.get(name)
-        if raw is None and name in ("neural", "joint") and (data.get("model") or {}).get("kind") != name:
+        if raw is None and name in ("neural", "joint", "ensemble") and name not in own:
             continue  # a model kind's own section exists only for that kind (or where the file has one)
         raw = {} if raw is None else raw
         if not isinstance(raw, dict):

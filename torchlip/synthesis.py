@@ -2,7 +2,7 @@
 
 Every trained model lives in a *model directory*::
 
-    MODEL_DIR/model.json          {"format": "torchlip.model", "version": 1, "kind": "hmm" | "neural" | "joint", ...}
+    MODEL_DIR/model.json          {"format": "torchlip.model", "version": 1, "kind": "hmm" | "neural" | "joint" | "ensemble", ...}
     MODEL_DIR/*.safetensors       plain tensors (never pickles)
 
 ``LipSynthesizer.load(MODEL_DIR)`` reads ``model.json``, refuses anything it did not write, and hands the
@@ -44,6 +44,7 @@ _KINDS = {
     "hmm": "torchlip.system.synthesizer:HMMLipSynthesizer",
     "neural": "torchlip.nn.synthesizer:NeuralLipSynthesizer",
     "joint": "torchlip.joint.synthesizer:JointLipSynthesizer",
+    "ensemble": "torchlip.ensemble.synthesizer:EnsembleLipSynthesizer",
 }
 
 

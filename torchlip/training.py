@@ -5,8 +5,9 @@
     torchrun --nproc_per_node=2 train.py --config ...  # EM statistics all-reduced over the processes (gloo)
 
 The config's ``[model] kind`` picks the HMM system (:class:`torchlip.system.Trainer`, default), the neural
-lip model (:func:`torchlip.nn.train.train_neural`) or the joint-density GMM / ergodic joint HMM
-(:func:`torchlip.joint.train.train_joint`). The model directory appears only when training has
+lip model (:func:`torchlip.nn.train.train_neural`), the joint-density GMM / ergodic joint HMM
+(:func:`torchlip.joint.train.train_joint`) or an ensemble of the latter two
+(:func:`torchlip.ensemble.train.train_ensemble`). The model directory appears only when training has
 finished (checkpoints live beside it until then); ``--resume`` continues an interrupted run from its last
 checkpoint. At the end the model is scored on its held-out split (:func:`torchlip.evaluation.heldout.held_out`).
 Errors print ``train.py: message`` and exit with status 2.
@@ -80,6 +81,12 @@ def main(argv=None, default_config: str = "configs/default.toml") -> int:
             from torchlip.joint.train import train_joint
 
             train_joint(cfg, out, resume=args.resume)
+        elif cfg.model.kind == "ensemble":
+            from torchlip.ensemble.train import train_ensemble
+
+            if args.quiet and cfg.neural is not None:
+                cfg.neural.progress = False
+            train_ensemble(cfg, out, resume=args.resume)
         else:
             from torchlip.system import Trainer
 

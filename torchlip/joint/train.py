@@ -100,7 +100,7 @@ def train_joint(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None
     from torchlip.io import atomic_dir
     from torchlip.corpus.screen import screened_splits
     from torchlip.evaluation.report import to_json
-    from torchlip.nn.train import evaluate_split
+    from torchlip.nn.train import evaluate_split, split_summary
     from torchlip.synthesis import MODEL_FORMAT, MODEL_VERSION
 
     out_dir = Path(out_dir)
@@ -194,14 +194,7 @@ def train_joint(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None
         synth = JointLipSynthesizer(model, fc, motion, frame_rate)
         metrics = evaluate_split(synth, test_items)
 
-    key = "opening" if "opening" in motion else motion[0]
-    if metrics:
-        log(f"held-out test split ({metrics['n_utterances']} utterances): {key} RMSE {metrics['rmse'][key]:.3f}, "
-            f"r {metrics['correlation'][key]:.3f} (mean per utterance "
-            f"{metrics['per_utterance_mean']['correlation'][key]:.3f}); closure score {metrics['closure_score']:.1f} "
-            f"(F1 {100 * metrics['closure_f1']:.1f})")
-    else:
-        log("held-out test split: no utterance with lip motion to score")
+    log(split_summary(metrics, motion))
     meta = {
         "format": MODEL_FORMAT,
         "version": MODEL_VERSION,

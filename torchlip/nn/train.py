@@ -178,6 +178,18 @@ def evaluate_split(synth: NeuralLipSynthesizer, items: List[dict], batch_size: i
     return evaluate_pairs(pairs)["summary"] if pairs else None
 
 
+def split_summary(metrics: Optional[dict], motion, what: str = "") -> str:
+    """One line of :func:`evaluate_split`'s figures for a training log: the opening's (else the first lip
+    feature's) RMSE and r, the closure score; ``what`` names the model after the utterance count."""
+    if not metrics:
+        return "held-out test split: no utterance with lip motion to score"
+    key = "opening" if "opening" in motion else motion[0]
+    return (f"held-out test split ({metrics['n_utterances']} utterances){what}: {key} RMSE {metrics['rmse'][key]:.3f}, "
+            f"r {metrics['correlation'][key]:.3f} (mean per utterance "
+            f"{metrics['per_utterance_mean']['correlation'][key]:.3f}); closure score {metrics['closure_score']:.1f} "
+            f"(F1 {100 * metrics['closure_f1']:.1f})")
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Checkpoints
 

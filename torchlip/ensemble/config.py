@@ -1,0 +1,53 @@
+"""``[ensemble]``: an ensemble of frame-level lip models (read by :func:`torchlip.config.load_config`).
+
+The members are trained from the same config file: member kind ``k`` uses the file's ``[k]`` section (``[joint]``,
+``[neural]``) with ``[model] kind = k`` and, for its ``i``-th of ``seeds`` models, the section's ``seed + i``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from torchlip.nn.config import NeuralConfig
+
+__all__ = ["EnsembleConfig", "MEMBER_KINDS", "SPREAD"]
+
+MEMBER_KINDS = ("joint", "neural")  # the frame-level kinds (one shared front end, no recognition)
+SPREAD = ("members", "none")
+
+
+@dataclass
+class EnsembleConfig:
+    members: list = field(default_factory=lambda: ["joint", "neural"])  # member kinds, each trained `seeds` times
+    seeds: int = 1  # models per member kind (seeds seed, seed + 1, ... of the kind's section)
+    weights: list = field(default_factory=list)  # one per member kind, normalised (empty: equal); split over seeds
+    spread: str = "members"  # "members": the fused trajectory's spread restored to the members'; "none": the mean
+    workers: int = 0  # member models trained at once, each in its own process (0: one per available core; 1: in turn)
+
+    def validate(self) -> None:
+        def need(cond: bool, key: str, msg: str) -> None:
+            if not cond:
+                raise ValueError(f"{key} = {getattr(self, key)!r}: {msg}")
+
+        need(bool(self.members) and all(isinstance(m, str) and m in MEMBER_KINDS for m in self.members),
+             "members", f"expected a non-empty list of {list(MEMBER_KINDS)}")
+        need(len(set(self.members)) == len(self.members), "members", "a kind is named twice (use seeds for more models)")
+        need(self.seeds >= 1, "seeds", "must be >= 1")
+        need(not self.weights or len(self.weights) == len(self.members), "weights",
+             f"expected one weight per member kind ({len(self.members)}) or none")
+        need(all(isinstance(w, (int, float)) and not isinstance(w, bool) and w >= 0 for w in self.weights)
+             and (not self.weights or sum(self.weights) > 0), "weights", "must be >= 0 with a positive sum")
+        need(self.spread in SPREAD, "spread", f"expected one of {list(SPREAD)}")
+        need(self.workers >= 0, "workers", "must be >= 0")
+
+    def member_weights(self) -> list:
+        """The normalised weight of every member model, kind by kind and seed by seed (``len(members) * seeds``)."""
+        w = [float(x) for x in self.weights] if self.weights else [1.0] * len(self.members)
+        total = sum(w)
+        return [wk / total / self.seeds for wk in w for _ in range(self.seeds)]
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    from_dict = classmethod(NeuralConfig.from_dict.__func__)

@@ -1,0 +1,101 @@
+"""The :class:`~torchlip.synthesis.LipSynthesizer` of ensemble model directories (``kind = "ensemble"``)::
+
+    MODEL_DIR/model.json                  kind "ensemble": config, features, lip names, corpus split, and
+                                          "members": [{"dir": "members/joint-0", "kind": "joint", "seed": 0,
+                                                       "weight": 0.5}, ...]
+    MODEL_DIR/members/<kind>-<seed>/      one complete model directory per member (model.json + tensors)
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import List, Optional, Sequence
+
+import torch
+from torch import Tensor
+
+from torchlip.ensemble.functional import fuse_trajectories
+from torchlip.synthesis import FrameSynthesizer, LipSynthesizer, ModelFormatError, Synthesis, meta_field
+
+__all__ = ["EnsembleLipSynthesizer"]
+
+
+class EnsembleLipSynthesizer(FrameSynthesizer):
+    """:class:`~torchlip.synthesis.LipSynthesizer` for ``kind = "ensemble"`` model directories.
+
+    ``synth(waveform, sr)`` runs the shared speech front end once, every member's ``synth_features`` on its
+    streams, and :func:`torchlip.ensemble.fuse_trajectories` over their trajectories with the members' weights.
+    ``variance`` is the weighted mean of the members' variances where every member gives one; ``states`` is
+    ``None`` (the members' states are not comparable).
+
+    ``LipSynthesizer.load(dir, threads=...)`` sets every member's torch threads.
+    """
+
+    kind = "ensemble"
+
+    def __init__(self, members: Sequence[FrameSynthesizer], weights: Sequence[float], spread: str = "members",
+                 meta: Optional[dict] = None, threads: Optional[int] = None):
+        members = list(members)
+        if not members or len(weights) != len(members):
+            raise ValueError(f"an ensemble needs members and one weight each, got {len(members)} and {len(weights)}")
+        first = members[0]
+        for m in members[1:]:
+            if tuple(m.lip_names) != tuple(first.lip_names) or float(m.frame_rate) != float(first.frame_rate):
+                raise ValueError(f"ensemble members disagree: lips {m.lip_names} at {m.frame_rate} Hz against "
+                                 f"{first.lip_names} at {first.frame_rate} Hz")
+            if m.feature_config.to_json() != first.feature_config.to_json():
+                raise ValueError("ensemble members were trained on different speech front ends")
+        self.members = members
+        self.weights = [float(w) for w in weights]
+        self.spread = spread
+        self.feature_config = first.feature_config
+        self.lip_names = tuple(first.lip_names)
+        self.frame_rate = float(first.frame_rate)
+        self.meta = meta or {}
+        self.threads = first.threads if threads is None else int(threads)
+        if threads is not None:
+            for m in members:
+                m.threads = int(threads)
+
+    @classmethod
+    def _load(cls, model_dir: Path, meta: dict, threads: Optional[int] = None, **kwargs) -> "EnsembleLipSynthesizer":
+        if kwargs:
+            raise TypeError(f"EnsembleLipSynthesizer.load: unexpected argument(s) {sorted(kwargs)}")
+        entries = meta_field(meta, "members", list, model_dir, "ensemble")
+        if not entries:
+            raise ModelFormatError(f"{model_dir}: ensemble model without members")
+        members, weights = [], []
+        for e in entries:
+            if not isinstance(e, dict) or not isinstance(e.get("dir"), str) or not isinstance(e.get("weight"), (int, float)):
+                raise ModelFormatError(f"{model_dir}: ensemble member entry {e!r}: expected {{'dir': str, 'weight': number}}")
+            sub = (model_dir / e["dir"]).resolve()
+            if model_dir.resolve() not in sub.parents:
+                raise ModelFormatError(f"{model_dir}: ensemble member {e['dir']!r} lies outside the model directory")
+            m = LipSynthesizer.load(sub)
+            if not isinstance(m, FrameSynthesizer):
+                raise ModelFormatError(f"{sub}: a {m.kind!r} model cannot be an ensemble member (frame-level kinds only)")
+            members.append(m)
+            weights.append(float(e["weight"]))
+        spread = ((meta.get("config") or {}).get("ensemble") or {}).get("spread", "members")
+        try:
+            return cls(members, weights, spread, meta, threads)
+        except ValueError as e:
+            raise ModelFormatError(f"{model_dir}: {e}") from None
+
+    @torch.no_grad()
+    def synth_features(self, speech: List[Tensor], lf0: List[Tensor], voiced: List[Tensor]) -> List[Synthesis]:
+        """Synthesis from precomputed speech streams (lists of ``(T_i, 39)``, ``(T_i, 3)``, ``(T_i, 3)``)."""
+        outs = [m.synth_features(speech, lf0, voiced) for m in self.members]  # K lists of N results
+        res = []
+        for i in range(len(speech)):
+            parts = [o[i] for o in outs]
+            T = min(p.trajectory.shape[0] for p in parts)
+            y = torch.stack([p.trajectory[:T].double() for p in parts])  # (K, T, D)
+            traj = fuse_trajectories(y, self.weights, self.spread).float()
+            var = None
+            if all(p.variance is not None for p in parts):
+                w = torch.tensor(self.weights, dtype=torch.float64)
+                var = torch.einsum("k,ktd->td", w / w.sum(), torch.stack([p.variance[:T].double() for p in parts])).float()
+            res.append(Synthesis(trajectory=traj, lip_names=self.lip_names, frame_rate=self.frame_rate, variance=var))
+        return res
