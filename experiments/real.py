@@ -230,9 +230,13 @@ def evaluate_set(model: Path) -> dict:
                        stdout=subprocess.DEVNULL)
     r = json.loads((rep / "report.json").read_text())
     out = {k: r.get(k) for k in ("closure_f1", "closure_recall", "closure_precision", "closure_score", "n_utterances")}
-    for k in ("correlation", "dynamic_range_ratio", "rmse", "correlation_mean", "correlation_per_utterance"):
+    for k in ("correlation", "dynamic_range_ratio", "rmse"):
         if isinstance(r.get(k), dict) and "opening" in r[k]:
             out[k] = r[k]["opening"]
+    per = r.get("per_utterance_mean") or {}
+    for k in ("correlation", "dynamic_range_ratio"):
+        if isinstance(per.get(k), dict) and "opening" in per[k]:
+            out[f"{k}_per_utterance"] = per[k]["opening"]
     out["recognition"] = r.get("recognition")
     return out
 
@@ -336,12 +340,29 @@ JOINT = {
     "joint-pca60-floor02": ("joint.pca=60", "joint.covariance_floor=0.02"),
 }
 
+# [model] kind = "ensemble" (configs/stem-e2va.toml as shipped: three joint models with the floor 0.01 and three
+# BiLSTM regressions, seeds 0-2 each, trajectories averaged and their spread restored to the members'); a seed
+# suffix N moves every member's seed by N x (models per kind), so that no two runs share a member
+ENSEMBLE = {
+    "ensemble": (),
+    "ensemble-s1": ("ensemble.seeds=1",),
+    "ensemble-none": ('ensemble.spread="none"',),
+    "ensemble-pca60": ("joint.pca=60",),
+}
+
 
 def build(name: str, split: str) -> Path:
     if name.split("-seed")[0] in ("neural", "bilstm"):  # neural, bilstm, bilstm-seed1, ...
         kind, _, seed = name.partition("-seed")
         sets = ("neural.progress=false",) + ((f"neural.seed={int(seed)}",) if seed else ())
         return train(name, split, f"{kind}.toml", sets)
+    if name.split("-seed")[0] in ENSEMBLE:  # [model] kind = "ensemble"
+        base, _, seed = name.partition("-seed")
+        sets = ENSEMBLE[base] + ("neural.progress=false",)
+        if seed:
+            step = 1 if "ensemble.seeds=1" in sets else 3
+            sets += (f"joint.seed={int(seed) * step}", f"neural.seed={int(seed) * step}")
+        return train(name, split, "stem-e2va.toml", sets)
     if name.split("-seed")[0] in JOINT:  # [model] kind = "joint"
         base, _, seed = name.partition("-seed")
         sets = JOINT[base]

@@ -39,7 +39,7 @@ def test_renamed_pitch_range_keys_still_read():
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.toml")), ids=lambda p: p.name)
 def test_every_shipped_config_loads(path):
     cfg = load_config(path)
-    assert cfg.units.inventory and cfg.model.kind in ("hmm", "neural", "joint")
+    assert cfg.units.inventory and cfg.model.kind in ("hmm", "neural", "joint", "ensemble")
 
 
 def test_include_and_overrides(tmp_path):

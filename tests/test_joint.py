@@ -311,9 +311,9 @@ def test_config_section():
         config_from_dict({"model": {"kind": "joint"}, "joint": {"components": 0}}, "<t>")
     with pytest.raises(ConfigError, match="expected an integer"):
         config_from_dict({"model": {"kind": "joint"}, "joint": {"pca": 1.5}}, "<t>")
-    shipped = load_config(REPO / "configs" / "stem-e2va.toml")
+    shipped = load_config(REPO / "configs" / "stem-e2va.toml")  # an ensemble whose joint members read [joint]
     stem = load_config(REPO / "configs" / "stem-e2va-units.toml")
-    assert shipped.model.kind == "joint" and shipped.joint.components == 32
+    assert shipped.model.kind == "ensemble" and shipped.joint.components == 32
     assert shipped.corpus.test_glob == stem.corpus.test_glob and shipped.features.motion == ["opening", "width"]
     over = load_config(REPO / "configs" / "stem-e2va.toml", overrides=["joint.transitions=ergodic"])
     assert over.joint.transitions == "ergodic"
@@ -458,7 +458,7 @@ def test_stem_speaker_tiny(tmp_path):
             shutil.copy(wav, root / "wavfiles")
             shutil.copy(STEM / "matfiles" / f"{wav.stem}.mat", root / "matfiles")
     r = _train_py(["--config", str(REPO / "configs" / "stem-e2va.toml"), "--data", str(root), "--out",
-                   str(tmp_path / "m"), "--set", "joint.components=4", "--set", "joint.pca=12",
+                   str(tmp_path / "m"), "--set", 'model.kind="joint"', "--set", "joint.components=4", "--set", "joint.pca=12",
                    "--set", "joint.transitions=ergodic", "--set", f'features.cache="{tmp_path / "cache"}"'],
                   REPO, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -489,7 +489,8 @@ def test_utterance_normalisation_of_the_speech_statics():
 
 def test_generic_config_trains_an_unlabelled_corpus(tmp_path):
     """configs/generic.toml is the recipe for any corpus without labels: a generic-layout folder with audio and
-    motion only trains a joint model; `--set model.kind="hmm"` on the same folder asks for labels by name."""
+    motion only trains its ensemble (joint + BiLSTM members); `--set model.kind="hmm"` on the same folder asks
+    for labels by name."""
     from torchlip.corpus import open_demo_corpus
 
     demo = open_demo_corpus().root
@@ -502,12 +503,14 @@ def test_generic_config_trains_an_unlabelled_corpus(tmp_path):
         shutil.copy(demo / "motion" / f"vtl{i:04d}.npy", root / "motion")
     sets = ["--set", 'corpus.test_glob=["vtl000[01]"]', "--set", 'features.motion=["opening"]',
             "--set", f'features.cache="{tmp_path / "cache"}"', "--set", "joint.components=4", "--set", "joint.context=2",
-            "--set", "joint.pca=8", "--set", "joint.iterations=20"]
+            "--set", "joint.pca=8", "--set", "joint.iterations=20", "--set", "ensemble.seeds=1", "--set", "neural.epochs=2",
+            "--set", "neural.hidden=8", "--set", "neural.progress=false"]
     r = _train_py(["--config", str(REPO / "configs" / "generic.toml"), "--data", str(root), "--out",
                    str(tmp_path / "model"), "--no-eval", *sets], tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     meta = json.loads((tmp_path / "model" / "model.json").read_text())
-    assert meta["kind"] == "joint" and len(meta["corpus"]["train_ids"]) == 10
+    assert meta["kind"] == "ensemble" and len(meta["corpus"]["train_ids"]) == 10
+    assert [m["dir"] for m in meta["members"]] == ["members/joint-0", "members/neural-0"]
     r = _train_py(["--config", str(REPO / "configs" / "generic.toml"), "--data", str(root), "--out",
                    str(tmp_path / "hmm"), "--no-eval", "--set", 'model.kind="hmm"', *sets[:6]], tmp_path)
     assert r.returncode != 0 and "label" in r.stderr.lower()
