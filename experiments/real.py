@@ -6,6 +6,7 @@ what the recipe's config can change, the finals on the test texts, and a joint-d
     python experiments/real.py search       # recipe variants trained on texts 01-11, scored on texts 12-13
     python experiments/real.py final NAME.. # the chosen variants trained on texts 01-13, scored on texts 14-16
     python experiments/real.py gmm [--split val|test] [--components 32 --context 5 --pca 40 --gv 1 --seed 0]
+    python experiments/real.py fusions      # trained models' trajectories fused (weights, spread, member families)
     python experiments/real.py table        # reports/study/real.md from every result so far
     python experiments/real.py study        # all of the above as this study ran it (about 45 min on 2 cores)
 
@@ -351,7 +352,21 @@ ENSEMBLE = {
 }
 
 
+# BiLSTM regressions (configs/bilstm.toml) with other [neural] settings: the ensemble's BiLSTM members searched
+BILSTM = {
+    "bl-drop3": ("neural.dropout=0.3",),
+    "bl-wd": ("neural.weight_decay=0.0001",),
+    "bl-h32": ("neural.hidden=32",),
+    "bl-h128": ("neural.hidden=128",),
+    "bl-gru": ('neural.encoder="bigru"',),
+    "bl-l3": ("neural.layers=3",),
+}
+
+
 def build(name: str, split: str) -> Path:
+    if name.split("-seed")[0] in BILSTM:
+        base, _, seed = name.partition("-seed")
+        return train(name, split, "bilstm.toml", BILSTM[base] + (f"neural.seed={int(seed or 0)}", "neural.progress=false"))
     if name.split("-seed")[0] in ("neural", "bilstm"):  # neural, bilstm, bilstm-seed1, ...
         kind, _, seed = name.partition("-seed")
         sets = ("neural.progress=false",) + ((f"neural.seed={int(seed)}",) if seed else ())
@@ -527,6 +542,78 @@ def gmm(split: str, components: int, context: int, pca: int, gv: bool, seed: int
 # ------------------------------------------------------------------------------------------------ report
 
 
+# ------------------------------------------------------------------------------------------------ fusion
+
+_SEEDS = ("", "-seed1", "-seed2")
+
+
+def _trajectories(model_name: str, split: str) -> dict:
+    """id -> (T,) opening of a trained model directory on a split's scored utterances (cached in memory)."""
+    key = (model_name, split)
+    if key not in _TRAJ:
+        f = model_opening(build(model_name, split))
+        _TRAJ[key] = {n: f(n) for n in names(split)[1]}
+    return _TRAJ[key]
+
+
+_TRAJ: dict = {}
+
+
+def fusion(split: str, name: str, members: list, weights=None, spread: str = "members") -> dict:
+    """The trajectories of trained model directories fused with torchlip.ensemble.fuse_trajectories (what
+    ``[model] kind = "ensemble"`` does at synthesis), without training an ensemble: for the weight, spread and
+    member-family variants. ``spread = "training"``: the mean's spread scaled to the training utterances'
+    mean per-utterance standard deviation of the reference opening instead of the members' (not in the
+    library). Scored like the GMM rows (stem figures; evaluate.py's closure definition on stem_eval's opening)."""
+    import torch
+    from torchlip.ensemble import fuse_trajectories
+
+    res = RESULTS / f"{split}-{name}.json"
+    if res.exists():
+        r = json.loads(res.read_text())
+        print(_line(r))
+        return r
+    parts = [_trajectories(m, split) for m in members]
+    target = float(np.mean([_opening(n).std() for n in names(split)[0]]))
+    trajs = {}
+    for n in names(split)[1]:
+        T = min(len(p[n]) for p in parts)
+        y = torch.from_numpy(np.stack([p[n][:T] for p in parts]))[..., None]  # (K, T, 1)
+        out = fuse_trajectories(y, weights, "none" if spread == "training" else spread)[:, 0].numpy()
+        if spread == "training":
+            out = out.mean() + (out - out.mean()) * target / out.std()
+        trajs[n] = out
+    r = {"name": f"{split}-{name}", "label": name, "split": split, "train_s": None, "members": members,
+         "weights": weights, "spread": spread, "stem": stem_figures(split, lambda n: trajs[n]),
+         "metrics": metrics_figures(split, trajs)}
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    res.write_text(json.dumps(r, indent=1))
+    print(_line(r), flush=True)
+    return r
+
+
+def fusions() -> None:
+    """The fusion variants of the validation split, each over the three seeds' members (seed suffix = the
+    members' seed); "3+3": all three seeds of both families in one ensemble."""
+    joint, bilstm = "joint-floor01", "bilstm"
+    for i, s in enumerate(_SEEDS):
+        sfx = f"-seed{i}" if i else ""
+        fusion("val", f"fuse-jb{sfx}", [joint + s, bilstm + s])
+        fusion("val", f"fuse-jb-mean{sfx}", [joint + s, bilstm + s], spread="none")
+        fusion("val", f"fuse-jb-w03{sfx}", [joint + s, bilstm + s], [0.3, 0.7])
+        fusion("val", f"fuse-jb-w07{sfx}", [joint + s, bilstm + s], [0.7, 0.3])
+        fusion("val", f"fuse-jbn{sfx}", [joint + s, bilstm + s, "neural" + s])
+        fusion("val", f"fuse-jn{sfx}", [joint + s, "neural" + s])
+    three = [joint + s for s in _SEEDS] + [bilstm + s for s in _SEEDS]
+    fusion("val", "fuse-3+3", three)
+    fusion("val", "fuse-3+3-training", three, spread="training")
+    fusion("val", "fuse-3+3+3-neural", three + ["neural" + s for s in _SEEDS])
+    for b in ("bl-drop3", "bl-wd", "bl-h32", "bl-h128", "bl-gru", "bl-l3"):
+        for i, s in enumerate(_SEEDS):
+            fusion("val", f"fuse-j-{b}{f'-seed{i}' if i else ''}", [joint + s, b + s])
+        fusion("val", f"fuse-3+3-{b}", [joint + s for s in _SEEDS] + [b + s for s in _SEEDS])
+
+
 def table() -> str:
     rows = [json.loads(p.read_text()) for p in sorted(RESULTS.glob("*.json"))]
     head = ("| split | model | closure F1 / recall / precision (stem_eval) | r (opening, per utt.) | range ratio | "
@@ -644,11 +731,19 @@ def study() -> None:
     # with the floor 0.01: more components, more principal components
     search([f"{b}{s}" for b in ("joint-m64", "joint-pca60", "joint-pca80", "joint-pca60-floor02")
             for s in ("", "-seed1", "-seed2")])
+    # fusing joint models with BiLSTMs ([model] kind = "ensemble"): the fusion variants from the members'
+    # trajectories, then the ensembles as trained by train.py, and the finals
+    search(["bilstm", "bilstm-seed1", "bilstm-seed2", "neural-seed1", "neural-seed2"]
+           + [f"{b}{s}" for b in BILSTM for s in _SEEDS])
+    fusions()
+    search([f"{b}{s}" for b in ("ensemble", "ensemble-s1", "ensemble-pca60") for s in _SEEDS])
+    final(["bilstm", "ensemble", "ensemble-seed1", "ensemble-seed2"])
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("command", choices=["prepare", "baselines", "search", "final", "gmm", "table", "study", "calibrate"])
+    ap.add_argument("command", choices=["prepare", "baselines", "search", "final", "gmm", "table", "study", "calibrate",
+                                        "fusions"])
     ap.add_argument("names", nargs="*")
     ap.add_argument("--split", default="val", choices=["val", "test"])
     ap.add_argument("--components", type=int, default=32)
@@ -669,6 +764,8 @@ def main(argv=None) -> int:
         calibrate(a.names)
     elif a.command == "study":
         study()
+    elif a.command == "fusions":
+        fusions()
     elif a.command == "gmm":
         gmm(a.split, a.components, a.context, a.pca, bool(a.gv), a.seed)
     table()
