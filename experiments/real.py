@@ -339,6 +339,7 @@ JOINT = {
     "joint-pca60": ("joint.pca=60",),
     "joint-pca80": ("joint.pca=80",),
     "joint-pca60-floor02": ("joint.pca=60", "joint.covariance_floor=0.02"),
+    "joint-pos50": ("joint.position=50",),  # where the frame lies relative to the voiced speech (joint.position)
 }
 
 # [model] kind = "ensemble" (configs/stem-e2va.toml as shipped: three joint models with the floor 0.01 and three
@@ -349,6 +350,7 @@ ENSEMBLE = {
     "ensemble-s1": ("ensemble.seeds=1",),
     "ensemble-none": ('ensemble.spread="none"',),
     "ensemble-pca60": ("joint.pca=60",),
+    "ensemble-pos50": ("joint.position=50",),
 }
 
 
@@ -380,7 +382,7 @@ def build(name: str, split: str) -> Path:
         return train(name, split, "stem-e2va.toml", sets)
     if name.split("-seed")[0] in JOINT:  # [model] kind = "joint"
         base, _, seed = name.partition("-seed")
-        sets = JOINT[base]
+        sets = ('model.kind="joint"',) + JOINT[base]  # one joint model (configs/stem-e2va.toml is an ensemble of them)
         return train(name, split, "stem-e2va.toml", sets + ((f"joint.seed={int(seed)}",) if seed else ()))
     if name == "study-config":  # configs/stem-e2va-study.toml as written (must equal hmm-k12-mge-ip10)
         return train(name, split, "stem-e2va-study.toml")
@@ -737,6 +739,11 @@ def study() -> None:
            + [f"{b}{s}" for b in BILSTM for s in _SEEDS])
     fusions()
     search([f"{b}{s}" for b in ("ensemble", "ensemble-s1", "ensemble-pca60") for s in _SEEDS])
+    # where the frame lies relative to the voiced speech, as joint statics, alone and fused
+    search([f"joint-pos50{s}" for s in _SEEDS])
+    for i, s in enumerate(_SEEDS):
+        fusion("val", f"fuse-jpos-b{f'-seed{i}' if i else ''}", ["joint-pos50" + s, "bilstm" + s])
+    fusion("val", "fuse-3+3-jpos", ["joint-pos50" + s for s in _SEEDS] + ["bilstm" + s for s in _SEEDS])
     final(["bilstm", "ensemble", "ensemble-seed1", "ensemble-seed2"])
 
 

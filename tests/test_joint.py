@@ -515,3 +515,46 @@ def test_generic_config_trains_an_unlabelled_corpus(tmp_path):
                    str(tmp_path / "hmm"), "--no-eval", "--set", 'model.kind="hmm"', *sets[:6]], tmp_path)
     assert r.returncode != 0 and "label" in r.stderr.lower()
     assert not (tmp_path / "hmm").exists()
+
+
+def test_voicing_distances_against_brute_force():
+    from torchlip.joint.model import voicing_distances
+
+    g = torch.Generator().manual_seed(3)
+    for T, p in ((1, 0.5), (40, 0.3), (200, 0.05), (30, 0.0), (30, 1.0)):
+        v = torch.rand(T, generator=g) < p
+        for limit in (1, 7, 50):
+            got = voicing_distances(v, limit) * limit
+            on = [i for i in range(T) if v[i]]
+            for t in range(T):
+                nxt = min([i - t for i in on if i >= t], default=limit)
+                prv = min([t - i for i in on if i <= t], default=limit)
+                assert got[t].tolist() == pytest.approx([min(nxt, limit), min(prv, limit)], abs=1e-9), (T, p, limit, t)
+
+
+def test_position_statics_are_appended_and_read_at_synthesis(tmp_path):
+    """joint.position > 0 adds the two voicing distances to the statics; the model trains and synthesises with
+    them (its input has two more columns), and 0 leaves the statics as they were."""
+    from torchlip.joint.model import speech_statics, voicing_distances
+
+    T = 30
+    speech, lf0 = torch.randn(T, 39), torch.randn(T, 3)
+    voiced = torch.zeros(T, 3, dtype=torch.bool)
+    voiced[10:20] = True
+    plain = speech_statics(speech, lf0, voiced, 12)
+    pos = speech_statics(speech, lf0, voiced, 12, position=8)
+    assert pos.shape == (T, plain.shape[1] + 2)
+    assert torch.equal(pos[:, :-2], plain) and torch.equal(pos[:, -2:], voicing_distances(voiced[:, 0], 8))
+    toml = tmp_path / "tiny.toml"
+    toml.write_text(TINY.format(cache=tmp_path / "cache", transitions="none") + "position = 8\n")
+    r = _train_py(["--config", str(toml), "--out", str(tmp_path / "model"), "--no-eval"], tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    meta = json.loads((tmp_path / "model" / "model.json").read_text())
+    assert meta["input_dim"] == plain.shape[1] + 2 and meta["config"]["joint"]["position"] == 8
+    from torchlip.corpus import open_demo_corpus
+
+    audio = next(iter(open_demo_corpus())).load_audio()
+    out = LipSynthesizer.load(tmp_path / "model").synth(audio.waveform, audio.sample_rate)
+    assert bool(torch.isfinite(out.trajectory).all())
+    with pytest.raises(ConfigError, match="position"):
+        config_from_dict({"model": {"kind": "joint"}, "joint": {"position": -1}}, "<t>")

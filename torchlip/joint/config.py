@@ -26,6 +26,7 @@ class JointConfig:
     context_stride: int = 1  # frames between the stacked frames (the window spans +-context * context_stride)
     pca: int = 40  # principal components of the stacked, standardised frames (whitened)
     normalise: str = "none"  # "utterance": each utterance's mean taken out of its cepstra, energy and log F0
+    position: int = 0  # > 0: frames to the next / since the last voiced frame (clipped at this) as two more statics
     # the mixture on [z; y], y = lips static + delta + delta-delta (standardised)
     components: int = 32
     covariance_floor: float = 1e-3  # added to every covariance diagonal (standardised units; sklearn's reg_covar)
@@ -59,6 +60,7 @@ class JointConfig:
         need(self.context >= 0, "context", "must be >= 0")
         need(self.context_stride >= 1, "context_stride", "must be >= 1")
         need(self.pca >= 1, "pca", "must be >= 1")
+        need(self.position >= 0, "position", "must be >= 0 (0: off)")
         need(self.components >= 1, "components", "must be >= 1")
         need(0.0 < self.covariance_floor < 1.0, "covariance_floor", "must be in (0, 1)")
         need(self.iterations >= 1, "iterations", "must be >= 1")

@@ -33,19 +33,41 @@ class JointOutput(NamedTuple):
     precision: Tensor
 
 
-def speech_statics(speech: Tensor, lf0: Tensor, voiced: Tensor, n_ceps: int, normalise: str = "none") -> Tensor:
+def voicing_distances(voiced: Tensor, limit: int) -> Tensor:
+    """``(T, 2)`` float64: frames to the next voiced frame and frames since the last one (0 on a voiced frame),
+    each clipped at ``limit`` and divided by it (1: no voiced frame within ``limit`` frames that way)."""
+    v = voiced.bool()
+    T = v.shape[0]
+    t = torch.arange(T)
+    on = torch.nonzero(v).flatten()
+    if on.numel() == 0:
+        return torch.ones(T, 2, dtype=_F64)
+    i = torch.searchsorted(on, t)  # first voiced frame >= t
+    nxt = torch.where(i < on.numel(), on[i.clamp(max=on.numel() - 1)] - t, torch.full_like(t, limit))
+    j = torch.searchsorted(on, t, right=True) - 1  # last voiced frame <= t
+    prv = torch.where(j >= 0, t - on[j.clamp(min=0)], torch.full_like(t, limit))
+    return torch.stack([nxt, prv], 1).clamp(max=limit).to(_F64) / limit
+
+
+def speech_statics(speech: Tensor, lf0: Tensor, voiced: Tensor, n_ceps: int, normalise: str = "none",
+                   position: int = 0) -> Tensor:
     """The speech statics the joint model reads, ``(T, n_ceps + 3)`` float64: the ``n_ceps`` mel-cepstra and the
     energy (the static columns of the front end's ``speech`` stream), log F0 with unvoiced frames interpolated
     (:func:`~torchlip.joint.functional.interpolate_unvoiced`) and the voicing flag (0 / 1).
 
     ``normalise = "utterance"``: the utterance's own mean is subtracted from the cepstra, the energy and the
     log F0 (cepstral mean normalisation, with the F0 level and loudness of the utterance taken out), so that
-    the mixture sees the speech relative to its speaker's and recording's level; the voicing flag is kept."""
+    the mixture sees the speech relative to its speaker's and recording's level; the voicing flag is kept.
+
+    ``position > 0`` appends :func:`voicing_distances` (``(T, 2)``, clipped at ``position`` frames): where the
+    frame lies relative to the voiced speech around it, e.g. in the silence before an utterance starts."""
     v = voiced[:, 0].bool()
     x = torch.cat([speech[:, : n_ceps + 1].to(_F64), JF.interpolate_unvoiced(lf0[:, 0], v)[:, None],
                    v.to(_F64)[:, None]], dim=1)
     if normalise == "utterance":
         x = torch.cat([x[:, :-1] - x[:, :-1].mean(0, keepdim=True), x[:, -1:]], dim=1)
+    if position > 0:
+        x = torch.cat([x, voicing_distances(v, position)], dim=1)
     return x
 
 

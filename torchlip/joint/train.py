@@ -48,7 +48,7 @@ __all__ = ["train_joint", "joint_items"]
 _F64 = torch.float64
 
 
-def joint_items(feats, motion, windows, n_ceps: int, normalise: str = "none") -> list:
+def joint_items(feats, motion, windows, n_ceps: int, normalise: str = "none", position: int = 0) -> list:
     """Per utterance: ``id``; the front end's ``speech``, ``lf0``, ``voiced`` (what synthesis reads); ``x``
     ``(T, n_ceps + 3)`` speech statics; ``y`` ``(T, K·D)`` the motion columns (zeros where not valid);
     ``valid (T,)`` frames with valid lip features; ``usable (T,)`` valid frames whose every window reads only
@@ -60,7 +60,7 @@ def joint_items(feats, motion, windows, n_ceps: int, normalise: str = "none") ->
         valid = f.lips_valid.bool() & torch.isfinite(y).all(-1)
         usable = window_mask(valid, windows, dim=0).all(-1) & valid
         out.append({"id": f.id, "speech": f.speech.float(), "lf0": f.lf0.float(), "voiced": f.lf0_voiced.bool(),
-                    "x": speech_statics(f.speech, f.lf0, f.lf0_voiced, n_ceps, normalise),
+                    "x": speech_statics(f.speech, f.lf0, f.lf0_voiced, n_ceps, normalise, position),
                     "y": torch.where(valid[:, None], y, torch.zeros_like(y)), "valid": valid, "usable": usable})
     return out
 
@@ -113,8 +113,8 @@ def train_joint(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None
     motion = list(cfg.features.motion)
     corpus, train_c, test_c, fc, train_f, test_f, screening = screened_splits(cfg, log)
     windows = fc.windows
-    items = joint_items(train_f, motion, windows, fc.n_ceps, jc.normalise)
-    test_items = joint_items(test_f, motion, windows, fc.n_ceps, jc.normalise)
+    items = joint_items(train_f, motion, windows, fc.n_ceps, jc.normalise, jc.position)
+    test_items = joint_items(test_f, motion, windows, fc.n_ceps, jc.normalise, jc.position)
     fit = [it for it in items if int(it["usable"].sum()) > 0]
     if len(fit) < max(1, cfg.corpus.min_utterances):
         raise ValueError(f"{cfg.source}: {len(fit)} of {len(items)} training utterances have frames with valid lip "
