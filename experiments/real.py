@@ -362,6 +362,8 @@ BILSTM = {
     "bl-h128": ("neural.hidden=128",),
     "bl-gru": ('neural.encoder="bigru"',),
     "bl-l3": ("neural.layers=3",),
+    "bl-warp10": ("neural.time_warp=0.1",),
+    "bl-warp20": ("neural.time_warp=0.2",),
 }
 
 
@@ -739,6 +741,12 @@ def study() -> None:
            + [f"{b}{s}" for b in BILSTM for s in _SEEDS])
     fusions()
     search([f"{b}{s}" for b in ("ensemble", "ensemble-s1", "ensemble-pca60") for s in _SEEDS])
+    # BiLSTM members trained on time-warped utterances, alone and fused
+    for b in ("bl-warp10", "bl-warp20"):
+        search([f"{b}{s}" for s in _SEEDS])
+        for i, s in enumerate(_SEEDS):
+            fusion("val", f"fuse-j-{b}{f'-seed{i}' if i else ''}", ["joint-floor01" + s, b + s])
+        fusion("val", f"fuse-3+3-{b}", ["joint-floor01" + s for s in _SEEDS] + [b + s for s in _SEEDS])
     # where the frame lies relative to the voiced speech, as joint statics, alone and fused
     search([f"joint-pos50{s}" for s in _SEEDS])
     for i, s in enumerate(_SEEDS):

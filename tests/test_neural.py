@@ -263,8 +263,9 @@ class _Crash(Exception):
     pass
 
 
-def test_resume_gives_the_uninterrupted_model(tmp_path, cache):
-    cfg = _cfg(cache, epochs=3)
+@pytest.mark.parametrize("warp", [0.0, 0.2])
+def test_resume_gives_the_uninterrupted_model(tmp_path, cache, warp):
+    cfg = _cfg(cache, epochs=3, time_warp=warp)
     full = tmp_path / "full"
     train_neural(cfg, full, log=lambda s: None)
 
@@ -294,7 +295,31 @@ def test_resume_gives_the_uninterrupted_model(tmp_path, cache):
     with pytest.raises(_Crash):
         train_neural(cfg, other, log=crash_after_two)
     with pytest.raises(ValueError, match="hidden"):
-        train_neural(_cfg(cache, epochs=3, hidden=8), other, resume=True, log=lambda s: None)
+        train_neural(_cfg(cache, epochs=3, hidden=8, time_warp=warp), other, resume=True, log=lambda s: None)
+
+
+def test_time_warp_resamples_every_stream():
+    from torchlip.nn.train import time_warp
+
+    T = 21
+    ramp = torch.arange(T, dtype=torch.float32)[:, None]
+    valid = torch.ones(T, dtype=torch.bool)
+    valid[10] = False
+    voiced = torch.zeros(T, 3, dtype=torch.bool)
+    voiced[5:15] = True
+    item = {"id": "u", "speech": ramp.expand(-1, 39).clone(), "lf0": 2 * ramp.expand(-1, 3).clone(),
+            "y": -ramp.expand(-1, 2).clone(), "voiced": voiced, "valid": valid}
+    assert time_warp(item, 1.0) is item
+    out = time_warp(item, 41 / 21)  # 41 frames, every other one halfway between two originals
+    assert out["speech"].shape == (41, 39) and out["lf0"].shape == (41, 3) and out["y"].shape == (41, 2)
+    torch.testing.assert_close(out["speech"][:, 0], torch.linspace(0, 20, 41))  # linear streams stay linear
+    torch.testing.assert_close(out["y"][:, 1], -torch.linspace(0, 20, 41))
+    assert out["valid"].tolist() == [not (19 <= t <= 21) for t in range(41)]  # frames touching frame 10
+    assert out["voiced"][:, 0].tolist() == [9 <= t <= 28 for t in range(41)]  # nearer frame (ties: later)
+    short = time_warp(item, 0.5)
+    assert short["speech"].shape[0] == 10 and bool(torch.isfinite(short["speech"]).all())
+    with pytest.raises(ConfigError, match="time_warp"):
+        config_from_dict({"model": {"kind": "neural"}, "neural": {"time_warp": 0.7}}, "<t>")
 
 
 def test_training_learns(tmp_path, cache):

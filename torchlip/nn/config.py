@@ -39,6 +39,7 @@ class NeuralConfig:
     buckets: int = 4  # length buckets: batches are drawn within a bucket, bucket batches shuffled
     learning_rate: float = 0.003
     weight_decay: float = 0.0
+    time_warp: float = 0.0  # > 0: each training utterance resampled in time by a factor in [1 - w, 1 + w] per batch
     grad_clip: float = 1.0  # max gradient norm (0: no clipping)
     validation_fraction: float = 0.1  # of the training split, for early stopping (never the test split)
     patience: int = 10  # epochs without a validation improvement before stopping (0: never stop early)
@@ -71,6 +72,7 @@ class NeuralConfig:
         need(self.buckets >= 1, "buckets", "must be >= 1")
         need(self.learning_rate > 0.0, "learning_rate", "must be > 0")
         need(self.weight_decay >= 0.0, "weight_decay", "must be >= 0")
+        need(0.0 <= self.time_warp < 0.5, "time_warp", "must be in [0, 0.5)")
         need(self.grad_clip >= 0.0, "grad_clip", "must be >= 0 (0: no clipping)")
         need(0.0 <= self.validation_fraction < 1.0, "validation_fraction", "must be in [0, 1)")
         need(self.patience >= 0, "patience", "must be >= 0 (0: no early stopping)")

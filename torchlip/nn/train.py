@@ -38,7 +38,7 @@ from torchlip.nn.model import NeuralLipModel, torch_threads
 from torchlip.nn.persistence import save_model_files
 from torchlip.nn.synthesizer import NeuralLipSynthesizer
 
-__all__ = ["train_neural", "LengthBucketSampler", "collate", "select_lip_columns", "fit_normalisation",
+__all__ = ["train_neural", "LengthBucketSampler", "collate", "time_warp", "select_lip_columns", "fit_normalisation",
            "checkpoint_path", "evaluate_split"]
 # Keys of [neural] that may differ when a run is resumed (they do not change what one epoch computes).
 _RESUMABLE = ("epochs", "patience", "progress", "threads")
@@ -60,6 +60,27 @@ def _items(feats, motion) -> list:
         out.append({"id": f.id, "speech": f.speech.float(), "lf0": f.lf0.float(), "voiced": f.lf0_voiced.bool(),
                     "y": torch.where(valid[:, None], y, torch.zeros_like(y)), "valid": valid})
     return out
+
+
+def time_warp(item: dict, factor: float) -> dict:
+    """An utterance item resampled in time by ``factor`` (``T' = round(T · factor)`` frames, speech as if spoken
+    ``1 / factor`` times as fast): frame ``t'`` reads the original at ``s = t' (T - 1) / (T' - 1)``, linearly
+    interpolated for the continuous streams (speech, lf0, y), the nearer frame for the voicing flags, and valid
+    only where every frame it reads (with a non-zero weight) is. The Δ / Δ² columns are interpolated as they are (not rescaled)."""
+    T = item["speech"].shape[0]
+    Tn = max(2, int(round(T * factor)))
+    if T < 2 or Tn == T:
+        return item
+    pos = torch.linspace(0, T - 1, Tn)
+    lo = pos.floor().long().clamp(max=T - 2)
+    frac = (pos - lo)[:, None]
+
+    def lerp(x):
+        return (x[lo] * (1 - frac) + x[lo + 1] * frac).to(x.dtype)
+
+    near = torch.where(frac[:, 0] < 0.5, lo, lo + 1)
+    return {**item, "speech": lerp(item["speech"]), "lf0": lerp(item["lf0"]), "y": lerp(item["y"]),
+            "voiced": item["voiced"][near], "valid": item["valid"][lo] & (item["valid"][lo + 1] | (frac[:, 0] == 0))}
 
 
 def collate(items: List[dict]) -> dict:
@@ -327,8 +348,16 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
 
         sampler = LengthBucketSampler([it["speech"].shape[0] for it in fit_items], ncfg.batch_size, ncfg.buckets,
                                       ncfg.seed)
-        loader = torch.utils.data.DataLoader(fit_items, batch_sampler=sampler, collate_fn=collate, num_workers=0,
-                                             generator=torch.Generator().manual_seed(ncfg.seed))
+        warp_gen = torch.Generator()  # reseeded with (seed, epoch) every epoch, so that a resumed run draws the same
+
+        def collate_warped(batch):  # the training batches only; validation and test see the speech as it is
+            if ncfg.time_warp > 0:
+                f = 1.0 + ncfg.time_warp * (2.0 * torch.rand(len(batch), generator=warp_gen) - 1.0)
+                batch = [time_warp(it, float(fi)) for it, fi in zip(batch, f)]
+            return collate(batch)
+
+        loader = torch.utils.data.DataLoader(fit_items, batch_sampler=sampler, collate_fn=collate_warped,
+                                             num_workers=0, generator=torch.Generator().manual_seed(ncfg.seed))
         params = [p for p in model.parameters() if p.requires_grad]
         epoch = state["epoch"]
         while epoch < ncfg.epochs and not state["stopped"]:
@@ -336,6 +365,7 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
             t0 = time.perf_counter()
             model.train()
             sampler.set_epoch(epoch)
+            warp_gen.manual_seed(ncfg.seed * 1_000_003 + epoch)
             tot = n = 0.0
             bar = tqdm(loader, desc=f"epoch {epoch}/{ncfg.epochs}", leave=False, disable=not ncfg.progress,
                        unit="batch")
