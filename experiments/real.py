@@ -339,7 +339,8 @@ JOINT = {
     "joint-pca60": ("joint.pca=60",),
     "joint-pca80": ("joint.pca=80",),
     "joint-pca60-floor02": ("joint.pca=60", "joint.covariance_floor=0.02"),
-    "joint-pos50": ("joint.position=50",),  # where the frame lies relative to the voiced speech (joint.position)
+    "joint-pos50": ("joint.position=50",),
+    "joint-floor01-ergodic": ('joint.transitions="ergodic"',),  # the HMM form with the shipped floor  # where the frame lies relative to the voiced speech (joint.position)
 }
 
 # [model] kind = "ensemble" (configs/stem-e2va.toml as shipped: three joint models with the floor 0.01 and three
@@ -741,6 +742,11 @@ def study() -> None:
            + [f"{b}{s}" for b in BILSTM for s in _SEEDS])
     fusions()
     search([f"{b}{s}" for b in ("ensemble", "ensemble-s1", "ensemble-pca60") for s in _SEEDS])
+    # the joint members in their HMM form (ergodic), with the shipped floor, alone and fused
+    search([f"joint-floor01-ergodic{s}" for s in _SEEDS])
+    for i, s in enumerate(_SEEDS):
+        fusion("val", f"fuse-jerg-b{f'-seed{i}' if i else ''}", ["joint-floor01-ergodic" + s, "bilstm" + s])
+    fusion("val", "fuse-3+3-jerg", ["joint-floor01-ergodic" + s for s in _SEEDS] + ["bilstm" + s for s in _SEEDS])
     # BiLSTM members trained on time-warped utterances, alone and fused
     for b in ("bl-warp10", "bl-warp20"):
         search([f"{b}{s}" for s in _SEEDS])
