@@ -365,6 +365,8 @@ BILSTM = {
     "bl-l3": ("neural.layers=3",),
     "bl-warp10": ("neural.time_warp=0.1",),
     "bl-warp20": ("neural.time_warp=0.2",),
+    "bl-corr05": ("neural.correlation_weight=0.5",),
+    "bl-corr1": ("neural.correlation_weight=1.0",),
 }
 
 
@@ -747,8 +749,8 @@ def study() -> None:
     for i, s in enumerate(_SEEDS):
         fusion("val", f"fuse-jerg-b{f'-seed{i}' if i else ''}", ["joint-floor01-ergodic" + s, "bilstm" + s])
     fusion("val", "fuse-3+3-jerg", ["joint-floor01-ergodic" + s for s in _SEEDS] + ["bilstm" + s for s in _SEEDS])
-    # BiLSTM members trained on time-warped utterances, alone and fused
-    for b in ("bl-warp10", "bl-warp20"):
+    # BiLSTM members trained on time-warped utterances or with a correlation term, alone and fused
+    for b in ("bl-warp10", "bl-warp20", "bl-corr05", "bl-corr1"):
         search([f"{b}{s}" for s in _SEEDS])
         for i, s in enumerate(_SEEDS):
             fusion("val", f"fuse-j-{b}{f'-seed{i}' if i else ''}", ["joint-floor01" + s, b + s])

@@ -4,6 +4,7 @@ import json
 import math
 import shutil
 
+import numpy as np
 import pytest
 import torch
 
@@ -472,3 +473,34 @@ def test_train_py_quiet_silences_the_epoch_bars(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert "epoch 1/1" in r.stdout  # the log line
     assert "batch/s" not in r.stderr and "s/batch" not in r.stderr and "epoch 1/1:" not in r.stderr  # no bar
+
+
+def test_correlation_loss_against_numpy():
+    from torchlip.nn.functional import correlation_loss
+
+    g = torch.Generator().manual_seed(5)
+    B, T, D = 3, 40, 2
+    y = torch.randn(B, T, D, generator=g, dtype=torch.float64).cumsum(1)
+    c = y + torch.randn(B, T, D, generator=g, dtype=torch.float64)
+    valid = torch.ones(B, T, dtype=torch.bool)
+    valid[0, 30:] = False  # padding / missing lips
+    valid[1, 5:9] = False
+    valid[2, 1:] = False  # one valid frame: left out
+    want = []
+    for b in range(2):
+        m = valid[b].numpy()
+        for d in range(D):
+            want.append(1.0 - np.corrcoef(c[b, m, d].numpy(), y[b, m, d].numpy())[0, 1])
+    got = correlation_loss(c, y, valid, eps=0.0)
+    assert float(got) == pytest.approx(float(np.mean(want)), abs=1e-12)
+    c2 = torch.where(valid[..., None], c, torch.full_like(c, 1e6))  # invalid frames do not count
+    assert float(correlation_loss(c2, y, valid, eps=0.0)) == pytest.approx(float(got), abs=1e-9)
+    assert float(correlation_loss(3.0 * y - 7.0, y, valid)) == pytest.approx(0.0, abs=1e-6)  # offset and scale free
+    still = torch.zeros_like(y, requires_grad=True)
+    flat = correlation_loss(still, y, valid)  # a still output: r = 0, finite gradients
+    flat.backward()
+    assert float(flat.detach()) == pytest.approx(1.0) and bool(torch.isfinite(still.grad).all())
+    assert float(correlation_loss(c, y, torch.zeros(B, T, dtype=torch.bool))) == 0.0
+    with pytest.raises(ConfigError, match="correlation_weight"):
+        config_from_dict({"model": {"kind": "neural"}, "neural": {"correlation_weight": 0.5, "loss": "trajectory"}},
+                         "<t>")

@@ -28,6 +28,7 @@ class NeuralConfig:
     conformer_ff: int = 2  # feed-forward expansion factor
     head: str = "mlpg"  # mlpg | regression
     loss: str = "mge"  # mge | trajectory (mlpg head only; the regression head uses MSE)
+    correlation_weight: float = 0.0  # > 0: + this x mean(1 - r) of each utterance's statics (not with "trajectory")
     max_log_precision: float = 6.0  # predicted log-precisions (normalised units) are bounded to +-this
     # inference
     global_variance: bool = False  # MLPG head: generate with global-variance compensation (mlpg_gv)
@@ -55,6 +56,9 @@ class NeuralConfig:
         need(self.encoder in ENCODERS, "encoder", f"expected one of {list(ENCODERS)}")
         need(self.head in HEADS, "head", f"expected one of {list(HEADS)}")
         need(self.loss in LOSSES, "loss", f"expected one of {list(LOSSES)}")
+        need(self.correlation_weight >= 0.0, "correlation_weight", "must be >= 0")
+        need(self.correlation_weight == 0.0 or self.head == "regression" or self.loss == "mge", "correlation_weight",
+             "the trajectory loss is a likelihood: add the correlation term to the MGE or regression loss")
         need(self.hidden >= 1, "hidden", "must be >= 1")
         need(self.layers >= 1, "layers", "must be >= 1")
         need(0.0 <= self.dropout < 1.0, "dropout", "must be in [0, 1)")

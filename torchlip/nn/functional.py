@@ -9,7 +9,8 @@ from torch import Tensor
 
 from torchlip.functional.paramgen import trajectory_log_likelihood
 
-__all__ = ["MLPG_ENGINE", "length_mask", "normalise_inputs", "head_statistics", "mge_loss", "trajectory_nll"]
+__all__ = ["MLPG_ENGINE", "length_mask", "normalise_inputs", "head_statistics", "mge_loss", "correlation_loss",
+           "trajectory_nll"]
 
 # The banded solver engine of every MLPG call here: block cyclic reduction in plain tensor ops. The compiled
 # CPU sweep is faster per call, but once its OpenMP thread pool has started, the pool's threads compete with
@@ -52,6 +53,24 @@ def mge_loss(c: Tensor, y: Tensor, valid: Tensor, scale: Tensor) -> Tensor:
     w = valid.to(c.dtype)[..., None]
     err = torch.where(valid[..., None], (c - y) / scale, torch.zeros_like(c))
     return (err.pow(2) * w).sum() / (w.sum() * c.shape[-1]).clamp_min(1.0)
+
+
+def correlation_loss(c: Tensor, y: Tensor, valid: Tensor, eps: float = 1e-6) -> Tensor:
+    """``mean over (b, d) of 1 - r_bd``: Pearson's r between ``c[b, :, d]`` and ``y[b, :, d]`` over the valid
+    frames of utterance ``b`` (``c, y (B, T, D)``, ``valid (B, T)``), i.e. how well each utterance's shape is
+    followed whatever its offset and scale. ``r = Σ c̃ ỹ / sqrt(Σ c̃² Σ ỹ² + eps)`` with ``c̃, ỹ`` centred on
+    the valid frames; utterances with fewer than 2 valid frames are left out (0 when none is left)."""
+    w = valid.to(c.dtype)[..., None]  # (B, T, 1)
+    n = w.sum(1, keepdim=True)  # (B, 1, 1)
+    keep = n[:, 0, 0] >= 2
+    if not bool(keep.any()):
+        return c.sum() * 0.0
+    cm = (c * w).sum(1, keepdim=True) / n.clamp_min(1.0)
+    ym = (y * w).sum(1, keepdim=True) / n.clamp_min(1.0)
+    ct = torch.where(valid[..., None], c - cm, torch.zeros_like(c))
+    yt = torch.where(valid[..., None], y - ym, torch.zeros_like(y))
+    r = (ct * yt).sum(1) / ((ct.pow(2).sum(1) * yt.pow(2).sum(1)) + eps).sqrt()  # (B, D)
+    return (1.0 - r[keep]).mean()
 
 
 def trajectory_nll(y: Tensor, mean: Tensor, precision: Tensor, valid: Tensor, scale: Tensor, windows) -> Tensor:

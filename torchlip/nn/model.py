@@ -46,8 +46,8 @@ from torch import Tensor, nn
 from torchlip.functional.paramgen import gv_statistics, mlpg, mlpg_gv
 from torchlip.nn.config import NeuralConfig
 from torchlip.nn.encoders import ConformerEncoder, RecurrentEncoder, reverse_padded  # noqa: F401
-from torchlip.nn.functional import (MLPG_ENGINE, head_statistics, length_mask, mge_loss,  # noqa: F401
-                                    normalise_inputs, trajectory_nll)
+from torchlip.nn.functional import (MLPG_ENGINE, correlation_loss, head_statistics, length_mask,  # noqa: F401
+                                    mge_loss, normalise_inputs, trajectory_nll)
 from torchlip.windows import DELTA_WINDOWS, as_windows
 
 __all__ = [
@@ -179,7 +179,10 @@ class NeuralLipModel(nn.Module):
             mean, prec = self.statistics(speech, lf0, voiced, lengths)
             return trajectory_nll(target, mean, prec, valid, self.static_scale, self.windows)
         out = self(speech, lf0, voiced, lengths)
-        return mge_loss(out.trajectory, target, valid, self.static_scale)
+        loss = mge_loss(out.trajectory, target, valid, self.static_scale)
+        if self.config.correlation_weight > 0:
+            loss = loss + self.config.correlation_weight * correlation_loss(out.trajectory, target, valid)
+        return loss
 
     @torch.no_grad()
     def fit_gv(self, statics: List[Tensor]) -> None:
