@@ -131,11 +131,12 @@ def train_ensemble(cfg, out_dir, *, resume: bool = False, log: Callable[[str], N
             except BaseException:
                 pool.shutdown(wait=True, cancel_futures=True)
                 raise
+    names = [name for name, *_ in members]
     trained = [{"dir": f"members/{name}", "kind": kind, "seed": seed, "weight": weight,
                 "seconds": seconds.get(str(stage / name))} for name, kind, seed, weight, _ in members]
-    synth = EnsembleLipSynthesizer([LipSynthesizer.load(stage / m["dir"].split("/", 1)[1]) for m in trained],
+    synth = EnsembleLipSynthesizer([LipSynthesizer.load(stage / n) for n in names],
                                    [m["weight"] for m in trained], ec.spread)
-    first = json.loads((stage / trained[0]["dir"].split("/", 1)[1] / "model.json").read_text())
+    first = json.loads((stage / names[0] / "model.json").read_text())
     metrics = evaluate_split(synth, _items(test_f, list(cfg.features.motion)))
     seconds = time.perf_counter() - t0
     log(split_summary(metrics, list(cfg.features.motion), f", the ensemble of {len(trained)}"))
@@ -156,8 +157,8 @@ def train_ensemble(cfg, out_dir, *, resume: bool = False, log: Callable[[str], N
         "lip_calibration": first.get("lip_calibration"),
     }
     with atomic_dir(out_dir) as tmp:
-        for m in trained:
-            shutil.copytree(stage / m["dir"].split("/", 1)[1], tmp / m["dir"])
+        for n, m in zip(names, trained):
+            shutil.copytree(stage / n, tmp / m["dir"])
         (tmp / "model.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
     shutil.rmtree(checkpoint_dir(out_dir), ignore_errors=True)
     log(f"model written to {out_dir}")
