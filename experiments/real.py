@@ -331,7 +331,7 @@ JOINT = {
     "joint-opening": _F + ('features.motion=["opening"]',),
     "joint-stride2": _F + ("joint.context_stride=2",),
     "joint-stride3": _F + ("joint.context_stride=3",),
-    "joint-floor01": ("joint.covariance_floor=0.01",),  # = configs/stem-e2va.toml as shipped
+    "joint-floor01": ("joint.covariance_floor=0.01",),  # = configs/stem-e2va.toml's members before the HMM form
     "joint-floor05": ("joint.covariance_floor=0.05",),
     "joint-floor10": ("joint.covariance_floor=0.1",),
     "joint-floor20": ("joint.covariance_floor=0.2",),
@@ -343,15 +343,19 @@ JOINT = {
     "joint-floor01-ergodic": ('joint.transitions="ergodic"',),  # the HMM form with the shipped floor  # where the frame lies relative to the voiced speech (joint.position)
 }
 
-# [model] kind = "ensemble" (configs/stem-e2va.toml as shipped: three joint models with the floor 0.01 and three
-# BiLSTM regressions, seeds 0-2 each, trajectories averaged and their spread restored to the members'); a seed
-# suffix N moves every member's seed by N x (models per kind), so that no two runs share a member
+# [model] kind = "ensemble" (configs/stem-e2va.toml: three joint models with the floor 0.01 and three BiLSTM
+# regressions, seeds 0-2 each, trajectories averaged and their spread restored to the members'); a seed suffix N
+# moves every member's seed by N x (models per kind), so that no two runs share a member. The study ran its joint
+# and ensemble variants with the GMM's per-frame posteriors (_GMM, prepended to every such variant's settings) until
+# the ergodic ensemble tied and the shipped configs took the HMM form: "ensemble-ergodic" is them as shipped.
+_GMM = 'joint.transitions="none"'
 ENSEMBLE = {
     "ensemble": (),
     "ensemble-s1": ("ensemble.seeds=1",),
     "ensemble-none": ('ensemble.spread="none"',),
     "ensemble-pca60": ("joint.pca=60",),
     "ensemble-pos50": ("joint.position=50",),
+    "ensemble-ergodic": ('joint.transitions="ergodic"',),  # the joint members in their HMM form
 }
 
 
@@ -380,14 +384,14 @@ def build(name: str, split: str) -> Path:
         return train(name, split, f"{kind}.toml", sets)
     if name.split("-seed")[0] in ENSEMBLE:  # [model] kind = "ensemble"
         base, _, seed = name.partition("-seed")
-        sets = ENSEMBLE[base] + ("neural.progress=false",)
+        sets = (_GMM,) + ENSEMBLE[base] + ("neural.progress=false",)
         if seed:
             step = 1 if "ensemble.seeds=1" in sets else 3
             sets += (f"joint.seed={int(seed) * step}", f"neural.seed={int(seed) * step}")
         return train(name, split, "stem-e2va.toml", sets)
     if name.split("-seed")[0] in JOINT:  # [model] kind = "joint"
         base, _, seed = name.partition("-seed")
-        sets = ('model.kind="joint"',) + JOINT[base]  # one joint model (configs/stem-e2va.toml is an ensemble of them)
+        sets = ('model.kind="joint"', _GMM) + JOINT[base]  # one joint model (configs/stem-e2va.toml is an ensemble of them)
         return train(name, split, "stem-e2va.toml", sets + ((f"joint.seed={int(seed)}",) if seed else ()))
     if name == "study-config":  # configs/stem-e2va-study.toml as written (must equal hmm-k12-mge-ip10)
         return train(name, split, "stem-e2va-study.toml")
@@ -761,6 +765,10 @@ def study() -> None:
         fusion("val", f"fuse-jpos-b{f'-seed{i}' if i else ''}", ["joint-pos50" + s, "bilstm" + s])
     fusion("val", "fuse-3+3-jpos", ["joint-pos50" + s for s in _SEEDS] + ["bilstm" + s for s in _SEEDS])
     final(["bilstm", "ensemble", "ensemble-seed1", "ensemble-seed2"])
+    # the ensemble with its joint members in their HMM form, trained by train.py: tied on the validation split,
+    # so the shipped configs take the HMM form (ENSEMBLE["ensemble"] then is the ergodic ensemble as well)
+    search([f"ensemble-ergodic{s}" for s in _SEEDS])
+    final([f"joint-floor01-ergodic{s}" for s in _SEEDS] + [f"ensemble-ergodic{s}" for s in _SEEDS])
 
 
 def main(argv=None) -> int:
