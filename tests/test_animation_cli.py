@@ -177,6 +177,17 @@ def test_mp4_preview_muxes_the_audio(tmp_path):
     assert n == 6
 
 
+def test_mp4_without_imageio_ffmpeg_says_what_to_install(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("matplotlib")
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # import imageio_ffmpeg now raises ImportError
+    p = tmp_path / "t.npz"
+    write_trajectory(p, np.array([[2.0, 50], [10, 47], [2, 50]]), ("opening", "width"), 10.0)
+    assert main(["animate", "--trajectory", str(p), "--out", str(tmp_path / "a.mp4"), "--fps", "10"]) == 2
+    err = capsys.readouterr().err
+    assert "imageio-ffmpeg" in err and "torchlip[video]" in err and "Traceback" not in err
+    assert not list(tmp_path.glob("a*"))
+
+
 def test_console_script_module_runs():
     r = subprocess.run([sys.executable, "-m", "torchlip.cli", "animate", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "--trajectory" in r.stdout and "rhubarb-json" in r.stdout

@@ -179,7 +179,10 @@ def animate(args) -> int:
         audio = args.audio if fmt == "mp4" else None
         if audio is not None:
             _audio_duration(audio)
-        write_preview(out, mesh, frames, args.fps, trajectory=feats_np, names=spec.features, audio=audio)
+        try:
+            write_preview(out, mesh, frames, args.fps, trajectory=feats_np, names=spec.features, audio=audio)
+        except ImportError as e:  # an optional dependency of the preview (imageio-ffmpeg): say what to install
+            raise CLIError(str(e)) from None
     else:  # pragma: no cover - _format_of only returns known formats
         raise CLIError(f"unknown format {fmt}")
     print(f"wrote {out} ({fmt}, {len(feats_np)} frames at {args.fps:g} fps, {np.round(len(feats_np) / args.fps, 2)} s)")

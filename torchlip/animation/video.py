@@ -138,7 +138,8 @@ def write_preview(
             try:
                 import imageio_ffmpeg
             except ImportError as e:
-                raise ImportError("MP4 previews need imageio-ffmpeg: pip install imageio-ffmpeg") from e
+                raise ImportError("MP4 previews need imageio-ffmpeg: pip install 'torchlip[video]' "
+                                  "(or pip install imageio-ffmpeg); .gif previews need only the core install") from e
             if audio is not None and not Path(audio).is_file():
                 raise FileNotFoundError(f"{audio}: audio file not found")
             h, w = fig.draw(frames[0], 0).shape[:2]
