@@ -357,6 +357,9 @@ ENSEMBLE = {
     "ensemble-pos50": ("joint.position=50",),
     "ensemble-ergodic": ('joint.transitions="ergodic"',),  # the joint members in their HMM form
 }
+# synthesis-time variants of trained ensembles (no retraining): the fused spread scaled to the training
+# utterances' global variance instead of the members' spread
+VARIANTS["ensemble-ergodic-gv"] = ("ensemble-ergodic", {"ensemble": {"spread": "gv"}})
 
 
 # BiLSTM regressions (configs/bilstm.toml) with other [neural] settings: the ensemble's BiLSTM members searched
@@ -769,6 +772,9 @@ def study() -> None:
     # so the shipped configs take the HMM form (ENSEMBLE["ensemble"] then is the ergodic ensemble as well)
     search([f"ensemble-ergodic{s}" for s in _SEEDS])
     final([f"joint-floor01-ergodic{s}" for s in _SEEDS] + [f"ensemble-ergodic{s}" for s in _SEEDS])
+    # the fused spread scaled to the training utterances' global variance ([ensemble] spread = "gv")
+    search([f"ensemble-ergodic-gv{s}" for s in _SEEDS])
+    final([f"ensemble-ergodic-gv{s}" for s in _SEEDS])
 
 
 def main(argv=None) -> int:

@@ -90,6 +90,31 @@ def test_fusion_rejects_bad_shapes_and_spread():
         fuse_trajectories(torch.zeros(0, 5, 1))
     with pytest.raises(ValueError, match="spread"):
         fuse_trajectories(torch.zeros(2, 5, 1), spread="gv")
+    with pytest.raises(ValueError, match="target_std"):
+        fuse_trajectories(torch.zeros(2, 5, 1), spread="target")  # a target is needed
+    with pytest.raises(ValueError, match="target_std"):
+        fuse_trajectories(torch.zeros(2, 5, 1), spread="members", target_std=[1.0])  # and only with "target"
+    for bad in ([1.0, 2.0], [0.0], [float("nan")], [-1.0]):
+        with pytest.raises(ValueError, match="target_std"):
+            fuse_trajectories(torch.zeros(2, 5, 1), spread="target", target_std=bad)
+
+
+def test_fusion_to_a_target_spread():
+    g = torch.Generator().manual_seed(3)
+    y = torch.randn(3, 80, 2, generator=g, dtype=F64).cumsum(1)
+    w = torch.tensor([0.2, 0.5, 0.3], dtype=F64)
+    target = torch.tensor([2.5, 0.4], dtype=F64)
+    got = fuse_trajectories(y, w, "target", target)
+    mean = torch.einsum("k,ktd->td", w, y)
+    # the explicit formula: the weighted mean, its deviation from its own mean scaled to the target
+    want = mean.mean(0) + (mean - mean.mean(0)) * target / mean.std(0, unbiased=False)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(got.std(0, unbiased=False), target)
+    # the members' own spread as the target gives spread = "members"
+    torch.testing.assert_close(fuse_trajectories(y, w, "target", torch.einsum("k,kd->d", w, y.std(1, unbiased=False))),
+                               fuse_trajectories(y, w, "members"))
+    assert torch.autograd.gradcheck(lambda t: fuse_trajectories(t, w, "target", target),
+                                    (y[:, :10].clone().requires_grad_(),))
 
 
 # ------------------------------------------------------------------------------------------------ config
@@ -104,9 +129,10 @@ def test_config_section_and_member_sections():
     for raw, match in (({"members": ["hmm"]}, "members"), ({"members": []}, "members"),
                        ({"members": ["joint", "joint"]}, "named twice"), ({"seeds": 0}, "seeds"),
                        ({"weights": [1.0]}, "one weight per member kind"), ({"weights": [1.0, -0.5]}, "weights"),
-                       ({"spread": "gv"}, "spread"), ({"workers": -1}, "workers"), ({"member": ["joint"]}, "unknown key")):
+                       ({"spread": "training"}, "spread"), ({"workers": -1}, "workers"), ({"member": ["joint"]}, "unknown key")):
         with pytest.raises(ConfigError, match=match):
             config_from_dict({"model": {"kind": "ensemble"}, "ensemble": raw}, "<t>")
+    assert config_from_dict({"model": {"kind": "ensemble"}, "ensemble": {"spread": "gv"}}, "<t>").ensemble.spread == "gv"
     assert EnsembleConfig(seeds=3, weights=[1.0, 3.0]).member_weights() == pytest.approx([1 / 12] * 3 + [0.25] * 3)
     assert EnsembleConfig(seeds=2).member_weights() == pytest.approx([0.25] * 4)
 
@@ -220,6 +246,21 @@ def test_synthesis_is_the_fusion_of_the_members(trained):
     assert LipSynthesizer.load(model, threads=1).threads == 1
     with pytest.raises(TypeError, match="unexpected"):
         LipSynthesizer.load(model, transitions="ergodic")
+    # spread = "gv": the fused trajectory moves as much as the training utterances did on average: its standard
+    # deviation over the utterance is sqrt of the members' weighted global variance, its shape the mean's
+    members = [LipSynthesizer.load(model / m["dir"]) for m in meta["members"]]
+    weights = [m["weight"] for m in meta["members"]]
+    gv = EnsembleLipSynthesizer(members, weights, "gv")
+    w = torch.tensor(weights, dtype=F64)
+    target = torch.einsum("k,kd->d", w / w.sum(), torch.stack([m.model.gv_mean.double() for m in members])).sqrt()
+    torch.testing.assert_close(gv.target_std, target)
+    got = gv.synth(audio.waveform, audio.sample_rate).trajectory.double()
+    torch.testing.assert_close(got.std(0, unbiased=False), target, rtol=1e-5, atol=1e-6)
+    plain = fuse_trajectories(torch.stack([p.trajectory[:T].double() for p in parts]), weights, "none")
+    for d in range(2):
+        assert np.corrcoef(got[:, d].numpy(), plain[:, d].numpy())[0, 1] == pytest.approx(1.0, abs=1e-6)
+    with pytest.raises(ValueError, match="spread"):
+        EnsembleLipSynthesizer(members, weights, "training")
 
 
 def test_evaluate_py_scores_the_ensemble(trained, tmp_path):

@@ -14,7 +14,7 @@ from torchlip.nn.config import NeuralConfig
 __all__ = ["EnsembleConfig", "MEMBER_KINDS", "SPREAD"]
 
 MEMBER_KINDS = ("joint", "neural")  # the frame-level kinds (one shared front end, no recognition)
-SPREAD = ("members", "none")
+SPREAD = ("members", "gv", "none")
 
 
 @dataclass
@@ -22,7 +22,8 @@ class EnsembleConfig:
     members: list = field(default_factory=lambda: ["joint", "neural"])  # member kinds, each trained `seeds` times
     seeds: int = 1  # models per member kind (seeds seed, seed + 1, ... of the kind's section)
     weights: list = field(default_factory=list)  # one per member kind, normalised (empty: equal); split over seeds
-    spread: str = "members"  # "members": the fused trajectory's spread restored to the members'; "none": the mean
+    spread: str = "members"  # "members": the fused trajectory's spread restored to the members'; "gv": scaled to the
+    #                          training utterances' global variance (sqrt of the members' weighted GV means); "none": the mean
     workers: int = 0  # member models trained at once, each in its own process (0: one per available core; 1: in turn)
 
     def validate(self) -> None:

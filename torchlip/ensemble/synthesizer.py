@@ -15,10 +15,28 @@ from typing import List, Optional, Sequence
 import torch
 from torch import Tensor
 
+from torchlip.ensemble.config import SPREAD
 from torchlip.ensemble.functional import fuse_trajectories
 from torchlip.synthesis import FrameSynthesizer, LipSynthesizer, ModelFormatError, Synthesis, meta_field
 
-__all__ = ["EnsembleLipSynthesizer"]
+__all__ = ["EnsembleLipSynthesizer", "member_global_std"]
+
+
+def member_global_std(members: Sequence[FrameSynthesizer], weights: Sequence[float]) -> Tensor:
+    """``(D,)`` ``sqrt(Σ_k w_k GV_k)``: the square root of the members' weighted global variances of the static
+    lips (each member's ``model.gv_mean``: the mean over its training utterances of each utterance's variance,
+    in the data's units), the target of ``spread = "gv"``."""
+    gv = []
+    for m in members:
+        g = getattr(getattr(m, "model", None), "gv_mean", None)
+        if not isinstance(g, Tensor) or g.shape != (len(m.lip_names),):
+            raise ValueError(f"spread = 'gv': a {m.kind!r} member has no global-variance statistics")
+        gv.append(g.detach().double())
+    w = torch.tensor(weights, dtype=torch.float64)
+    target = torch.einsum("k,kd->d", w / w.sum(), torch.stack(gv)).sqrt()
+    if not bool(torch.isfinite(target).all()) or bool((target <= 0).any()):
+        raise ValueError(f"spread = 'gv': the members' global variances {target.pow(2).tolist()} are not positive")
+    return target
 
 
 class EnsembleLipSynthesizer(FrameSynthesizer):
@@ -46,9 +64,12 @@ class EnsembleLipSynthesizer(FrameSynthesizer):
                                  f"{first.lip_names} at {first.frame_rate} Hz")
             if m.feature_config.to_json() != first.feature_config.to_json():
                 raise ValueError("ensemble members were trained on different speech front ends")
+        if spread not in SPREAD:
+            raise ValueError(f"spread: expected one of {list(SPREAD)}, got {spread!r}")
         self.members = members
         self.weights = [float(w) for w in weights]
         self.spread = spread
+        self.target_std = member_global_std(members, self.weights) if spread == "gv" else None
         self.feature_config = first.feature_config
         self.lip_names = tuple(first.lip_names)
         self.frame_rate = float(first.frame_rate)
@@ -92,7 +113,10 @@ class EnsembleLipSynthesizer(FrameSynthesizer):
             parts = [o[i] for o in outs]
             T = min(p.trajectory.shape[0] for p in parts)
             y = torch.stack([p.trajectory[:T].double() for p in parts])  # (K, T, D)
-            traj = fuse_trajectories(y, self.weights, self.spread).float()
+            if self.spread == "gv":
+                traj = fuse_trajectories(y, self.weights, "target", self.target_std).float()
+            else:
+                traj = fuse_trajectories(y, self.weights, self.spread).float()
             var = None
             if all(p.variance is not None for p in parts):
                 w = torch.tensor(self.weights, dtype=torch.float64)
