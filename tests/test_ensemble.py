@@ -141,7 +141,7 @@ def test_shipped_real_speech_configs_are_the_ensemble():
     for name in ("stem-e2va.toml", "generic.toml"):
         cfg = load_config(REPO / "configs" / name)
         assert cfg.model.kind == "ensemble" and cfg.ensemble.members == ["joint", "neural"]
-        assert cfg.ensemble.seeds == 3 and cfg.ensemble.spread == "members"
+        assert cfg.ensemble.seeds == 3 and cfg.ensemble.spread == "gv"
         assert cfg.joint.covariance_floor == 0.01 and cfg.neural.head == "regression"
         assert cfg.joint.transitions == "ergodic"  # the joint members are trajectory HMMs
     one = load_config(REPO / "configs" / "stem-e2va.toml", overrides=['model.kind="joint"'])
