@@ -1,0 +1,177 @@
+"""Prototypes on the real-speech study's models (experiments/real.py), outside the library; both lost on the
+validation split and are recorded in the README (*Experiments*, the ensemble's list of what lost).
+
+    python experiments/prototypes.py tandem val SEED [MODE ...]   # MODE: static | sd | all (default: all three)
+    python experiments/prototypes.py kappa val K [K ...]           # emission scales of the joint HMMs' forward-backward
+
+``tandem``: a joint-density GMM (sklearn, 32 full-covariance components, reg 0.01) whose speech input z is
+[PCA-40 of +-5 frames of speech statics; BiLSTM lip predictions (statics, + deltas, + delta-deltas)], converted
+with MLPG + GV. The predictions of training utterances are out of fold: three BiLSTMs (configs/bilstm.toml,
+seed SEED), each trained on two of three groups of training texts and predicting the third; scored utterances
+get the mean of the three. ``kappa``: the ergodic joint HMMs of real.py (joint-floor01-ergodic, seeds 0-2) with
+kappa x log p(z_t | m) in the speech-only forward-backward at synthesis, alone and fused with the BiLSTMs (3 + 3).
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import real  # noqa: E402
+
+
+def tandem(split: str, seed: int, modes) -> None:
+    import soundfile as sf
+    from scipy.special import logsumexp
+    from sklearn.decomposition import PCA
+    from sklearn.mixture import GaussianMixture
+
+    import torchlip
+    from torchlip.ensemble import fuse_trajectories
+    from torchlip.functional import mlpg_gv
+    from torchlip.windows import DELTA_WINDOWS, apply_windows
+
+    FOLDS = {"val": [["01", "02", "03", "04"], ["05", "06", "07", "08"], ["09", "10", "11"]],
+             "test": [["01", "02", "03", "04"], ["05", "06", "07", "08", "09"], ["10", "11", "12", "13"]]}[split]
+    score_texts = {"val": ["12", "13"], "test": ["14", "15", "16"]}[split]
+    data = real.prepare() if split == "val" else real.STEM
+    OUT = real.MODELS / "tandem"
+    OUT.mkdir(exist_ok=True)
+
+    def fold_model(k):
+        out = OUT / f"{split}-bl-fold{k}-s{seed}"
+        if (out / "model.json").exists():
+            return out
+        held = FOLDS[k] + score_texts  # the scored texts are never trained on
+        globs = json.dumps([f"*{t}" for t in held])
+        cmd = [real.PY, str(real.ROOT / "train.py"), "--config", str(real.ROOT / "configs/bilstm.toml"), "--out", str(out),
+               "--quiet", "--no-eval", "--data", str(data), "--set", f"corpus.test_glob={globs}",
+               "--set", 'features.motion=["opening","width"]', "--set", "neural.progress=false", "--set", f"neural.seed={seed}"]
+        subprocess.run(cmd, check=True, cwd=real.ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        return out
+
+    synths = [torchlip.LipSynthesizer.load(str(fold_model(k))) for k in range(len(FOLDS))]
+    feats = real._gmm_features()
+    train_ids, test_ids = real.names(split)
+    cache = {}
+    def pred(k, n):
+        if (k, n) not in cache:
+            x, sr = sf.read(str(real.STEM / "wavfiles" / f"{n}.wav"), dtype="float32")
+            cache[(k, n)] = synths[k].synth(torch.from_numpy(x if x.ndim == 1 else x[:, 0]), sr).trajectory.detach().double().numpy()
+        return cache[(k, n)]
+    def tandem(n):
+        T = len(feats[n][0])
+        if n in train_ids:
+            k = [i for i, f in enumerate(FOLDS) if n[-2:] in f][0]
+            p = pred(k, n)
+        else:
+            ps = [pred(k, n) for k in range(len(FOLDS))]
+            L = min(len(q) for q in ps); p = np.mean([q[:L] for q in ps], 0)
+        if len(p) < T: p = np.concatenate([p, np.repeat(p[-1:], T - len(p), 0)])
+        return p[:T]
+
+    tand = {n: tandem(n) for n in train_ids + test_ids}
+    sp = np.concatenate([feats[n][0] for n in train_ids]); mu, sd = sp.mean(0), sp.std(0) + 1e-8
+    def zspeech(n): return real._context((feats[n][0] - mu) / sd, 5)
+    Z = np.concatenate([zspeech(n) for n in train_ids]); pc = PCA(40, random_state=0).fit(Z)
+    Zp = pc.transform(Z); zs = Zp.std(0)
+    def tfeat(n, mode):
+        p = apply_windows(torch.from_numpy(tand[n]), DELTA_WINDOWS).numpy()
+        return {"static": p[:, :2], "sd": p[:, :4], "all": p}[mode]
+    def yfeat(n): return apply_windows(torch.from_numpy(feats[n][1]), DELTA_WINDOWS).numpy()
+    Y = np.concatenate([yfeat(n) for n in train_ids]); ym, ys = Y.mean(0), Y.std(0)
+    gv_v = np.stack([feats[n][1].var(0) for n in train_ids]); gv_mean, gv_prec = torch.from_numpy(gv_v.mean(0)), torch.from_numpy(1.0 / gv_v.var(0))
+
+    def run(mode, M=32, tw=1.0):
+        if mode == "none":
+            zf = lambda n: pc.transform(zspeech(n)) / zs
+        else:
+            Tt = np.concatenate([tfeat(n, mode) for n in train_ids]); tm, tsd = Tt.mean(0), Tt.std(0)
+            zf = lambda n: np.column_stack([pc.transform(zspeech(n)) / zs, tw * (tfeat(n, mode) - tm) / tsd])
+        Zt = np.concatenate([zf(n) for n in train_ids]); P = Zt.shape[1]
+        J = np.column_stack([Zt, (Y - ym) / ys])
+        g = GaussianMixture(M, covariance_type="full", reg_covar=1e-2, max_iter=200, random_state=seed).fit(J)
+        mz, my = g.means_[:, :P], g.means_[:, P:]
+        Szz, Syz, Syy = g.covariances_[:, :P, :P], g.covariances_[:, P:, :P], g.covariances_[:, P:, P:]
+        Si = np.linalg.inv(Szz); A = np.einsum("myp,mpq->myq", Syz, Si); Dc = Syy - np.einsum("myq,mwq->myw", A, Syz)
+        prec = 1.0 / (np.einsum("myy->my", Dc) * ys ** 2); _, ld = np.linalg.slogdet(Szz)
+        out = {}
+        for n in test_ids:
+            z = zf(n); d = z[:, None] - mz[None]
+            lp = np.log(g.weights_)[None] - 0.5 * (np.einsum("tmp,mpq,tmq->tm", d, Si, d) + ld[None])
+            w = np.exp(lp - logsumexp(lp, 1, keepdims=True))
+            cm = (my[None] + np.einsum("myp,tmp->tmy", A, d)) * ys + ym
+            pbar = w @ prec; mbar = np.einsum("tm,my,tmy->ty", w, prec, cm) / pbar
+            out[n] = mlpg_gv(torch.from_numpy(mbar)[None], torch.from_numpy(pbar)[None], gv_mean, gv_prec, DELTA_WINDOWS)[0].double().numpy()
+        return out
+
+    def report(trajs, label):
+        o = {n: v[:, 0] for n, v in trajs.items()}
+        s = real.stem_figures(split, lambda n: o[n]); m = real.metrics_figures(split, o)
+        print(f"{split} s{seed} {label:30s} stem F1 {s['f1']:.1f} R {s['recall']:.1f} P {s['precision']:.1f} r {s['r_open']:.3f} rng {s['range_ratio']:.2f} | set F1 {100*m['closure_f1']:.1f} R {100*m['closure_recall']:.1f} {m['counts']}", flush=True)
+        return o
+
+    bl = {n: tand[n] for n in test_ids}
+    report(bl, "BiLSTM folds mean")
+    base = report(run("none"), "GMM (no tandem)")
+    for mode in modes or ["static", "sd", "all"]:
+        t = report(run(mode), f"tandem {mode}")
+        fused = {}
+        for n in test_ids:
+            L = min(len(t[n]), len(bl[n][:, 0]))
+            fused[n] = fuse_trajectories(torch.from_numpy(np.stack([t[n][:L], bl[n][:L, 0]]))[..., None])[:, 0].numpy()
+        report({n: v[:, None] for n, v in fused.items()}, f"fuse tandem {mode} + BiLSTM folds")
+    fused = {}
+    for n in test_ids:
+        L = min(len(base[n]), len(bl[n][:, 0]))
+        fused[n] = fuse_trajectories(torch.from_numpy(np.stack([base[n][:L], bl[n][:L, 0]]))[..., None])[:, 0].numpy()
+    report({n: v[:, None] for n, v in fused.items()}, "fuse GMM + BiLSTM folds")
+
+
+def kappa(split: str, kappas) -> None:
+    from torchlip.ensemble import fuse_trajectories
+    from torchlip.functional import forward_backward
+    from torchlip.joint.model import JointDensityModel
+
+    KAPPA = [1.0]
+
+    def post(self, z, transitions=None):
+        le = self.speech_log_densities(z)
+        return forward_backward(KAPPA[0] * le[None], self.log_transitions, self.log_initial).state_posteriors[0]
+
+    JointDensityModel.posteriors = post
+    S = real._SEEDS
+    bil = [real._trajectories("bilstm" + s, split) for s in S]
+    def score(trajs, label):
+        s = real.stem_figures(split, lambda n: trajs[n]); m = real.metrics_figures(split, trajs)
+        print(f"{label:26s} stem F1 {s['f1']:.1f} R {s['recall']:.1f} r {s['r_open']:.3f} rng {s['range_ratio']:.2f} | set F1 {100*m['closure_f1']:.1f} R {100*m['closure_recall']:.1f}", flush=True)
+    for k in kappas:
+        KAPPA[0] = k
+        js = []
+        for s in S:
+            f = real.model_opening(real.MODELS / f"{split}-joint-floor01-ergodic{s}")
+            js.append({n: f(n) for n in real.names(split)[1]})
+        for i in range(3):
+            score(js[i], f"k={k} joint s{i}")
+        allm = js + bil
+        fused = {}
+        for n in real.names(split)[1]:
+            T = min(len(p[n]) for p in allm)
+            fused[n] = fuse_trajectories(torch.from_numpy(np.stack([p[n][:T] for p in allm]))[..., None])[:, 0].numpy()
+        score(fused, f"k={k} 3+3")
+
+
+if __name__ == "__main__":
+    cmd, split = sys.argv[1], sys.argv[2]
+    torch.set_num_threads(1)
+    if cmd == "tandem":
+        tandem(split, int(sys.argv[3]), sys.argv[4:])
+    elif cmd == "kappa":
+        kappa(split, [float(a) for a in sys.argv[3:]])
+    else:
+        raise SystemExit(f"unknown command {cmd!r} (tandem | kappa)")
