@@ -374,6 +374,7 @@ BILSTM = {
     "bl-warp20": ("neural.time_warp=0.2",),
     "bl-corr05": ("neural.correlation_weight=0.5",),
     "bl-corr1": ("neural.correlation_weight=1.0",),
+    "bl-ceps24": ("features.n_ceps=24", "features.n_mels=40"),  # a richer front end (24 mel-cepstra)
 }
 
 
@@ -775,6 +776,8 @@ def study() -> None:
     # the fused spread scaled to the training utterances' global variance ([ensemble] spread = "gv")
     search([f"ensemble-ergodic-gv{s}" for s in _SEEDS])
     final([f"ensemble-ergodic-gv{s}" for s in _SEEDS])
+    # a richer front end for the BiLSTM alone (24 mel-cepstra from 40 mel bands)
+    search([f"bl-ceps24{s}" for s in _SEEDS])
 
 
 def main(argv=None) -> int:
