@@ -3,6 +3,7 @@ validation split and are recorded in the README (*Experiments*, the ensemble's l
 
     python experiments/prototypes.py tandem val SEED [MODE ...]   # MODE: static | sd | all (default: all three)
     python experiments/prototypes.py kappa val K [K ...]           # emission scales of the joint HMMs' forward-backward
+    python experiments/prototypes.py quantile val                 # the members' distribution instead of their spread
 
 ``tandem``: a joint-density GMM (sklearn, 32 full-covariance components, reg 0.01) whose speech input z is
 [PCA-40 of +-5 frames of speech statics; BiLSTM lip predictions (statics, + deltas, + delta-deltas)], converted
@@ -166,6 +167,39 @@ def kappa(split: str, kappas) -> None:
         score(fused, f"k={k} 3+3")
 
 
+def quantile(split: str) -> None:
+    """The members' whole distribution restored instead of their spread: each frame of the mean is mapped by its
+    rank onto the quantiles of all K x T member frames of the utterance ("quantile"), or half of that mixed into
+    the members-spread fusion ("q-mix 0.5"); opening only, the GMM members (joint-floor01) and the BiLSTMs."""
+    from torchlip.ensemble import fuse_trajectories
+
+    def members(y):
+        return fuse_trajectories(torch.from_numpy(y)[..., None], None, "members")[:, 0].numpy()
+
+    def quant(y):
+        K, T = y.shape
+        q = (np.argsort(np.argsort(y.mean(0))) + 0.5) / T
+        return np.interp(q, (np.arange(K * T) + 0.5) / (K * T), np.sort(y.reshape(-1)))
+
+    def run(mem, f, label):
+        parts = [real._trajectories(m, split) for m in mem]
+        trajs = {}
+        for n in real.names(split)[1]:
+            T = min(len(p[n]) for p in parts)
+            trajs[n] = f(np.stack([p[n][:T] for p in parts]))
+        s, m = real.stem_figures(split, lambda n: trajs[n]), real.metrics_figures(split, trajs)
+        print(f"{label:24s} stem F1 {s['f1']:.1f} r {s['r_open']:.3f} range {s['range_ratio']:.2f} | "
+              f"set F1 {100 * m['closure_f1']:.1f} R {100 * m['closure_recall']:.1f}", flush=True)
+
+    groups = {"3+3": [f"joint-floor01{s}" for s in real._SEEDS] + [f"bilstm{s}" for s in real._SEEDS]}
+    for i, s in enumerate(real._SEEDS):
+        groups[f"1+1 seed {i}"] = [f"joint-floor01{s}", f"bilstm{s}"]
+    for g, mem in groups.items():
+        run(mem, members, f"{g} members")
+        run(mem, quant, f"{g} quantile")
+        run(mem, lambda y: 0.5 * members(y) + 0.5 * quant(y), f"{g} q-mix 0.5")
+
+
 if __name__ == "__main__":
     cmd, split = sys.argv[1], sys.argv[2]
     torch.set_num_threads(1)
@@ -173,5 +207,7 @@ if __name__ == "__main__":
         tandem(split, int(sys.argv[3]), sys.argv[4:])
     elif cmd == "kappa":
         kappa(split, [float(a) for a in sys.argv[3:]])
+    elif cmd == "quantile":
+        quantile(split)
     else:
-        raise SystemExit(f"unknown command {cmd!r} (tandem | kappa)")
+        raise SystemExit(f"unknown command {cmd!r} (tandem | kappa | quantile)")
