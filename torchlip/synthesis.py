@@ -228,23 +228,51 @@ class LipSynthesizer:
 
 
 class FrameSynthesizer(LipSynthesizer):
-    """A :class:`LipSynthesizer` whose model maps the front end's speech streams straight to lips (the neural
-    and joint kinds): ``synth`` runs the shared front end (:func:`torchlip.corpus.waveform_features`) on each
-    waveform with ``self.threads`` torch threads, then ``self.synth_features(speech, lf0, voiced)``."""
+    """A :class:`LipSynthesizer` whose model maps the front end's speech streams straight to lips (the neural,
+    joint and ensemble kinds): ``synth`` runs the shared front end (:func:`torchlip.corpus.waveform_features`) on
+    each waveform with ``self.threads`` torch threads, cuts it into speech chunks
+    (:func:`torchlip.functional.chunks.speech_chunks`: the voiced speech with ``speech_margin`` seconds on each
+    side, split at pauses longer than ``max_pause`` seconds), runs ``self.synth_features(speech, lf0, voiced)``
+    on the chunks as one batch and stitches their trajectories (:func:`~torchlip.functional.chunks.stitch_chunks`;
+    the mouth held or interpolated outside them). Inputs shaped like the training utterances are one chunk,
+    the whole input; set ``speech_margin = None`` to synthesise every input whole."""
 
     threads: int = 0
+    speech_margin: Optional[float] = 1.0  # seconds of the input kept before the first and after the last voiced frame
+    max_pause: float = 2.0  # seconds: longer pauses between voiced frames split the input into chunks
 
     def synth_features(self, speech: List[Tensor], lf0: List[Tensor], voiced: List[Tensor]) -> List[Synthesis]:
         raise NotImplementedError
 
     def _synth_batch(self, waveforms: List[Tensor], sample_rate: int) -> List[Synthesis]:
         from torchlip.corpus.cache import waveform_features
+        from torchlip.functional.chunks import speech_chunks, stitch_chunks
         from torchlip.nn.model import torch_threads
 
         with torch_threads(self.threads):
             streams = [waveform_features(w, sample_rate, self.feature_config) for w in waveforms]
-            return self.synth_features([s.speech for s in streams], [s.lf0 for s in streams],
-                                       [s.lf0_voiced for s in streams])
+            if self.speech_margin is None:
+                return self.synth_features([s.speech for s in streams], [s.lf0 for s in streams],
+                                           [s.lf0_voiced for s in streams])
+            rate = float(self.frame_rate)
+            margin, pause = round(self.speech_margin * rate), round(self.max_pause * rate)
+            chunks = [speech_chunks(s.lf0_voiced[:, 0], margin, pause) for s in streams]
+            pieces = [(s, a, b) for s, cs in zip(streams, chunks) for a, b in cs]
+            outs = iter(self.synth_features([s.speech[a:b] for s, a, b in pieces], [s.lf0[a:b] for s, a, b in pieces],
+                                            [s.lf0_voiced[a:b] for s, a, b in pieces]))
+            res = []
+            for s, cs in zip(streams, chunks):
+                parts = [next(outs) for _ in cs]
+                T = s.speech.shape[0]
+                if len(cs) == 1 and cs[0] == (0, T):
+                    res.append(parts[0])
+                    continue
+                variance = None
+                if all(p.variance is not None for p in parts):
+                    variance = stitch_chunks([p.variance for p in parts], cs, T)
+                res.append(Synthesis(trajectory=stitch_chunks([p.trajectory for p in parts], cs, T),
+                                     lip_names=parts[0].lip_names, frame_rate=parts[0].frame_rate, variance=variance))
+            return res
 
 
 def _renamed(old: str, new: str) -> None:
