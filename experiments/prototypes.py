@@ -1,9 +1,10 @@
-"""Prototypes on the real-speech study's models (experiments/real.py), outside the library; both lost on the
-validation split and are recorded in the README (*Experiments*, the ensemble's list of what lost).
+"""Prototypes and synthesis-time checks on the real-speech study's models (experiments/real.py), outside the
+library; what they gave on the validation split is in the README (*Experiments*, the ensemble's list).
 
     python experiments/prototypes.py tandem val SEED [MODE ...]   # MODE: static | sd | all (default: all three)
     python experiments/prototypes.py kappa val K [K ...]           # emission scales of the joint HMMs' forward-backward
     python experiments/prototypes.py quantile val                 # the members' distribution instead of their spread
+    python experiments/prototypes.py weights val                  # the shipped ensemble's kind weights, at synthesis
 
 ``tandem``: a joint-density GMM (sklearn, 32 full-covariance components, reg 0.01) whose speech input z is
 [PCA-40 of +-5 frames of speech statics; BiLSTM lip predictions (statics, + deltas, + delta-deltas)], converted
@@ -200,6 +201,29 @@ def quantile(split: str) -> None:
         run(mem, lambda y: 0.5 * members(y) + 0.5 * quant(y), f"{g} q-mix 0.5")
 
 
+def weights(split: str) -> None:
+    """The shipped ensemble's kind weights again, at synthesis only: the trained ensembles of real.py
+    (ensemble-ergodic-gv, 3 seeds) with the joint members weighing 0.3-0.7 in all."""
+    import soundfile as sf
+
+    import torchlip
+    from torchlip.ensemble import EnsembleLipSynthesizer
+
+    ids = real.names(split)[1]
+    wav = {n: sf.read(str(real.STEM / "wavfiles" / f"{n}.wav"), dtype="float32") for n in ids}
+    res = {}
+    for sfx in real._SEEDS:
+        base = torchlip.LipSynthesizer.load(str(real.MODELS / f"{split}-ensemble-ergodic-gv{sfx}"))
+        for wj in (0.3, 0.4, 0.5, 0.6, 0.7):
+            s = EnsembleLipSynthesizer(base.members, [wj / 3] * 3 + [(1 - wj) / 3] * 3, "gv")
+            tr = {n: s.synth(torch.from_numpy(x), sr).trajectory[:, 0].double().numpy() for n, (x, sr) in wav.items()}
+            st, m = real.stem_figures(split, lambda n: tr[n]), real.metrics_figures(split, tr)
+            res.setdefault(wj, []).append((st["f1"], st["r_open"], 100 * m["closure_f1"]))
+    for wj, v in res.items():
+        v = np.array(v)
+        print(f"joint weight {wj}: stem F1 {v[:, 0].mean():.1f}, r {v[:, 1].mean():.3f}, set F1 {v[:, 2].mean():.1f}")
+
+
 if __name__ == "__main__":
     cmd, split = sys.argv[1], sys.argv[2]
     torch.set_num_threads(1)
@@ -209,5 +233,7 @@ if __name__ == "__main__":
         kappa(split, [float(a) for a in sys.argv[3:]])
     elif cmd == "quantile":
         quantile(split)
+    elif cmd == "weights":
+        weights(split)
     else:
-        raise SystemExit(f"unknown command {cmd!r} (tandem | kappa | quantile)")
+        raise SystemExit(f"unknown command {cmd!r} (tandem | kappa | quantile | weights)")
