@@ -375,6 +375,7 @@ BILSTM = {
     "bl-corr05": ("neural.correlation_weight=0.5",),
     "bl-corr1": ("neural.correlation_weight=1.0",),
     "bl-ceps24": ("features.n_ceps=24", "features.n_mels=40"),  # a richer front end (24 mel-cepstra)
+    "bl-conformer": ('neural.encoder="conformer"',),  # convolution-augmented self-attention instead of the BiLSTM
 }
 
 
@@ -778,6 +779,8 @@ def study() -> None:
     final([f"ensemble-ergodic-gv{s}" for s in _SEEDS])
     # a richer front end for the BiLSTM alone (24 mel-cepstra from 40 mel bands)
     search([f"bl-ceps24{s}" for s in _SEEDS])
+    # the conformer encoder instead of the BiLSTM (alone)
+    search([f"bl-conformer{s}" for s in _SEEDS])
 
 
 def main(argv=None) -> int:
