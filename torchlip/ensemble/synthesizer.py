@@ -113,10 +113,8 @@ class EnsembleLipSynthesizer(FrameSynthesizer):
             parts = [o[i] for o in outs]
             T = min(p.trajectory.shape[0] for p in parts)
             y = torch.stack([p.trajectory[:T].double() for p in parts])  # (K, T, D)
-            if self.spread == "gv":
-                traj = fuse_trajectories(y, self.weights, "target", self.target_std).float()
-            else:
-                traj = fuse_trajectories(y, self.weights, self.spread).float()
+            spread = "target" if self.spread == "gv" else self.spread  # target_std: set for "gv" only
+            traj = fuse_trajectories(y, self.weights, spread, self.target_std).float()
             var = None
             if all(p.variance is not None for p in parts):
                 w = torch.tensor(self.weights, dtype=torch.float64)
