@@ -5,6 +5,8 @@ library; what they gave on the validation split is in the README (*Experiments*,
     python experiments/prototypes.py kappa val K [K ...]           # emission scales of the joint HMMs' forward-backward
     python experiments/prototypes.py quantile val                 # the members' distribution instead of their spread
     python experiments/prototypes.py weights val                  # the shipped ensemble's kind weights, at synthesis
+    python experiments/prototypes.py presilence test              # what the silence before the speech costs in r
+    python experiments/prototypes.py auxiliary val [SEED ...]     # a BiLSTM with the other EMA sensors as extra targets
 
 ``tandem``: a joint-density GMM (sklearn, 32 full-covariance components, reg 0.01) whose speech input z is
 [PCA-40 of +-5 frames of speech statics; BiLSTM lip predictions (statics, + deltas, + delta-deltas)], converted
@@ -224,6 +226,183 @@ def weights(split: str) -> None:
         print(f"joint weight {wj}: stem F1 {v[:, 0].mean():.1f}, r {v[:, 1].mean():.3f}, set F1 {v[:, 2].mean():.1f}")
 
 
+def _auxiliary_data() -> dict:
+    """id -> (inputs (T, 45): torchlip's speech front end as the neural model reads it — 39 speech features,
+    log F0 (0 where unvoiced) and voicing of the 3 MSD streams; targets (T, 23): opening, width, then x, y, z
+    of all seven EMA sensors, 250 -> 100 Hz), cropped to a common length. Cached in models/study/."""
+    cache = real.MODELS / "auxiliary-features.pt"
+    if cache.exists():
+        return torch.load(cache, weights_only=True)
+    import scipy.io as sio
+    import scipy.signal as ss
+    import soundfile as sf
+
+    from torchlip.features.frontend import FeatureConfig, waveform_features
+
+    cfg, out = FeatureConfig(), {}
+    for p in sorted((real.STEM / "wavfiles").glob("*.wav")):
+        n = p.stem
+        x, sr = sf.read(str(p), dtype="float32")
+        st = waveform_features(torch.from_numpy(x if x.ndim == 1 else x[:, 0]), sr, cfg)
+        lf0 = torch.where(st.lf0_voiced, st.lf0, torch.zeros_like(st.lf0))
+        inp = torch.cat([st.speech.float(), lf0.float(), st.lf0_voiced.float()], 1)
+        a = sio.loadmat(str(real.STEM / "matfiles" / f"{n}.mat"))[n]
+        cols = [np.linalg.norm(a[:, 0:3] - a[:, 6:9], axis=1), np.linalg.norm(a[:, 12:15] - a[:, 18:21], axis=1)]
+        cols += [a[:, 6 * s + c] for s in range(7) for c in range(3)]
+        y = np.column_stack([ss.resample_poly(c, 2, 5, padtype="line") for c in cols])
+        T = min(len(inp), len(y))
+        out[n] = (inp[:T].contiguous(), torch.from_numpy(y[:T]).float().contiguous())
+    torch.save(out, cache)
+    return out
+
+
+def auxiliary(split: str, seeds) -> None:
+    """Multi-task learning on the EMA's other channels: a BiLSTM regression (2 layers of 64 units, dropout 0.1,
+    Adam 0.003, batches of 8 in 4 length buckets, gradient clip 1, early stopping with patience 10 on 10 % of
+    the training utterances: configs/bilstm.toml's recipe, re-implemented here) of the standardised opening and
+    width, against the same network that also regresses the x, y, z of all seven sensors (lips and tongue; the
+    21 extra targets weigh as much as the two lip features together). Scored on the opening (stem figures)."""
+    import torch.nn as nn
+
+    data = _auxiliary_data()
+    train_ids, test_ids = real.names(split)
+
+    class Net(nn.Module):
+        def __init__(self, d_in, d_out):
+            super().__init__()
+            self.rnn = nn.LSTM(d_in, 64, 2, batch_first=True, bidirectional=True, dropout=0.1)
+            self.drop, self.head = nn.Dropout(0.1), nn.Linear(128, d_out)
+
+        def forward(self, x, lengths):
+            p = nn.utils.rnn.pack_padded_sequence(x, lengths, batch_first=True, enforce_sorted=False)
+            h, _ = nn.utils.rnn.pad_packed_sequence(self.rnn(p)[0], batch_first=True, total_length=x.shape[1])
+            return self.head(self.drop(h))
+
+    def collate(items):
+        L = torch.tensor([len(x) for x, _ in items])
+        X = torch.zeros(len(items), int(L.max()), items[0][0].shape[1])
+        Y = torch.zeros(len(items), int(L.max()), items[0][1].shape[1])
+        for i, (x, y) in enumerate(items):
+            X[i, : len(x)], Y[i, : len(y)] = x, y
+        return X, Y, L, torch.arange(X.shape[1])[None] < L[:, None]
+
+    def run(seed: int, extra: bool) -> dict:
+        g = torch.Generator().manual_seed(seed)
+        torch.manual_seed(seed)
+        perm = torch.randperm(len(train_ids), generator=g).tolist()
+        n_val = round(0.1 * len(train_ids))
+        fit_ids, val_ids = [train_ids[i] for i in perm[n_val:]], [train_ids[i] for i in perm[:n_val]]
+        X, Y = torch.cat([data[n][0] for n in fit_ids]), torch.cat([data[n][1] for n in fit_ids])
+        xm, xs, ym, ys = X.mean(0), X.std(0).clamp_min(1e-5), Y.mean(0), Y.std(0).clamp_min(1e-5)
+        cols = list(range(23 if extra else 2))
+        w = torch.tensor([1.0, 1.0] + [2.0 / 21] * (len(cols) - 2))
+
+        def prep(n):
+            x, y = data[n]
+            return (x - xm) / xs, ((y - ym) / ys)[:, cols]
+
+        fit, val = [prep(n) for n in fit_ids], collate([prep(n) for n in val_ids])
+        net = Net(X.shape[1], len(cols))
+        opt = torch.optim.Adam(net.parameters(), 3e-3)
+        order = np.array(sorted(range(len(fit)), key=lambda i: len(fit[i][0])))
+        best, bad, state = float("inf"), 0, None
+        for _ in range(80):
+            net.train()
+            batches = []
+            for c in np.array_split(order, 4):
+                c = c[torch.randperm(len(c), generator=g).numpy()]
+                batches += [c[i: i + 8].tolist() for i in range(0, len(c), 8)]
+            for j in torch.randperm(len(batches), generator=g).tolist():
+                Xb, Yb, L, M = collate([fit[i] for i in batches[j]])
+                loss = (((net(Xb, L) - Yb) ** 2) * w)[M].sum() / (M.sum() * w.sum())
+                opt.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+                opt.step()
+            net.eval()
+            with torch.no_grad():
+                Xb, Yb, L, M = val
+                v = float(((net(Xb, L) - Yb)[..., :2] ** 2)[M].mean())
+            if v < best:
+                best, bad, state = v, 0, {k: t.clone() for k, t in net.state_dict().items()}
+            else:
+                bad += 1
+                if bad >= 10:
+                    break
+        net.load_state_dict(state)
+        net.eval()
+        with torch.no_grad():
+            return {n: (net(prep(n)[0][None], torch.tensor([len(data[n][0])]))[0, :, 0] * ys[0] + ym[0]).double().numpy()
+                    for n in test_ids}
+
+    for extra in (False, True):
+        res = []
+        for seed in seeds:
+            trajs = run(seed, extra)
+            res.append(real.stem_figures(split, lambda n: trajs[n]))
+            print(f"  seed {seed}, extra targets {extra}: {res[-1]}", flush=True)
+        print(f"{'with' if extra else 'without'} the sensors as extra targets ({len(seeds)} seeds): stem F1 "
+              f"{np.mean([r['f1'] for r in res]):.1f}, r {np.mean([r['r_open'] for r in res]):.3f}, range "
+              f"{np.mean([r['range_ratio'] for r in res]):.3f}", flush=True)
+
+
+def _speech_span(x: np.ndarray, sr: int) -> tuple:
+    """First and last 10 ms frame whose RMS level (dB) lies above the midpoint of the recording's 10th and
+    95th percentile levels: the speech, as the waveform shows it (the silence before it is at the noise floor)."""
+    hop = sr // 100
+    T = len(x) // hop
+    e = 20 * np.log10(np.sqrt((x[: T * hop].reshape(T, hop) ** 2).mean(1)) + 1e-7)
+    lo, hi = np.percentile(e, [10, 95])
+    sp = np.flatnonzero(e > lo + 0.5 * (hi - lo))
+    return int(sp[0]), int(sp[-1]) + 1
+
+
+def presilence(split: str) -> None:
+    """Where the shipped ensemble (ensemble-ergodic-gv, 3 seeds) loses per-utterance r: its opening as
+    synthesised; r over the speech span only; the frames before the speech replaced by (a) the mean of the
+    synthesis there, held (a synthesis-time rule), (b) the mean of the *reference* there (an oracle level: the
+    best any flat prediction of the silence can do), (c) the reference itself (an oracle). Also the reference's
+    movement before the speech (its std there, mm) against the synthesis's."""
+    import soundfile as sf
+
+    import torchlip
+
+    ids = real.names(split)[1]
+    wav = {n: sf.read(str(real.STEM / "wavfiles" / f"{n}.wav"), dtype="float32") for n in ids}
+    rows = {k: [] for k in ("synthesised", "speech span only", "held at its mean before the speech",
+                            "oracle level before the speech", "oracle before the speech")}
+    sd_ref, sd_syn, pre = [], [], []
+    for sfx in real._SEEDS:
+        synth = torchlip.LipSynthesizer.load(str(real.MODELS / f"{split}-ensemble-ergodic-gv{sfx}"))
+        for n, (x, sr) in wav.items():
+            x = x if x.ndim == 1 else x[:, 0]
+            y = synth.synth(torch.from_numpy(x), sr).trajectory[:, 0].double().numpy()
+            ref = real._opening(n)
+            T = min(len(y), len(ref))
+            y, ref = y[:T], ref[:T]
+            a, b = _speech_span(x, sr)
+            a, b = min(a, T - 2), min(b, T)
+            pre.append(a)
+            sd_ref.append(ref[:a].std() if a > 1 else 0.0)
+            sd_syn.append(y[:a].std() if a > 1 else 0.0)
+            r = lambda s: float(np.corrcoef(ref, s)[0, 1])  # noqa: E731
+            rows["synthesised"].append(r(y))
+            rows["speech span only"].append(float(np.corrcoef(ref[a:b], y[a:b])[0, 1]))
+            for key, fill in (("held at its mean before the speech", y[:a].mean() if a else 0.0),
+                              ("oracle level before the speech", ref[:a].mean() if a else 0.0)):
+                s = y.copy()
+                s[:a] = fill
+                rows[key].append(r(s))
+            s = y.copy()
+            s[:a] = ref[:a]
+            rows["oracle before the speech"].append(r(s))
+    print(f"{split}: {len(ids)} utterances x {len(real._SEEDS)} ensembles; the speech starts after "
+          f"{np.median(pre) / 100:.2f} s (median); movement there (std of the opening): reference "
+          f"{np.mean(sd_ref):.2f} mm, synthesis {np.mean(sd_syn):.2f} mm")
+    for k, v in rows.items():
+        print(f"  per-utterance r, {k}: {np.mean(v):.3f}")
+
+
 if __name__ == "__main__":
     cmd, split = sys.argv[1], sys.argv[2]
     torch.set_num_threads(1)
@@ -235,5 +414,9 @@ if __name__ == "__main__":
         quantile(split)
     elif cmd == "weights":
         weights(split)
+    elif cmd == "presilence":
+        presilence(split)
+    elif cmd == "auxiliary":
+        auxiliary(split, [int(a) for a in sys.argv[3:]] or [0, 1, 2])
     else:
-        raise SystemExit(f"unknown command {cmd!r} (tandem | kappa | quantile | weights)")
+        raise SystemExit(f"unknown command {cmd!r} (tandem | kappa | quantile | weights | presilence | auxiliary)")
