@@ -7,6 +7,7 @@ library; what they gave on the validation split is in the README (*Experiments*,
     python experiments/prototypes.py weights val                  # the shipped ensemble's kind weights, at synthesis
     python experiments/prototypes.py presilence test              # what the silence before the speech costs in r
     python experiments/prototypes.py auxiliary val [SEED ...]     # a BiLSTM with the other EMA sensors as extra targets
+    python experiments/prototypes.py voices test [quiet | lower]  # the shipped recipe on CXY's voice made quieter / lower
 
 ``tandem``: a joint-density GMM (sklearn, 32 full-covariance components, reg 0.01) whose speech input z is
 [PCA-40 of +-5 frames of speech statics; BiLSTM lip predictions (statics, + deltas, + delta-deltas)], converted
@@ -346,6 +347,47 @@ def auxiliary(split: str, seeds) -> None:
               f"{np.mean([r['range_ratio'] for r in res]):.3f}", flush=True)
 
 
+VOICES = {"quiet": "the recordings 26 dB quieter (x 0.05)",
+          "lower": "pitch-shifted 4 semitones down (torchaudio's phase vocoder, formants with it) and 26 dB quieter"}
+
+
+def voices(split: str, which) -> None:
+    """The shipped recipe (configs/stem-e2va.toml, as it is) trained and scored on a copy of CXY's corpus
+    whose audio is changed (VOICES; 16-bit WAV, the EMA untouched): is the recipe level-invariant, and how much
+    does it lose on a voice it was not tuned on. Corpora in models/study/voice-NAME/ (never in the repository),
+    models in models/study/test-voice-NAME; figures by evaluate.py --thresholds set and stem_eval.py."""
+    import soundfile as sf
+    import torchaudio
+
+    if split != "test":
+        raise SystemExit("voices: the test split only (stem_eval.py scores texts 14-16)")
+    for name in which or list(VOICES):
+        data = real.MODELS / f"voice-{name}"
+        wav = data / "wavfiles"
+        if not (data / "done").exists():
+            wav.mkdir(parents=True, exist_ok=True)
+            (data / "matfiles").unlink(missing_ok=True)
+            (data / "matfiles").symlink_to(real.STEM / "matfiles")
+            for p in sorted((real.STEM / "wavfiles").glob("*.wav")):
+                x, sr = sf.read(str(p), dtype="float32")
+                if name == "lower":
+                    x = torchaudio.functional.pitch_shift(torch.from_numpy(x)[None], sr, -4)[0].numpy()
+                sf.write(str(wav / p.name), 0.05 * x, sr, subtype="PCM_16")
+            (data / "done").write_text("")
+        model = real.MODELS / f"test-voice-{name}"
+        if not (model / "model.json").exists():
+            subprocess.run([real.PY, str(real.ROOT / "train.py"), "--config", "configs/stem-e2va.toml", "--data",
+                            str(data), "--out", str(model)], check=True, cwd=real.ROOT)
+        ev = real.evaluate_set(model)
+        p = subprocess.run([real.PY, str(real.JUDGE), str(model), str(data)], cwd=real.ROOT, capture_output=True,
+                           text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        judge = json.loads([ln for ln in p.stdout.splitlines() if ln.startswith("{")][0])
+        print(f"{name} ({VOICES[name]}): evaluate.py set F1 {100 * ev['closure_f1']:.1f} (recall "
+              f"{100 * ev['closure_recall']:.1f}, precision {100 * ev['closure_precision']:.1f}), per-utterance r "
+              f"{ev['correlation_per_utterance']:.3f}, range {ev['dynamic_range_ratio']:.2f}; stem_eval F1 "
+              f"{judge['f1']}, recall {judge['recall']}, r {judge['r_open']}, range {judge['range_ratio']}", flush=True)
+
+
 def _speech_span(x: np.ndarray, sr: int) -> tuple:
     """First and last 10 ms frame whose RMS level (dB) lies above the midpoint of the recording's 10th and
     95th percentile levels: the speech, as the waveform shows it (the silence before it is at the noise floor)."""
@@ -416,7 +458,9 @@ if __name__ == "__main__":
         weights(split)
     elif cmd == "presilence":
         presilence(split)
+    elif cmd == "voices":
+        voices(split, sys.argv[3:])
     elif cmd == "auxiliary":
         auxiliary(split, [int(a) for a in sys.argv[3:]] or [0, 1, 2])
     else:
-        raise SystemExit(f"unknown command {cmd!r} (tandem | kappa | quantile | weights | presilence | auxiliary)")
+        raise SystemExit(f"unknown command {cmd!r} (tandem | kappa | quantile | weights | presilence | auxiliary | voices)")
