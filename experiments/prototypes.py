@@ -8,6 +8,7 @@ library; what they gave on the validation split is in the README (*Experiments*,
     python experiments/prototypes.py presilence test              # what the silence before the speech costs in r
     python experiments/prototypes.py auxiliary val [SEED ...]     # a BiLSTM with the other EMA sensors as extra targets
     python experiments/prototypes.py voices test [quiet | lower]  # the shipped recipe on CXY's voice made quieter / lower
+    python experiments/prototypes.py dba val [BAND ...]           # the members averaged after aligning them in time
 
 ``tandem``: a joint-density GMM (sklearn, 32 full-covariance components, reg 0.01) whose speech input z is
 [PCA-40 of +-5 frames of speech statics; BiLSTM lip predictions (statics, + deltas, + delta-deltas)], converted
@@ -347,6 +348,70 @@ def auxiliary(split: str, seeds) -> None:
               f"{np.mean([r['range_ratio'] for r in res]):.3f}", flush=True)
 
 
+def _dtw_path(a: np.ndarray, b: np.ndarray, band: int) -> list:
+    """The DTW path (pairs (i, j), last first) of ``a (T, D)`` against ``b (T, D)``: squared Euclidean frame
+    costs, steps (1, 1), (1, 0), (0, 1), |i - j| <= band."""
+    T = len(a)
+    C = np.full((T + 1, T + 1), np.inf)
+    C[0, 0] = 0.0
+    for i in range(1, T + 1):
+        lo, hi = max(1, i - band), min(T, i + band)
+        d = ((a[i - 1][None] - b[lo - 1: hi]) ** 2).sum(1)
+        for jj, j in enumerate(range(lo, hi + 1)):
+            C[i, j] = d[jj] + min(C[i - 1, j - 1], C[i - 1, j], C[i, j - 1])
+    i, j, path = T, T, []
+    while i > 0 and j > 0:
+        path.append((i - 1, j - 1))
+        k = int(np.argmin([C[i - 1, j - 1], C[i - 1, j], C[i, j - 1]]))
+        i, j = (i - 1, j - 1) if k == 0 else (i - 1, j) if k == 1 else (i, j - 1)
+    return path
+
+
+def dba(split: str, bands) -> None:
+    """DTW barycentre averaging (Petitjean et al. 2011) of the shipped ensembles' members (ensemble-ergodic-gv,
+    3 seeds) instead of their frame-wise mean: each member aligned to the current centroid by a DTW within
+    +-BAND frames (features scaled by the members' std), the centroid re-estimated as the weighted mean of the
+    member frames aligned to each of its frames, twice from the plain mean; then the shipped spread (the
+    training GV). BAND 0: the plain mean, i.e. the shipped fusion. The hope: dips that the members place a
+    frame or two apart keep their depth instead of being averaged into a shallower, wider one."""
+    import soundfile as sf
+
+    import torchlip
+    from torchlip.ensemble import fuse_trajectories
+
+    ids = real.names(split)[1]
+    cases = []
+    for sfx in real._SEEDS:
+        ens = torchlip.LipSynthesizer.load(str(real.MODELS / f"{split}-ensemble-ergodic-gv{sfx}"))
+        for n in ids:
+            x, sr = sf.read(str(real.STEM / "wavfiles" / f"{n}.wav"), dtype="float32")
+            ys = [m.synth(torch.from_numpy(x), sr).trajectory.double() for m in ens.members]
+            T = min(len(y) for y in ys)
+            cases.append((sfx, n, np.stack([y[:T].numpy() for y in ys]), np.asarray(ens.weights, float),
+                          ens.target_std.double()))
+    for band in bands:
+        trajs = {sfx: {} for sfx in real._SEEDS}
+        for sfx, n, y, w, target in cases:
+            K, T, D = y.shape
+            w = w / w.sum()
+            c = np.einsum("k,ktd->td", w, y)
+            sd = y.reshape(-1, D).std(0) + 1e-9
+            for _ in range(2 if band > 0 else 0):
+                num, den = np.zeros((T, D)), np.zeros(T)
+                for k in range(K):
+                    for i, j in _dtw_path(c / sd, y[k] / sd, band):
+                        num[i] += w[k] * y[k, j]
+                        den[i] += w[k]
+                c = num / den[:, None]
+            trajs[sfx][n] = fuse_trajectories(torch.from_numpy(c)[None], None, "target", target)[:, 0].numpy()
+        st = [real.stem_figures(split, lambda n: trajs[s][n]) for s in real._SEEDS]
+        mf = [real.metrics_figures(split, trajs[s]) for s in real._SEEDS]
+        print(f"band {band}: stem F1 {np.mean([x['f1'] for x in st]):.1f}, r {np.mean([x['r_open'] for x in st]):.3f}, "
+              f"range {np.mean([x['range_ratio'] for x in st]):.3f}; set F1 "
+              f"{100 * np.mean([m['closure_f1'] for m in mf]):.1f} (recall "
+              f"{100 * np.mean([m['closure_recall'] for m in mf]):.1f})", flush=True)
+
+
 VOICES = {"quiet": "the recordings 26 dB quieter (x 0.05)",
           "lower": "pitch-shifted 4 semitones down (torchaudio's phase vocoder, formants with it) and 26 dB quieter"}
 
@@ -458,9 +523,11 @@ if __name__ == "__main__":
         weights(split)
     elif cmd == "presilence":
         presilence(split)
+    elif cmd == "dba":
+        dba(split, [int(a) for a in sys.argv[3:]] or [0, 2, 3, 5])
     elif cmd == "voices":
         voices(split, sys.argv[3:])
     elif cmd == "auxiliary":
         auxiliary(split, [int(a) for a in sys.argv[3:]] or [0, 1, 2])
     else:
-        raise SystemExit(f"unknown command {cmd!r} (tandem | kappa | quantile | weights | presilence | auxiliary | voices)")
+        raise SystemExit(f"unknown command {cmd!r} (tandem | kappa | quantile | weights | presilence | auxiliary | voices | dba)")
