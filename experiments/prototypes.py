@@ -444,9 +444,7 @@ def voices(split: str, which) -> None:
             subprocess.run([real.PY, str(real.ROOT / "train.py"), "--config", "configs/stem-e2va.toml", "--data",
                             str(data), "--out", str(model)], check=True, cwd=real.ROOT)
         ev = real.evaluate_set(model)
-        p = subprocess.run([real.PY, str(real.JUDGE), str(model), str(data)], cwd=real.ROOT, capture_output=True,
-                           text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
-        judge = json.loads([ln for ln in p.stdout.splitlines() if ln.startswith("{")][0])
+        judge = real.judge(model, data)
         print(f"{name} ({VOICES[name]}): evaluate.py set F1 {100 * ev['closure_f1']:.1f} (recall "
               f"{100 * ev['closure_recall']:.1f}, precision {100 * ev['closure_precision']:.1f}), per-utterance r "
               f"{ev['correlation_per_utterance']:.3f}, range {ev['dynamic_range_ratio']:.2f}; stem_eval F1 "

@@ -212,9 +212,10 @@ def model_opening(model: Path):
     return f
 
 
-def judge(model: Path) -> dict:
-    """../shared/tools/stem_eval.py on a model directory (test split only: it hard-codes texts 14-16)."""
-    p = subprocess.run([PY, str(JUDGE), str(model), str(STEM)], cwd=ROOT, capture_output=True, text=True,
+def judge(model: Path, data: Path = STEM) -> dict:
+    """../shared/tools/stem_eval.py on a model directory and a corpus folder (test split only: it hard-codes
+    texts 14-16)."""
+    p = subprocess.run([PY, str(JUDGE), str(model), str(data)], cwd=ROOT, capture_output=True, text=True,
                        env={**os.environ, "OMP_NUM_THREADS": "1"})
     for line in p.stdout.splitlines():
         if line.startswith("{"):
