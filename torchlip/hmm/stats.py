@@ -18,6 +18,7 @@ from typing import Dict, List, Mapping, Optional
 import torch
 from torch import Tensor
 
+from torchlip.distributed import all_reduce
 from torchlip.functional.hmm import forward_backward
 from torchlip.hmm.multistream import MultiStreamHMM, StateScores
 
@@ -77,8 +78,6 @@ class HMMStats:
 
     def all_reduce(self, group=None) -> "HMMStats":
         """Sum the statistics over all processes of ``group`` in place (``torch.distributed``, e.g. gloo)."""
-        from torchlip.hmm.training import all_reduce
-
         all_reduce(self.tensors(), group)
         return self
 

@@ -5,8 +5,9 @@ A *batch* is a mapping with ``features`` (``name -> (B, T, D_s)``), ``units (B, 
 
 Distributed training (HERest ``-p``: parallel accumulators): each process passes its share of the batches
 and a ``reduce`` hook, ``reduce(tensors)``, that sums a list of tensors in place over the processes
-(:func:`all_reduce` for ``torch.distributed``). Every function here applies it to its accumulators before
-they are used, so every process ends with the same model; a process without batches contributes zeros.
+(:func:`torchlip.distributed.all_reduce` for ``torch.distributed``; it and :data:`Reduce` are re-exported
+here). Every function here applies it to its accumulators before they are used, so every process ends
+with the same model; a process without batches contributes zeros.
 
 One re-estimation (:func:`reestimate`) is the M-step of HInit, HRest and HERest alike:
 reduce the statistics, tie the transition counts of state groups (HHEd ``TI``), report the log-likelihood
@@ -23,6 +24,7 @@ from typing import Callable, Dict, Iterable, List, Mapping, Optional, Sequence
 import torch
 from torch import Tensor
 
+from torchlip.distributed import Reduce, all_reduce
 from torchlip.hmm.emissions import MIN_VARIANCE
 from torchlip.hmm.multistream import MultiStreamHMM
 from torchlip.hmm.stats import HMMStats, StreamStats, accumulate, accumulate_alignment, zero_stats
@@ -47,32 +49,7 @@ __all__ = [
     "hrest",
 ]
 
-Reduce = Callable[[Sequence[Tensor]], None]
-"""``reduce(tensors)``: sum every tensor of the list in place over the processes (see the module docstring)."""
-
 _LOG_2PI = math.log(2 * math.pi)
-
-
-def all_reduce(tensors: Sequence[Tensor], group=None) -> None:
-    """Sum ``tensors`` in place over the processes of ``group`` (``torch.distributed``, e.g. gloo).
-
-    One float64 all-reduce of all of them concatenated; the ``reduce`` hook of distributed training is
-    ``functools.partial(all_reduce, group=group)``.
-    """
-    import torch.distributed as dist
-
-    if not dist.is_available() or not dist.is_initialized():
-        raise ValueError("group: torch.distributed is not initialised")
-    ts = list(tensors)
-    if not ts:
-        return
-    flat = torch.cat([t.reshape(-1).to(torch.float64) for t in ts])
-    dist.all_reduce(flat, op=dist.ReduceOp.SUM, group=group)
-    i = 0
-    for t in ts:
-        n = t.numel()
-        t.copy_(flat[i : i + n].reshape(t.shape).to(t.dtype))
-        i += n
 
 
 def _reduce_hook(reduce: Optional[Reduce], distributed: bool, group) -> Optional[Reduce]:
