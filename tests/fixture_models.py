@@ -1,8 +1,12 @@
 """Model directories for the evaluation and A/B-kit tests: a model kind that replays the recorded motion
-(exact scores known) and the config of a tiny HMM system (the trained fixtures are in ``conftest.py``)."""
+(exact scores known), the configs of a tiny HMM system and a tiny joint model (the trained fixtures are in
+``conftest.py``), and :func:`train_py`, which runs ``train.py`` in a subprocess."""
 
 import dataclasses
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import torch
@@ -85,3 +89,26 @@ recognition_mixtures = {{ speech = 1, lf0 = 1 }}
 """
 
 
+TINY_JOINT = """
+[model]
+kind = "joint"
+[corpus]
+root = "demo"
+test_glob = ["vtl014[01]"]
+max_utterances = 10
+[features]
+cache = "{cache}"
+[joint]
+components = 4
+context = 2
+pca = 8
+iterations = 25
+transitions = "{transitions}"
+hmm_iterations = 2
+"""
+
+
+def train_py(args, cwd, timeout=600):
+    """``python train.py *args`` in ``cwd`` (one OpenMP thread), its output captured as text."""
+    return subprocess.run([sys.executable, str(REPO / "train.py"), *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=timeout, env=dict(os.environ, OMP_NUM_THREADS="1"))

@@ -3,10 +3,7 @@ model directories, train.py end to end."""
 
 import itertools
 import json
-import os
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -19,7 +16,7 @@ from torchlip.joint import functional as JF
 from torchlip.joint.persistence import save_model_files
 from torchlip.synthesis import LipSynthesizer, ModelFormatError
 
-from fixture_models import REPO
+from fixture_models import REPO, TINY_JOINT, train_py
 
 F64 = torch.float64
 
@@ -321,36 +318,12 @@ def test_config_section():
 
 # ------------------------------------------------------------------------------------------------ end to end
 
-TINY = """
-[model]
-kind = "joint"
-[corpus]
-root = "demo"
-test_glob = ["vtl014[01]"]
-max_utterances = 10
-[features]
-cache = "{cache}"
-[joint]
-components = 4
-context = 2
-pca = 8
-iterations = 25
-transitions = "{transitions}"
-hmm_iterations = 2
-"""
-
-
-def _train_py(args, cwd, timeout=600):
-    return subprocess.run([sys.executable, str(REPO / "train.py"), *args], capture_output=True, text=True, cwd=cwd,
-                          timeout=timeout, env=dict(os.environ, OMP_NUM_THREADS="1"))
-
-
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("joint")
     toml = tmp / "tiny.toml"
-    toml.write_text(TINY.format(cache=tmp / "cache", transitions="ergodic"))
-    r = _train_py(["--config", str(toml), "--out", str(tmp / "model")], tmp)
+    toml.write_text(TINY_JOINT.format(cache=tmp / "cache", transitions="ergodic"))
+    r = train_py(["--config", str(toml), "--out", str(tmp / "model")], tmp)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "held-out (2 utterances)" in r.stdout  # train.py scored it with the evaluation code
     return tmp / "model", r.stdout
@@ -424,8 +397,8 @@ def test_no_usable_utterances_is_a_clear_error(tmp_path):
     for i in ids:  # audio only: no utterance has lip motion
         shutil.copy(demo[i].files[0], tmp_path / "data" / "audio" / f"{i}.wav")
     toml = tmp_path / "tiny.toml"
-    toml.write_text(TINY.format(cache=tmp_path / "cache", transitions="none"))
-    r = _train_py(["--config", str(toml), "--data", str(tmp_path / "data"), "--out", str(tmp_path / "m"),
+    toml.write_text(TINY_JOINT.format(cache=tmp_path / "cache", transitions="none"))
+    r = train_py(["--config", str(toml), "--data", str(tmp_path / "data"), "--out", str(tmp_path / "m"),
                    "--no-eval"], tmp_path)
     assert r.returncode == 2, (r.stdout, r.stderr)
     assert "train.py:" in r.stderr and "vtl0001" in r.stderr and "no lip motion" in r.stderr, r.stderr
@@ -434,9 +407,9 @@ def test_no_usable_utterances_is_a_clear_error(tmp_path):
 
 def test_too_few_frames_for_the_mixture_is_a_clear_error(tmp_path):
     toml = tmp_path / "tiny.toml"
-    toml.write_text(TINY.format(cache=tmp_path / "cache", transitions="none").replace("components = 4",
+    toml.write_text(TINY_JOINT.format(cache=tmp_path / "cache", transitions="none").replace("components = 4",
                                                                                         "components = 5000"))
-    r = _train_py(["--config", str(toml), "--out", str(tmp_path / "m"), "--no-eval",
+    r = train_py(["--config", str(toml), "--out", str(tmp_path / "m"), "--no-eval",
                    "--set", "corpus.max_utterances=2"], tmp_path)
     assert r.returncode == 2 and "5000-component mixture" in r.stderr, r.stderr[-2000:]
 
@@ -457,7 +430,7 @@ def test_stem_speaker_tiny(tmp_path):
         if wav.stem[-2:] in ("01", "02", "03", "14"):
             shutil.copy(wav, root / "wavfiles")
             shutil.copy(STEM / "matfiles" / f"{wav.stem}.mat", root / "matfiles")
-    r = _train_py(["--config", str(REPO / "configs" / "stem-e2va.toml"), "--data", str(root), "--out",
+    r = train_py(["--config", str(REPO / "configs" / "stem-e2va.toml"), "--data", str(root), "--out",
                    str(tmp_path / "m"), "--set", 'model.kind="joint"', "--set", "joint.components=4", "--set", "joint.pca=12",
                    "--set", "joint.transitions=ergodic", "--set", f'features.cache="{tmp_path / "cache"}"'],
                   REPO, timeout=900)
@@ -505,13 +478,13 @@ def test_generic_config_trains_an_unlabelled_corpus(tmp_path):
             "--set", f'features.cache="{tmp_path / "cache"}"', "--set", "joint.components=4", "--set", "joint.context=2",
             "--set", "joint.pca=8", "--set", "joint.iterations=20", "--set", "ensemble.seeds=1", "--set", "neural.epochs=2",
             "--set", "neural.hidden=8", "--set", "neural.progress=false"]
-    r = _train_py(["--config", str(REPO / "configs" / "generic.toml"), "--data", str(root), "--out",
+    r = train_py(["--config", str(REPO / "configs" / "generic.toml"), "--data", str(root), "--out",
                    str(tmp_path / "model"), "--no-eval", *sets], tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     meta = json.loads((tmp_path / "model" / "model.json").read_text())
     assert meta["kind"] == "ensemble" and len(meta["corpus"]["train_ids"]) == 10
     assert [m["dir"] for m in meta["members"]] == ["members/joint-0", "members/neural-0"]
-    r = _train_py(["--config", str(REPO / "configs" / "generic.toml"), "--data", str(root), "--out",
+    r = train_py(["--config", str(REPO / "configs" / "generic.toml"), "--data", str(root), "--out",
                    str(tmp_path / "hmm"), "--no-eval", "--set", 'model.kind="hmm"', *sets[:6]], tmp_path)
     assert r.returncode != 0 and "label" in r.stderr.lower()
     assert not (tmp_path / "hmm").exists()
@@ -546,8 +519,8 @@ def test_position_statics_are_appended_and_read_at_synthesis(tmp_path):
     assert pos.shape == (T, plain.shape[1] + 2)
     assert torch.equal(pos[:, :-2], plain) and torch.equal(pos[:, -2:], voicing_distances(voiced[:, 0], 8))
     toml = tmp_path / "tiny.toml"
-    toml.write_text(TINY.format(cache=tmp_path / "cache", transitions="none") + "position = 8\n")
-    r = _train_py(["--config", str(toml), "--out", str(tmp_path / "model"), "--no-eval"], tmp_path)
+    toml.write_text(TINY_JOINT.format(cache=tmp_path / "cache", transitions="none") + "position = 8\n")
+    r = train_py(["--config", str(toml), "--out", str(tmp_path / "model"), "--no-eval"], tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     meta = json.loads((tmp_path / "model" / "model.json").read_text())
     assert meta["input_dim"] == plain.shape[1] + 2 and meta["config"]["joint"]["position"] == 8

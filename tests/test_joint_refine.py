@@ -11,6 +11,8 @@ from torchlip.joint.refine import generation_error, joint_from_conditional, refi
 from torchlip.synthesis import LipSynthesizer
 from torchlip.windows import DELTA_WINDOWS, as_windows
 
+from fixture_models import TINY_JOINT, train_py
+
 F64 = torch.float64
 
 
@@ -150,12 +152,10 @@ def test_refinement_lowers_the_error_and_keeps_frozen_parameters():
 
 
 def test_train_py_with_refinement(tmp_path):
-    from test_joint import TINY, _train_py
-
     toml = tmp_path / "tiny.toml"
-    toml.write_text(TINY.format(cache=tmp_path / "cache", transitions="none")
+    toml.write_text(TINY_JOINT.format(cache=tmp_path / "cache", transitions="none")
                     + "refine_epochs = 6\nrefine_lr = 0.02\nrefine_parameters = [\"means\", \"variances\"]\n")
-    r = _train_py(["--config", str(toml), "--out", str(tmp_path / "model"), "--no-eval"], tmp_path)
+    r = train_py(["--config", str(toml), "--out", str(tmp_path / "model"), "--no-eval"], tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     meta = json.loads((tmp_path / "model" / "model.json").read_text())
     err = meta["training"]["mge_error"]
