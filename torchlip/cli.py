@@ -19,6 +19,8 @@ With a model, ``--recognizer`` picks the recogniser (default: the model's ``[rec
 ``--dialogFile``): pocketsphinx aligns them instead of recognising phones. Rhubarb cues from a model come
 from the recogniser's phones (pocketsphinx), else from the recognised units, else (motion units) they are
 read off the generated trajectory (see :mod:`torchlip.animation.rhubarb`).
+An output that cannot be written (a read-only folder, a file in the way, a full disk) ends with one line
+naming its folder, exit status 2, and nothing half-written.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+from torchlip.io import OutputError, check_writable, writing
 
 DEFAULT_MODEL = Path("models/default")
 FORMATS = ("glb", "gltf", "obj", "npz", "csv", "mp4", "gif", "rhubarb-tsv", "rhubarb-json", "rhubarb-xml", "moho-dat")
@@ -130,6 +134,7 @@ def _face(args):
 
 def animate(args) -> int:
     fmt = _format_of(args.out, args.format)
+    check_writable(args.out, folder=fmt == "obj")  # before the work: an unwritable --out fails at once
     if fmt.startswith(("rhubarb", "moho")):
         return _animate_rhubarb(args, fmt)
 
@@ -137,7 +142,7 @@ def animate(args) -> int:
     import torch
 
     from torchlip.animation import LipRig
-    from torchlip.animation.export import align_features, read_trajectory, write_obj_sequence, write_trajectory
+    from torchlip.animation.export import align_features, read_trajectory
     from torchlip.animation.rig import resample
 
     calibration = {}
@@ -161,12 +166,23 @@ def animate(args) -> int:
     feats_np = feats.numpy()
     out = args.out
     extras = {"torchlip": {"fps": args.fps, "features": list(spec.features), "neutral_mm": [neutral[n] for n in spec.features], "units_per_mm": spec.units_per_mm}}
+    with writing(out.rstrip("/\\") if fmt == "obj" else out, folder=fmt == "obj"):
+        _write_animation(args, fmt, out, mesh, rig, spec, feats, tracks, feats_np, spec.features, extras)
+    print(f"wrote {out} ({fmt}, {len(feats_np)} frames at {args.fps:g} fps, {np.round(len(feats_np) / args.fps, 2)} s)")
+    return 0
+
+
+def _write_animation(args, fmt, out, mesh, rig, spec, feats, tracks, own, own_names, extras) -> None:
+    import torch
+
+    from torchlip.animation.export import write_obj_sequence, write_trajectory
+
     if fmt in ("glb", "gltf"):
         from torchlip.animation.gltf import write_gltf
 
         write_gltf(out, mesh, rig.weights.double().numpy(), spec.control_points, tracks, args.fps, extras=extras)
     elif fmt in ("npz", "csv"):
-        write_trajectory(out, feats_np, spec.features, args.fps, tracks, spec.units_per_mm)
+        write_trajectory(out, own, own_names, args.fps, tracks, spec.units_per_mm)
     elif fmt == "obj":
         with torch.no_grad():
             frames = rig(feats).double().numpy()
@@ -180,13 +196,11 @@ def animate(args) -> int:
         if audio is not None:
             _audio_duration(audio)
         try:
-            write_preview(out, mesh, frames, args.fps, trajectory=feats_np, names=spec.features, audio=audio)
+            write_preview(out, mesh, frames, args.fps, trajectory=own, names=own_names, audio=audio)
         except ImportError as e:  # an optional dependency of the preview (imageio-ffmpeg): say what to install
             raise CLIError(str(e)) from None
     else:  # pragma: no cover - _format_of only returns known formats
         raise CLIError(f"unknown format {fmt}")
-    print(f"wrote {out} ({fmt}, {len(feats_np)} frames at {args.fps:g} fps, {np.round(len(feats_np) / args.fps, 2)} s)")
-    return 0
 
 
 def _animate_rhubarb(args, fmt: str) -> int:
@@ -212,10 +226,11 @@ def _animate_rhubarb(args, fmt: str) -> int:
     except (FileNotFoundError, ValueError) as e:
         raise CLIError(str(e)) from None
     sound = str(Path(args.audio).resolve()) if args.audio else ""
-    write_rhubarb(
-        args.out, cues, dur, RHUBARB_FORMATS[fmt], sound_file=sound, extended_shapes=args.extended_shapes,
-        dat_fps=args.dat_frame_rate, preston_blair=args.dat_use_preston_blair,
-    )
+    with writing(args.out):
+        write_rhubarb(
+            args.out, cues, dur, RHUBARB_FORMATS[fmt], sound_file=sound, extended_shapes=args.extended_shapes,
+            dat_fps=args.dat_frame_rate, preston_blair=args.dat_use_preston_blair,
+        )
     print(f"wrote {args.out} ({fmt}, {len(cues)} mouth cues, {dur / 100:.2f} s)")
     return 0
 
@@ -235,26 +250,31 @@ def _animate_rhubarb_model(args, fmt: str) -> int:
     except ValueError as e:
         raise CLIError(str(e)) from None
     source = "phones" if result.phones else "units" if result.units and getattr(synth, "unit_shapes", None) else "trajectory"
-    write_rhubarb(
-        args.out, cues, dur, RHUBARB_FORMATS[fmt], sound_file=str(Path(args.audio).resolve()),
-        extended_shapes=args.extended_shapes, dat_fps=args.dat_frame_rate, preston_blair=args.dat_use_preston_blair,
-    )
+    with writing(args.out):
+        write_rhubarb(
+            args.out, cues, dur, RHUBARB_FORMATS[fmt], sound_file=str(Path(args.audio).resolve()),
+            extended_shapes=args.extended_shapes, dat_fps=args.dat_frame_rate, preston_blair=args.dat_use_preston_blair,
+        )
     print(f"wrote {args.out} ({fmt}, {len(cues)} mouth cues from the recognised {source}, {dur / 100:.2f} s)"
           if source != "trajectory" else f"wrote {args.out} ({fmt}, {len(cues)} mouth cues read off the trajectory, {dur / 100:.2f} s)")
     return 0
 
 
 def view(args) -> int:
-    from torchlip.animation.viewer import write_viewer
+    from torchlip.animation.viewer import viewer_page
+    from torchlip.io import atomic_write_text
 
     glb = Path(args.animation)
     out = Path(args.out) if args.out else glb.with_suffix(".html")
+    check_writable(out)
     try:
         if args.audio is not None:
             _audio_duration(args.audio)
-        write_viewer(out, glb, audio=args.audio)
+        page = viewer_page(glb, audio=args.audio)
     except (FileNotFoundError, ValueError) as e:
         raise CLIError(str(e)) from None
+    with writing(out):
+        atomic_write_text(out, page)
     print(f"wrote {out}")
     return 0
 
@@ -299,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return args.func(args)
-    except CLIError as e:
+    except (CLIError, OutputError) as e:
         print(f"torchlip: {e}", file=sys.stderr)
         return 2
 

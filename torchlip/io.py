@@ -1,4 +1,7 @@
-"""Whole-or-nothing output for the whole library: write beside the target, then ``os.replace`` it into place."""
+"""Whole-or-nothing output for the whole library: write beside the target, then ``os.replace`` it into place.
+
+Commands check their outputs before the work and report one that cannot be written in one line
+(:func:`check_writable`, :func:`writing`, :class:`OutputError`: ``FOLDER: cannot write (reason)``)."""
 
 from __future__ import annotations
 
@@ -74,3 +77,89 @@ def checkpoint_dir(model_dir: str | os.PathLike) -> Path:
     model directory is written (every trainer uses this one name, so ``--resume`` finds them)."""
     model_dir = Path(model_dir)
     return model_dir.parent / f".{model_dir.name}.checkpoint"
+
+
+# -- outputs that cannot be written ----------------------------------------------------------------------------
+
+
+class OutputError(Exception):
+    """An output that cannot be written: ``str(e)`` is ``FOLDER: cannot write (reason)``, ready for a command's
+    one-line error (``folder`` and ``reason`` are attributes)."""
+
+    def __init__(self, folder: str | os.PathLike, reason: str):
+        self.folder, self.reason = Path(folder), reason
+        super().__init__(f"{folder}: cannot write ({reason})")
+
+
+def _output_folder(path: str | os.PathLike, folder: bool) -> Path:
+    """The folder an output is written into: a file's parent; for a folder output, the folder itself."""
+    path = Path(path)
+    return path if folder else (path.parent if str(path.parent) else Path("."))
+
+
+def _reason(e: OSError) -> str:
+    return (e.strerror or str(e) or type(e).__name__).lower()  # "no space left on device", "read-only file system"
+
+
+def check_writable(path: str | os.PathLike, folder: bool = False) -> Path:
+    """Raise :class:`OutputError` unless the output ``path`` (a file; a folder when ``folder``) can be made: every
+    existing ancestor is a folder, and the nearest one takes a new file (tried with a probe file, so a read-only
+    file system or a folder without write permission is found before the work, not after it). Creates nothing
+    that stays; returns ``Path(path)``. A full disk shows only while writing: see :func:`writing`."""
+    path = Path(path)
+    target = _output_folder(path, folder)
+    if folder and path.exists() and not path.is_dir():
+        raise OutputError(target, "it is a file, not a folder")
+    probe = target.parent if folder else target  # a folder output is made beside itself, then moved in place
+    existing = probe
+    while not existing.exists():
+        if existing.is_symlink():  # a dangling link
+            raise OutputError(target, f"{existing} is a broken link")
+        if existing.parent == existing:
+            break
+        existing = existing.parent
+    if not existing.is_dir():
+        raise OutputError(target, "it is a file, not a folder" if existing == target else f"{existing} is a file, not a folder")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".torchlip-probe.", dir=existing)
+    except OSError as e:
+        raise OutputError(target, _reason(e)) from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(tmp)
+    return path
+
+
+def _within(name, folder: Path) -> bool:
+    try:
+        Path(os.path.abspath(os.fsdecode(name))).relative_to(os.path.abspath(folder))
+        return True
+    except ValueError:
+        return False
+
+
+@contextlib.contextmanager
+def writing(path: str | os.PathLike, folder: bool = False):
+    """Write the output ``path`` (a file; a folder when ``folder``) inside this block: it is checked first
+    (:func:`check_writable`), and an ``OSError`` of writing it (no space left, a read-only file system, a file
+    where a folder should be) becomes :class:`OutputError` naming its folder. OSErrors about files elsewhere
+    (inputs, caches) and those a writer raised with a message of its own (no ``errno``) pass unchanged. The
+    writers' atomic helpers (:func:`atomic_path`, :func:`atomic_dir`) have removed their temporary files by
+    then, so nothing half-written remains::
+
+        check_writable(out)            # before the work: a read-only or misnamed folder fails at once
+        ...
+        with writing(out):             # the write: a full disk is an OutputError too
+            write_gltf(out, ...)"""
+    check_writable(path, folder)
+    target = _output_folder(path, folder)
+    try:
+        yield Path(path)
+    except OutputError:
+        raise
+    except OSError as e:
+        names = [n for n in (e.filename, getattr(e, "filename2", None)) if isinstance(n, (str, bytes, os.PathLike))]
+        mine = target.parent if folder else target
+        if e.errno is None or (names and not any(_within(n, mine) for n in names)):
+            raise  # a writer's own message (no errno), or a file elsewhere
+        raise OutputError(target, _reason(e)) from None

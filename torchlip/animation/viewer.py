@@ -16,7 +16,7 @@ from pathlib import Path
 
 from torchlip.io import atomic_write_text
 
-__all__ = ["write_viewer"]
+__all__ = ["viewer_page", "write_viewer"]
 
 ASSETS = Path(__file__).with_name("assets")
 _AUDIO_TYPES = {".wav": "audio/wav", ".mp3": "audio/mpeg", ".ogg": "audio/ogg", ".flac": "audio/flac", ".m4a": "audio/mp4"}
@@ -24,6 +24,11 @@ _AUDIO_TYPES = {".wav": "audio/wav", ".mp3": "audio/mpeg", ".ogg": "audio/ogg", 
 
 def write_viewer(out: str | os.PathLike, glb: str | os.PathLike, audio: str | os.PathLike | None = None) -> None:
     """Write the viewer page for ``glb`` (a binary glTF) and optional ``audio`` to ``out``."""
+    atomic_write_text(out, viewer_page(glb, audio))
+
+
+def viewer_page(glb: str | os.PathLike, audio: str | os.PathLike | None = None) -> str:
+    """The viewer page (HTML) for ``glb`` (a binary glTF) and optional ``audio``; errors name the file."""
     glb = Path(glb)
     if not glb.is_file():
         raise FileNotFoundError(f"{glb}: animation file not found")
@@ -49,4 +54,4 @@ def write_viewer(out: str | os.PathLike, glb: str | os.PathLike, audio: str | os
         ("__THREE__", three),
     ):
         page = page.replace(key, value, 1)
-    atomic_write_text(out, page)
+    return page

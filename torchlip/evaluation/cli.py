@@ -6,7 +6,9 @@
     python evaluate.py --ab-results answers.json... [--kit OUT_DIR] [--out results.json] [--plot results.png]
 
 ``--model`` writes REPORT_DIR (default ``out/reports/<model dir name>``) as one directory: report.json,
-utterances.csv, report.md and PNG figures. Errors print ``evaluate.py: message`` and exit with status 2.
+utterances.csv, report.md and PNG figures. Errors print ``evaluate.py: message`` and exit with status 2; an
+output that cannot be written (``FOLDER: cannot write (reason)``) is found before the work where it can be,
+and leaves nothing half-written.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import sys
 from pathlib import Path
 
 from torchlip.evaluation.report import EvaluationError
+from torchlip.io import OutputError, check_writable, writing
 
 PROG = "evaluate.py"
 
@@ -66,6 +69,8 @@ def run_model(args) -> int:
     if args.tolerance < 0:
         raise EvaluationError(f"--tolerance must be >= 0, got {args.tolerance}")
     model_dir = Path(args.model)
+    out = Path(args.out) if args.out else Path("out/reports") / model_dir.resolve().name
+    check_writable(out, folder=True)  # before the evaluation, not after it
     synth, meta = load_synthesizer(model_dir)
     info = model_info(model_dir)
     from torchlip.corpus import ScreenReport
@@ -97,15 +102,15 @@ def run_model(args) -> int:
                                             report=ScreenReport("train")))
         if train_pairs:
             training = evaluate_pairs(train_pairs, args.tolerance, thresholds=args.thresholds)["summary"]
-    out = Path(args.out) if args.out else Path("out/reports") / model_dir.resolve().name
     if args.data:
         data = f"{args.data} ({len(corpus)} utterances not used in training"
         data += f"; {len(seen)} training utterances left out)" if seen is not None and len(seen) and training is None \
             else ")"
     else:
         data = f"{corpus.root} ({len(corpus)} test utterances)"
-    write_report(out, evaluation, pairs, info, data, args.figures, screening=screening.to_dict(),
-                 training=training)
+    with writing(out, folder=True):
+        write_report(out, evaluation, pairs, info, data, args.figures, screening=screening.to_dict(),
+                     training=training)
     s = evaluation["summary"]
     score = "–" if s["closure_score"] != s["closure_score"] else f"{s['closure_score']:.1f} %"
     print(f"wrote {out}: {s['n_utterances']} utterances, closure score {score} at ±{s['tolerance']} frames")
@@ -116,10 +121,13 @@ def run_compare(args) -> int:
     from torchlip.evaluation.compare import compare_reports
     from torchlip.io import atomic_write_text
 
+    if args.out:
+        check_writable(args.out)
     table = compare_reports(args.compare)
     sys.stdout.write(table)
     if args.out:
-        atomic_write_text(args.out, table)
+        with writing(args.out):
+            atomic_write_text(args.out, table)
     return 0
 
 
@@ -130,8 +138,9 @@ def run_ab_kit(args) -> int:
         raise EvaluationError("--ab-kit needs --models MODEL_DIR... (one condition per model)")
     if len(args.models) + args.original < 2:
         raise EvaluationError("an A/B test needs two conditions: two --models, or one with --original")
-    kit = build_kit(args.ab_kit, args.models, args.original, args.inputs, args.seed, args.data, args.fps,
-                    args.size, progress=not args.no_progress)
+    with writing(args.ab_kit, folder=True):  # checked before the rendering
+        kit = build_kit(args.ab_kit, args.models, args.original, args.inputs, args.seed, args.data, args.fps,
+                        args.size, progress=not args.no_progress)
     print(f"wrote {args.ab_kit}: {len(kit['conditions'])} conditions, {len(kit['inputs'])} inputs, "
           f"{len(kit['trials'])} trials; participants get index.html and videos/ (kit.json and trials.csv "
           "name the conditions)")
@@ -143,13 +152,18 @@ def run_ab_results(args) -> int:
     from torchlip.evaluation.report import to_json
     from torchlip.io import atomic_write_text
 
+    for path in (args.out, args.plot):
+        if path:
+            check_writable(path)
     kit = read_kit(args.kit) if args.kit else None
     res = ab_results([read_answers(a) for a in args.ab_results], kit)
     sys.stdout.write(results_markdown(res))
     if args.out:
-        atomic_write_text(args.out, json.dumps(to_json(res), indent=1, allow_nan=False) + "\n")
+        with writing(args.out):
+            atomic_write_text(args.out, json.dumps(to_json(res), indent=1, allow_nan=False) + "\n")
     if args.plot:
-        plot_results(args.plot, res)
+        with writing(args.plot):
+            plot_results(args.plot, res)
     return 0
 
 
@@ -163,6 +177,6 @@ def main(argv=None) -> int:
         if args.ab_kit:
             return run_ab_kit(args)
         return run_ab_results(args)
-    except EvaluationError as e:
+    except (EvaluationError, OutputError) as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 2
