@@ -116,8 +116,11 @@ def test_partial_trajectory_and_named_columns(tmp_path, face):
     out = tmp_path / "o.npz"
     assert main(["animate", "--trajectory", str(p), "--columns", "mlpg_gv", "--trajectory-fps", "30", "--out", str(out)]) == 0
     with np.load(out) as z:
-        np.testing.assert_allclose(z["trajectory"][:, 1], spec.calibrated_neutral()["width"])  # width held at rest
+        # the file's one feature and no other: the rig's width is held at rest on the mesh, not written
+        assert list(z["names"]) == ["opening"] and z["trajectory"].shape == (3, 1)
         np.testing.assert_allclose(z["trajectory"][:, 0], [2, 4, 6])
+        corners = z["control_points"][:, 2:, 0]  # the corners' x: the mesh's rest width
+        np.testing.assert_allclose(corners[:, 0] - corners[:, 1], spec.calibrated_neutral()["width"] * spec.units_per_mm)
 
 
 @pytest.mark.parametrize(
@@ -186,6 +189,45 @@ def test_mp4_without_imageio_ffmpeg_says_what_to_install(tmp_path, monkeypatch, 
     err = capsys.readouterr().err
     assert "imageio-ffmpeg" in err and "torchlip[video]" in err and "Traceback" not in err
     assert not list(tmp_path.glob("a*"))
+
+
+# --- with a model: the files hold the model's own features -----------------------------------------------------
+
+
+def test_csv_from_a_model_holds_its_own_lip_features(tmp_path, feature_cache, references, face):
+    """A model of opening + protrusion (the replaying fixture, with a lip calibration): the CSV holds exactly
+    those two features under the model's names, as the model made them (not the rig's opening + width with
+    width a constant 50 mm), and control-point tracks that are the animated mesh's."""
+    import json
+
+    from fixture_models import make_model
+    from torchlip.animation.export import Trajectory, align_features
+    from torchlip.animation.rig import speaker_to_mesh
+    from torchlip.corpus import open_corpus
+
+    mesh, spec, rig = face
+    model = make_model(tmp_path / "m", feature_cache)
+    meta = json.loads((model / "model.json").read_text())
+    calibration = {"opening": {"closed": 1.5, "rest": 4.0, "open": 9.0}, "protrusion": {"closed": 0.0, "rest": 1.0, "open": 3.0}}
+    meta["lip_calibration"] = calibration
+    (model / "model.json").write_text(json.dumps(meta))
+    wav = open_corpus("demo")["vtl0130"].files[0]
+    out = tmp_path / "talk.csv"
+    assert main(["animate", "--model", str(model), "--audio", str(wav), "--out", str(out), "--fps", "25"]) == 0
+    header = out.read_text().splitlines()[0].split(",")
+    assert header[:3] == ["time", "opening", "protrusion"] and "width" not in header and len(header) == 3 + 12
+    table = np.loadtxt(out, delimiter=",", skiprows=1)
+    ref = references["vtl0130"].lips[:, :2].double()  # what the model synthesises: the recorded motion
+    own = resample(ref, FPS_IN, 25.0).numpy()
+    np.testing.assert_allclose(table[:, 1:3], own, atol=1e-6)  # the model's values, before the mesh mapping
+    assert (table[:, 1:3].std(0) > 0.1).all()  # both features move: no constant filler
+    mapped = speaker_to_mesh(ref, ("opening", "protrusion"), calibration, spec.calibrated_neutral())
+    feats = align_features(Trajectory(mapped.numpy(), ("opening", "protrusion"), FPS_IN), spec.features,
+                           spec.calibrated_neutral())
+    tracks = rig.control_point_tracks(resample(torch.as_tensor(feats), FPS_IN, 25.0)).double().numpy()
+    np.testing.assert_allclose(table[:, 3:], tracks.reshape(len(tracks), -1), atol=1e-6)  # the mesh's real tracks
+    back = read_trajectory(out)
+    assert back.names == ("opening", "protrusion") and back.fps == pytest.approx(25.0)
 
 
 def test_console_script_module_runs():

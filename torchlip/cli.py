@@ -19,6 +19,8 @@ With a model, ``--recognizer`` picks the recogniser (default: the model's ``[rec
 ``--dialogFile``): pocketsphinx aligns them instead of recognising phones. Rhubarb cues from a model come
 from the recogniser's phones (pocketsphinx), else from the recognised units, else (motion units) they are
 read off the generated trajectory (see :mod:`torchlip.animation.rhubarb`).
+``.npz``/``.csv`` from a model hold the model's own lip features (its names, its speaker's mm) and the
+control-point tracks of the animated mesh.
 An output that cannot be written (a read-only folder, a file in the way, a full disk) ends with one line
 naming its folder, exit status 2, and nothing half-written.
 """
@@ -153,6 +155,10 @@ def animate(args) -> int:
             raise CLIError(str(e)) from None
     else:
         traj, calibration = _model_trajectory(Path(args.model), args.audio, args.recognizer, args.text)
+    # what the .npz/.csv hold and the preview plots: the trajectory's own features (a model's: its lip features
+    # in its speaker's mm, under its names), at the output rate; the rig's features fill in only the mesh
+    own = resample(torch.as_tensor(traj.values), traj.fps, args.fps).numpy()
+    own_names = tuple(traj.names)
     mesh, spec = _face(args)
     rig = LipRig(mesh.vertices, mesh.faces, spec)
     neutral = spec.calibrated_neutral()
@@ -167,7 +173,7 @@ def animate(args) -> int:
     out = args.out
     extras = {"torchlip": {"fps": args.fps, "features": list(spec.features), "neutral_mm": [neutral[n] for n in spec.features], "units_per_mm": spec.units_per_mm}}
     with writing(out.rstrip("/\\") if fmt == "obj" else out, folder=fmt == "obj"):
-        _write_animation(args, fmt, out, mesh, rig, spec, feats, tracks, feats_np, spec.features, extras)
+        _write_animation(args, fmt, out, mesh, rig, spec, feats, tracks, own, own_names, extras)
     print(f"wrote {out} ({fmt}, {len(feats_np)} frames at {args.fps:g} fps, {np.round(len(feats_np) / args.fps, 2)} s)")
     return 0
 

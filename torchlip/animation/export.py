@@ -7,6 +7,12 @@ Trajectory files (input of ``--trajectory`` and output of ``.npz``/``.csv``):
   torchlip's CSV export adds the control-point tracks ``upper_lip_x … right_corner_z`` (mesh units).
 * ``.npz`` (no pickles): ``trajectory (T, D)`` mm, ``names (D,)``, ``fps``; torchlip's export adds
   ``times (T,)``, ``control_points (T, 4, 3)`` (mesh units), ``bones``, ``units_per_mm``.
+
+``torchlip animate --out X.csv|X.npz`` writes the features of its input and no others: a model's lip features
+under the model's names, in its speaker's millimetres (before the mapping onto the mesh,
+:func:`~torchlip.animation.rig.speaker_to_mesh`), or a trajectory file's feature columns, resampled to
+``--fps``; the control-point tracks are those of the animated mesh (a rig feature the input lacks is held at
+the mesh's rest value there, and not written as a feature column).
 """
 
 from __future__ import annotations
