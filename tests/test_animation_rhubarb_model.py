@@ -136,6 +136,31 @@ def test_a_transcript_needs_a_recogniser_that_aligns(hmm_model, demo_wav, tmp_pa
 
 
 @needs_ps
+@pytest.mark.parametrize("fmt", ["rhubarb-json", "csv"])
+def test_a_transcript_that_cannot_be_aligned_is_one_line(hmm_model, demo_wav, tmp_path, capsys, fmt):
+    """96 words for 1.5 s of speech: pocketsphinx finds no alignment and recognises the phones instead; the
+    command says so in one line naming the transcript (no UserWarning with its source line) and still writes."""
+    import warnings
+
+    from torchlip.recognition import TranscriptNotAligned
+
+    text = tmp_path / "dialog.txt"
+    text.write_text(" ".join(["the birch canoe slid on the smooth planks"] * 12) + "\n")
+    out = tmp_path / ("c.json" if fmt == "rhubarb-json" else "c.csv")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(["animate", "--model", str(hmm_model), "--audio", str(demo_wav), "--out", str(out),
+                     "--recognizer", "pocketsphinx", "--text", str(text)]) == 0
+    assert not [w for w in caught if issubclass(w.category, TranscriptNotAligned) or "align" in str(w.message)]
+    err = capsys.readouterr().err
+    duration = sf.info(str(demo_wav)).duration
+    assert err.strip().splitlines() == [
+        f"torchlip animate: {text}: the transcript could not be aligned (pocketsphinx found no alignment of its 96 "
+        f"words to the {duration:.2f} s of speech); recognised the phones of {demo_wav} without it"]
+    assert out.is_file()
+
+
+@needs_ps
 @needs_haskins
 @pytest.mark.parametrize("with_text", [False, True])
 def test_pocketsphinx_cues_close_over_real_bilabials(hmm_model, tmp_path, capsys, with_text):

@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from pathlib import Path
 
 from torchlip.io import OutputError, check_writable, writing
@@ -97,6 +98,8 @@ def _synthesise(model_dir: Path, audio: str | None, recognizer: str | None = Non
         raise CLIError("--audio is required to animate with a model")
     text = _read_text(text_file)
     kwargs = {} if recognizer is None else {"recognizer": recognizer}
+    from torchlip.recognition import TranscriptNotAligned
+
     try:
         synth = LipSynthesizer.load(model_dir, **kwargs)
     except (ModelFormatError, FileNotFoundError) as e:
@@ -106,9 +109,17 @@ def _synthesise(model_dir: Path, audio: str | None, recognizer: str | None = Non
     except ValueError as e:  # RecognizerError: e.g. pocketsphinx not installed, motion units
         raise CLIError(str(e)) from None
     try:
-        result = synth.synth_file(audio, text=text)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", TranscriptNotAligned)
+            result = synth.synth_file(audio, text=text)
     except (AudioError, ValueError) as e:
         raise CLIError(str(e)) from None
+    for w in caught:
+        if issubclass(w.category, TranscriptNotAligned):  # one line, not a warning with its source line
+            print(f"torchlip animate: {text_file}: the transcript could not be aligned ({w.message.reason}); "
+                  f"recognised the phones of {audio} without it", file=sys.stderr)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno, source=w.source)
     return synth, result
 
 

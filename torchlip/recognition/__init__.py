@@ -6,12 +6,13 @@ needs ``pip install 'torchlip[english]'``). Both satisfy :class:`Recognizer`; an
 to ``LipSynthesizer.load(dir, recognizer=...)``.
 """
 
-from torchlip.recognition.base import Recognizer, RecognizerError, Speech
+from torchlip.recognition.base import Recognizer, RecognizerError, Speech, TranscriptNotAligned
 from torchlip.recognition.hmm import HMMRecognizer, chunk_bounds
 from torchlip.recognition.pocketsphinx import PocketSphinxRecognizer
 from torchlip.recognition.units import phones_to_units, unit_spans
 
-__all__ = ["ENGINES", "Recognizer", "RecognizerError", "Speech", "HMMRecognizer", "PocketSphinxRecognizer",
+__all__ = ["ENGINES", "Recognizer", "RecognizerError", "Speech", "TranscriptNotAligned", "HMMRecognizer",
+           "PocketSphinxRecognizer",
            "chunk_bounds", "make_recognizer", "phones_to_units", "unit_spans", "pocketsphinx_available"]
 
 ENGINES = ("hmm", "pocketsphinx")

@@ -24,11 +24,20 @@ from torch import Tensor
 
 from torchlip.corpus.labels import Segment
 
-__all__ = ["Speech", "Recognizer", "RecognizerError"]
+__all__ = ["Speech", "Recognizer", "RecognizerError", "TranscriptNotAligned"]
 
 
 class RecognizerError(ValueError):
     """A recogniser that cannot run (missing package, unknown words) or a request it cannot serve."""
+
+
+class TranscriptNotAligned(UserWarning):
+    """Warned by a recogniser whose transcript could not be aligned to the speech and that recognised the speech
+    without it: ``reason`` says why, ``instead`` what it did (a command prints them as one line)."""
+
+    def __init__(self, reason: str, instead: str = "recognising phones instead"):
+        self.reason, self.instead = reason, instead
+        super().__init__(f"the transcript could not be aligned ({reason}); {instead}")
 
 
 @dataclass

@@ -13,7 +13,7 @@ download happens at run time. Two modes:
 * **forced alignment** (``Speech.text`` given): the words are looked up in the CMU dictionary, aligned to the
   speech (word level), then a second pass aligns their phones and states (pocketsphinx's
   ``set_align_text`` + ``set_alignment``). A transcript that cannot be aligned falls back to phone
-  recognition with a warning.
+  recognition with a :class:`~torchlip.recognition.TranscriptNotAligned` warning.
 
 Every decoding pass starts from the decoder's initial front-end state (pocketsphinx otherwise carries its
 noise estimate and cepstral mean over), so a clip's result does not depend on the clips decoded before it.
@@ -32,7 +32,7 @@ from typing import Dict, List, Optional
 import torch
 
 from torchlip.corpus.labels import Segment
-from torchlip.recognition.base import RecognizerError, Speech
+from torchlip.recognition.base import RecognizerError, Speech, TranscriptNotAligned
 
 __all__ = ["PHONE_FRAME_STEP", "PHONE_LM_WEIGHT", "POCKETSPHINX_DEFAULTS", "PocketSphinxRecognizer", "RHUBARB_PHONETIC",
            "load_pocketsphinx", "words_of"]
@@ -174,8 +174,9 @@ class PocketSphinxRecognizer:
             segs = self.align(pcm, speech.text)
             if segs:
                 return segs
-            warnings.warn("pocketsphinx could not align the transcript to the speech; recognising phones instead",
-                          stacklevel=2)
+            n = len(words_of(speech.text))
+            warnings.warn(TranscriptNotAligned(f"pocketsphinx found no alignment of its {n} word{'s' * (n != 1)} to "
+                                               f"the {speech.duration:.2f} s of speech"), stacklevel=2)
         return self.recognise_phones(pcm)
 
     def recognise_phones(self, pcm: bytes) -> List[Segment]:
