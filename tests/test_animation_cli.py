@@ -230,6 +230,18 @@ def test_csv_from_a_model_holds_its_own_lip_features(tmp_path, feature_cache, re
     assert back.names == ("opening", "protrusion") and back.fps == pytest.approx(25.0)
 
 
+def test_help_describes_auto_as_the_recogniser_does():
+    """``auto`` is chosen per utterance (torchlip.system.synthesizer): the model's own recogniser where the speech
+    fits its training voice, pocketsphinx otherwise and whenever a transcript is given; hmm without
+    pocketsphinx. The help says so, not "pocketsphinx when installed"."""
+    r = subprocess.run([sys.executable, "-m", "torchlip.cli", "animate", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0
+    text = " ".join(r.stdout.split())
+    assert "pocketsphinx when installed" not in text
+    assert "auto: the model's own where the speech sounds like its training voice, pocketsphinx otherwise and with --text" in text
+    assert "without pocketsphinx (or for a model of motion units) ``auto`` is ``hmm``" in text
+
+
 def test_console_script_module_runs():
     r = subprocess.run([sys.executable, "-m", "torchlip.cli", "animate", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "--trajectory" in r.stdout and "rhubarb-json" in r.stdout

@@ -15,14 +15,16 @@ control-point tracks), ``.mp4``/``.gif`` (rendered preview), and Rhubarb Lip Syn
 
 With a model, ``--recognizer`` picks the recogniser (default: the model's ``[recognition] engine``): ``hmm``
 (the model's own), ``pocketsphinx`` (speaker-independent English; ``pip install 'torchlip[english]'``) or
-``auto`` (pocketsphinx when installed). ``--text FILE`` gives the words spoken (like Rhubarb's
-``--dialogFile``): pocketsphinx aligns them instead of recognising phones. Rhubarb cues from a model come
-from the recogniser's phones (pocketsphinx), else from the recognised units, else (motion units) they are
-read off the generated trajectory (see :mod:`torchlip.animation.rhubarb`).
+``auto``: the model's own where the speech sounds like the voice it was trained on (its speech streams'
+likelihood within ``[recognition] fit_margin`` of the training data's), pocketsphinx for other speech and
+whenever ``--text`` is given; without pocketsphinx (or for a model of motion units) ``auto`` is ``hmm``.
+``--text FILE`` gives the words spoken (like Rhubarb's ``--dialogFile``): pocketsphinx aligns them instead of
+recognising phones; a transcript it cannot align is reported in one line and the phones are recognised.
+Rhubarb cues from a model come from the recogniser's phones (pocketsphinx), else from the recognised units,
+else (motion units) they are read off the generated trajectory (see :mod:`torchlip.animation.rhubarb`).
 ``.npz``/``.csv`` from a model hold the model's own lip features (its names, its speaker's mm) and the
-control-point tracks of the animated mesh.
-An output that cannot be written (a read-only folder, a file in the way, a full disk) ends with one line
-naming its folder, exit status 2, and nothing half-written.
+control-point tracks of the animated mesh. An output that cannot be written (a read-only folder, a file in
+the way, a full disk) ends with one line naming its folder, exit status 2, and nothing half-written.
 """
 
 from __future__ import annotations
@@ -308,7 +310,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--columns", type=lambda s: s.split(","), help="trajectory columns to use as features, e.g. mlpg_gv or opening,width")
     a.add_argument("--units", help="timed lip units (start end label) for the Rhubarb formats, instead of a model")
     a.add_argument("--recognizer", choices=("hmm", "pocketsphinx", "auto"),
-                   help="recogniser of a model (default: its [recognition] engine); pocketsphinx: English, any speaker")
+                   help="recogniser of a model (default: its [recognition] engine): hmm, the model's own; "
+                        "pocketsphinx: English, any speaker; auto: the model's own where the speech sounds like its "
+                        "training voice, pocketsphinx otherwise and with --text (hmm when pocketsphinx is not installed)")
     a.add_argument("--text", help="transcript of --audio (plain text; like Rhubarb's --dialogFile): aligned by pocketsphinx")
     a.add_argument("--out", required=True, help="output file (format from the extension) or folder for --format obj")
     a.add_argument("--format", choices=FORMATS)
