@@ -196,8 +196,9 @@ def test_mp4_without_imageio_ffmpeg_says_what_to_install(tmp_path, monkeypatch, 
 
 def test_csv_from_a_model_holds_its_own_lip_features(tmp_path, feature_cache, references, face):
     """A model of opening + protrusion (the replaying fixture, with a lip calibration): the CSV holds exactly
-    those two features under the model's names, as the model made them (not the rig's opening + width with
-    width a constant 50 mm), and control-point tracks that are the animated mesh's."""
+    those two features under the model's names, as they are animated (mapped onto the mesh), not the rig's
+    opening + width with width a constant 50 mm; its control-point tracks are the animated mesh's, and the
+    file animated again gives the same animation."""
     import json
 
     from fixture_models import make_model
@@ -218,16 +219,19 @@ def test_csv_from_a_model_holds_its_own_lip_features(tmp_path, feature_cache, re
     assert header[:3] == ["time", "opening", "protrusion"] and "width" not in header and len(header) == 3 + 12
     table = np.loadtxt(out, delimiter=",", skiprows=1)
     ref = references["vtl0130"].lips[:, :2].double()  # what the model synthesises: the recorded motion
-    own = resample(ref, FPS_IN, 25.0).numpy()
-    np.testing.assert_allclose(table[:, 1:3], own, atol=1e-6)  # the model's values, before the mesh mapping
-    assert (table[:, 1:3].std(0) > 0.1).all()  # both features move: no constant filler
     mapped = speaker_to_mesh(ref, ("opening", "protrusion"), calibration, spec.calibrated_neutral())
+    np.testing.assert_allclose(table[:, 1:3], resample(mapped, FPS_IN, 25.0).numpy(), atol=1e-6)
+    assert (table[:, 1:3].std(0) > 0.1).all()  # both features move: no constant filler
     feats = align_features(Trajectory(mapped.numpy(), ("opening", "protrusion"), FPS_IN), spec.features,
                            spec.calibrated_neutral())
     tracks = rig.control_point_tracks(resample(torch.as_tensor(feats), FPS_IN, 25.0)).double().numpy()
     np.testing.assert_allclose(table[:, 3:], tracks.reshape(len(tracks), -1), atol=1e-6)  # the mesh's real tracks
     back = read_trajectory(out)
     assert back.names == ("opening", "protrusion") and back.fps == pytest.approx(25.0)
+    again = tmp_path / "again.npz"
+    assert main(["animate", "--trajectory", str(out), "--out", str(again), "--fps", "25"]) == 0
+    with np.load(again) as z:
+        np.testing.assert_allclose(z["control_points"].reshape(len(tracks), -1), table[:, 3:], atol=1e-6)
 
 
 def test_help_describes_auto_as_the_recogniser_does():

@@ -22,8 +22,8 @@ whenever ``--text`` is given; without pocketsphinx (or for a model of motion uni
 recognising phones; a transcript it cannot align is reported in one line and the phones are recognised.
 Rhubarb cues from a model come from the recogniser's phones (pocketsphinx), else from the recognised units,
 else (motion units) they are read off the generated trajectory (see :mod:`torchlip.animation.rhubarb`).
-``.npz``/``.csv`` from a model hold the model's own lip features (its names, its speaker's mm) and the
-control-point tracks of the animated mesh. An output that cannot be written (a read-only folder, a file in
+``.npz``/``.csv`` from a model hold the model's own lip features (its names; its speaker's mouth mapped onto the
+mesh's, as animated) and the control-point tracks of the animated mesh. An output that cannot be written (a read-only folder, a file in
 the way, a full disk) ends with one line naming its folder, exit status 2, and nothing half-written.
 """
 
@@ -168,10 +168,6 @@ def animate(args) -> int:
             raise CLIError(str(e)) from None
     else:
         traj, calibration = _model_trajectory(Path(args.model), args.audio, args.recognizer, args.text)
-    # what the .npz/.csv hold and the preview plots: the trajectory's own features (a model's: its lip features
-    # in its speaker's mm, under its names), at the output rate; the rig's features fill in only the mesh
-    own = resample(torch.as_tensor(traj.values), traj.fps, args.fps).numpy()
-    own_names = tuple(traj.names)
     mesh, spec = _face(args)
     rig = LipRig(mesh.vertices, mesh.faces, spec)
     neutral = spec.calibrated_neutral()
@@ -179,6 +175,11 @@ def animate(args) -> int:
         from torchlip.animation.rig import speaker_to_mesh
 
         traj.values = speaker_to_mesh(torch.as_tensor(traj.values), traj.names, calibration, neutral).numpy()
+    # what the .npz/.csv hold and the preview plots: the trajectory's own features (a model's lip features under
+    # its names, mapped onto the mesh as above, so that the file animated again with --trajectory gives this
+    # animation), at the output rate; a rig feature the trajectory lacks is held at rest on the mesh only
+    own = resample(torch.as_tensor(traj.values), traj.fps, args.fps).numpy()
+    own_names = tuple(traj.names)
     values = align_features(traj, spec.features, neutral)
     feats = resample(torch.as_tensor(values), traj.fps, args.fps)  # (T, D) at the output rate
     tracks = rig.control_point_tracks(feats).double().numpy()

@@ -8,11 +8,12 @@ Trajectory files (input of ``--trajectory`` and output of ``.npz``/``.csv``):
 * ``.npz`` (no pickles): ``trajectory (T, D)`` mm, ``names (D,)``, ``fps``; torchlip's export adds
   ``times (T,)``, ``control_points (T, 4, 3)`` (mesh units), ``bones``, ``units_per_mm``.
 
-``torchlip animate --out X.csv|X.npz`` writes the features of its input and no others: a model's lip features
-under the model's names, in its speaker's millimetres (before the mapping onto the mesh,
-:func:`~torchlip.animation.rig.speaker_to_mesh`), or a trajectory file's feature columns, resampled to
-``--fps``; the control-point tracks are those of the animated mesh (a rig feature the input lacks is held at
-the mesh's rest value there, and not written as a feature column).
+``torchlip animate --out X.csv|X.npz`` writes the features of its input and no others, resampled to ``--fps``:
+a model's lip features under the model's names, mapped onto the mesh as they are animated
+(:func:`~torchlip.animation.rig.speaker_to_mesh`: the speaker's closed mouth is the mesh's closed mouth, so the
+file animated again with ``--trajectory`` gives the same animation), or a trajectory file's feature columns.
+The control-point tracks are those of the animated mesh (a rig feature the input lacks is held at the mesh's
+rest value there, and not written as a feature column).
 """
 
 from __future__ import annotations
