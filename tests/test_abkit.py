@@ -4,6 +4,7 @@ consistency), the test page, and a tiny rendered kit (loaded in headless Chromiu
 import itertools
 import json
 import re
+import sys
 from collections import Counter
 
 import pytest
@@ -158,10 +159,22 @@ def kit_dir(tmp_path_factory):
     a = make_model(tmp / "models" / "replay", cache, test_ids=ids)
     b = make_model(tmp / "models" / "late", cache, shift=4, test_ids=ids)
     out = tmp / "kit"
-    rc = main(["--ab-kit", str(out), "--models", str(a), str(b), "--original", "--inputs", "2", "--seed", "5",
-               "--fps", "12", "--size", "96x80", "--no-progress"])
+    stderr = sys.stderr
+    with open(tmp / "log", "w") as log:  # stderr a file, as in python evaluate.py --ab-kit ... 2> log
+        sys.stderr = log
+        try:
+            rc = main(["--ab-kit", str(out), "--models", str(a), str(b), "--original", "--inputs", "2", "--seed", "5",
+                       "--fps", "12", "--size", "96x80"])
+        finally:
+            sys.stderr = stderr
     assert rc == 0
     return out
+
+
+def test_kit_progress_in_a_log_file_is_plain_lines(kit_dir):
+    text = (kit_dir.parent / "log").read_text()
+    assert "\r" not in text  # no redrawn bars
+    assert re.fullmatch(r"render: 6/6 clip \(100 %\) in \d+(\.\d)? s\n", text), text
 
 
 def test_kit_files(kit_dir):

@@ -307,7 +307,7 @@ def test_end_to_end_hmm_model(hmm_model, tmp_path):
     r = subprocess.run([sys.executable, str(REPO / "evaluate.py"), "--model", str(hmm_model), "--out", str(out),
                         "--figures", "2"], capture_output=True, text=True, cwd=tmp_path, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "evaluate: 100%" in r.stderr  # the progress bar
+    assert "evaluate: 2/2 utt (100 %) in " in r.stderr and "\r" not in r.stderr  # stderr a pipe: plain progress
     assert f"wrote {out}: 2 utterances" in r.stdout
     assert sorted(p.name for p in out.iterdir()) == ["closure_vs_tolerance.png", "report.json", "report.md",
                                                      "utterance_vtl0140.png", "utterance_vtl0141.png",

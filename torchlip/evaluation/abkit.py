@@ -402,14 +402,11 @@ def build_kit(out_dir, model_dirs: Sequence[str], original: bool = False, n_inpu
 
     Inputs are drawn from the first model's test split (or every utterance with motion in ``data``); the
     original condition is the recorded motion's static lip features (the first model's front end)."""
-    import sys
-
-    from tqdm import tqdm
-
     from torchlip.corpus import FeatureCache
     from torchlip.evaluation.data import config_of, feature_config, load_synthesizer, model_info, test_corpus
     from torchlip.features.audio import save_audio
     from torchlip.io import atomic_dir
+    from torchlip.progress import progress as show_progress
 
     if not model_dirs:
         raise EvaluationError("--ab-kit needs --models")
@@ -436,7 +433,7 @@ def build_kit(out_dir, model_dirs: Sequence[str], original: bool = False, n_inpu
     with atomic_dir(out_dir) as tmp, tempfile.TemporaryDirectory() as scratch:
         (tmp / "videos").mkdir()
         jobs = [(u, c) for u in inputs for c in codes]
-        bar = tqdm(total=len(jobs), desc="render", unit="clip", disable=not progress, file=sys.stderr)
+        bar = show_progress(total=len(jobs), desc="render", unit="clip", enabled=progress)
         for u in inputs:
             utt = corpus[u]
             audio = utt.load_audio()

@@ -172,16 +172,16 @@ def screen_policy(meta: dict):
 
 def synthesise_pairs(synth, meta: dict, corpus, cache_dir=None, progress: bool = True,
                      report=None) -> Iterator[UtterancePair]:
-    """:class:`UtterancePair` for every usable utterance of ``corpus`` (a tqdm bar on stderr when ``progress``).
+    """:class:`UtterancePair` for every usable utterance of ``corpus`` (progress on stderr when ``progress``: a bar
+    on a terminal, a few plain lines otherwise, :func:`torchlip.progress.progress`).
 
     Each utterance is screened as in training (:func:`torchlip.corpus.screen.judge` with the model's
     thresholds); one that cannot be scored (unreadable files, no lip motion, too little valid motion, audio
     that the synthesizer refuses) is left out and recorded in ``report`` (a
     :class:`~torchlip.corpus.ScreenReport`), masked and warned ones are scored and recorded.
     """
-    from tqdm import tqdm
-
     from torchlip.corpus import FeatureCache, ScreenReport, judge
+    from torchlip.progress import progress as show_progress
     from torchlip.units import UnknownPhoneError
 
     cfg = config_of(meta)
@@ -194,7 +194,7 @@ def synthesise_pairs(synth, meta: dict, corpus, cache_dir=None, progress: bool =
     phone_set = phone_set_of(meta, corpus)
     frame_rate = 1.0 / fc.frame_shift
     warned = False
-    for utt in tqdm(corpus, desc="evaluate", unit="utt", disable=not progress, file=sys.stderr):
+    for utt in show_progress(corpus, desc="evaluate", unit="utt", enabled=progress):
         files = [str(f) for f in utt.files]
         try:
             feats = cache.get(utt)
