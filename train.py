@@ -1,13 +1,11 @@
 """Train a torchlip model (see ``python train.py --help`` and :mod:`torchlip.training`).
 
-    python train.py                                   # configs/default.toml on the built-in demo corpus
-    python train.py --config configs/NAME.toml [--data DIR] [--out MODEL_DIR] [--resume] [--strict]
+    python train.py                                   # the default recipe on the built-in demo corpus
+    python train.py --config NAME|FILE.toml [--data DIR] [--out MODEL_DIR] [--resume] [--strict]
     torchrun --nproc_per_node=2 train.py --config ...  # EM statistics all-reduced over the processes (gloo)
 """
-
-from pathlib import Path
 
 from torchlip.training import main
 
 if __name__ == "__main__":
-    raise SystemExit(main(default_config=str(Path(__file__).resolve().parent / "configs" / "default.toml")))
+    raise SystemExit(main())

@@ -13,7 +13,8 @@ import torch
 
 from torchlip.corpus import FeatureCache, FeatureConfig, open_corpus
 from torchlip.corpus.labels import Segment
-from torchlip.synthesis import LipSynthesizer, Synthesis, register_kind
+from torchlip.kinds import ModelKind, register_kind
+from torchlip.synthesis import LipSynthesizer, Synthesis
 
 REPO = Path(__file__).resolve().parents[1]
 TEST_IDS = ["vtl0130", "vtl0131", "vtl0140"]
@@ -54,7 +55,7 @@ class ReplaySynthesizer(LipSynthesizer):
         return out
 
 
-register_kind("test-replay", "fixture_models:ReplaySynthesizer")
+register_kind(ModelKind("test-replay", train=None, synthesizer="fixture_models:ReplaySynthesizer"), replace=True)
 
 
 def make_model(path: Path, cache: Path, shift: int = 0, test_ids=TEST_IDS, inventory="2vis"):
@@ -84,8 +85,11 @@ embedded_iterations = 1
 tied_iterations = 1
 mixup_iterations = 1
 [model]
+max_skip = 0
 mixtures = {{ speech = 1, lf0 = 1, lips = 1 }}
 recognition_mixtures = {{ speech = 1, lf0 = 1 }}
+[recognition]
+engine = "hmm"
 """
 
 

@@ -36,8 +36,9 @@ def test_hmm_system_with_other_cepstral_order(tmp_path, cache):
     cfg = config_from_dict({
         "corpus": {"root": "demo", "test_glob": ["vtl014?"], "max_utterances": 12},
         "features": {"cache": str(cache), "n_ceps": N_CEPS},
-        "model": {"states": 3, "mixtures": {"speech": 1, "lf0": 1, "lips": 1},
+        "model": {"states": 3, "max_skip": 0, "mixtures": {"speech": 1, "lf0": 1, "lips": 1},
                   "recognition_mixtures": {"speech": 1, "lf0": 1}},
+        "recognition": {"engine": "hmm"},
         "training": {"init_iterations": 1, "embedded_iterations": 1, "tied_iterations": 1, "mixup_iterations": 0},
     })
     out = Trainer(cfg, tmp_path / "hmm", progress=False, log=lambda m: None).run()

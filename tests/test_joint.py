@@ -13,7 +13,7 @@ from torchlip.config import ConfigError, config_from_dict, load_config
 from torchlip.functional import forward_backward
 from torchlip.joint import JointConfig, JointDensityModel, JointLipSynthesizer
 from torchlip.joint import functional as JF
-from torchlip.joint.persistence import save_model_files
+from torchlip.modeldir import save_module_files
 from torchlip.synthesis import LipSynthesizer, ModelFormatError
 
 from fixture_models import REPO, TINY_JOINT, train_py
@@ -285,7 +285,7 @@ def test_model_save_load_is_bit_identical(tmp_path):
     cfg = config_from_dict({"model": {"kind": "joint"}, "joint": model.config.to_dict()}, "<t>")
     meta = {"format": "torchlip.model", "version": 1, "kind": "joint", "config": cfg.to_dict(),
             "features": features, "lip_names": ["opening"], "frame_rate": 100.0, "input_dim": 2}
-    save_model_files(tmp_path / "m", model, meta)
+    save_module_files(tmp_path / "m", model, meta, "joint")
     loaded = LipSynthesizer.load(tmp_path / "m")
     assert isinstance(loaded, JointLipSynthesizer)
     for tr in ("none", "ergodic"):
@@ -300,7 +300,7 @@ def test_config_section():
     cfg = config_from_dict({"model": {"kind": "joint"}}, "<t>")
     assert cfg.joint == JointConfig() and cfg.neural is None
     assert config_from_dict({}, "<t>").joint is None
-    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['mixtures_'\] in \[joint\]"):
+    with pytest.raises(ConfigError, match=r"\[joint\]: unknown key\(s\) \['mixtures_'\]"):
         config_from_dict({"model": {"kind": "joint"}, "joint": {"mixtures_": 3}}, "<t>")
     with pytest.raises(ConfigError, match="transitions"):
         config_from_dict({"model": {"kind": "joint"}, "joint": {"transitions": "left-right"}}, "<t>")
@@ -353,7 +353,7 @@ def test_train_py_end_to_end(trained):
     again = LipSynthesizer.load(model_dir).synth(audio.waveform, audio.sample_rate)
     assert torch.equal(again.trajectory, out.trajectory)
     copy = model_dir.parent / "resaved"
-    save_model_files(copy, synth.model, meta)
+    save_module_files(copy, synth.model, meta, "joint")
     assert torch.equal(LipSynthesizer.load(copy).synth(audio.waveform, audio.sample_rate).trajectory, out.trajectory)
     # a batch gives what one at a time gives; the per-frame form of the same model is another trajectory
     both = synth.synth([audio.waveform, audio.waveform[: audio.waveform.shape[-1] // 2]], audio.sample_rate)

@@ -13,8 +13,9 @@ from torchlip.functional import global_variance, mlpg
 from torchlip.nn import NeuralConfig, NeuralLipModel, NeuralLipSynthesizer
 from torchlip.nn.encoders import reverse_padded
 from torchlip.nn.functional import mge_loss
-from torchlip.nn.persistence import save_model_files
-from torchlip.nn.train import LengthBucketSampler, checkpoint_path, select_lip_columns, train_neural
+from torchlip.modeldir import save_module_files
+from torchlip.features.lips import motion_columns as select_lip_columns
+from torchlip.nn.train import LengthBucketSampler, checkpoint_path, train_neural
 from torchlip.synthesis import LipSynthesizer, ModelFormatError
 
 TEST_GLOB = ["vtl013?", "vtl014?"]
@@ -385,12 +386,9 @@ def test_load_and_synth_a_demo_waveform(trained):
     torch.testing.assert_close(both[0].trajectory, out.trajectory, atol=1e-5, rtol=1e-5)
     again = LipSynthesizer.load(trained).synth(audio.waveform, audio.sample_rate)
     assert torch.equal(again.trajectory, out.trajectory)
-    # one operation, two names: synth (tensors) and synth_file (a file); the former names still work, warned
+    # one operation, two names: synth (tensors) and synth_file (a file); the 0.1 names are gone
     assert torch.equal(synth.synth_file(utt.files[0]).trajectory, out.trajectory)
-    for old in (lambda: synth(audio.waveform, audio.sample_rate), lambda: synth.synthesize_file(utt.files[0]),
-                lambda: synth.synthesize(utt.files[0])):
-        with pytest.warns(DeprecationWarning, match="LipSynthesizer"):
-            assert torch.equal(old().trajectory, out.trajectory)
+    assert not callable(synth) and not hasattr(synth, "synthesize") and not hasattr(synth, "synthesize_file")
 
 
 @pytest.mark.parametrize("head", ["mlpg", "regression"])
@@ -400,7 +398,7 @@ def test_save_load_identical(tmp_path, trained, head):
     m = _model(head=head, hidden=8, encoder="bigru").eval()
     m.in_mean.normal_()
     d = tmp_path / head
-    save_model_files(d, m, meta)
+    save_module_files(d, m, meta, "neural")
     loaded = LipSynthesizer.load(d)
     sp, f0, vo, L = _batch()
     ref = m(sp, f0, vo, L).trajectory

@@ -230,3 +230,12 @@ def test_evaluate_subprocess_exit_status_and_one_line(tmp_path, blocked):
                         "--out", str(blocked / "rep")], capture_output=True, text=True, cwd=tmp_path)
     assert r.returncode == 2
     assert one_line(r.stderr) == f"evaluate.py: {blocked}/rep: cannot write ({blocked} is a file, not a folder)"
+
+
+def test_train_py_with_an_unwritable_out_is_one_line(blocked, tmp_path, capsys):
+    from torchlip.training import main as train_main
+
+    assert train_main(["--config", "neural", "--out", str(blocked / "model"), "--quiet"]) == 2
+    line = one_line(capsys.readouterr().err)
+    assert line.startswith(f"train.py: {blocked}") and "cannot write" in line
+    assert everything(tmp_path) == ["notes.txt"]

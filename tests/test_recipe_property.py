@@ -92,6 +92,7 @@ def _tiny(tmp) -> dict:
         "training": {"init_iterations": 1, "embedded_iterations": 1, "tied_iterations": 1, "mixup_iterations": 1},
         "clustering": {"min_occupancy": 2.0},
         "generation": {"gv_iterations": 2},
+        "recognition": {"engine": "hmm"},
     }
 
 

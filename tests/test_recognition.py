@@ -174,7 +174,7 @@ class FixedPhones:
 
 def synth_streams(synth, audio):
     from torchlip.corpus.cache import waveform_features
-    from torchlip.system.data import make_streams
+    from torchlip.features.streams import make_streams
 
     sp = waveform_features(synth.resample(audio.waveform[0], audio.sample_rate), synth.feature_config.model_rate,
                            synth.feature_config)
@@ -291,7 +291,7 @@ def test_the_engine_is_a_checked_config_key():
     root = Path(__file__).resolve().parents[1]
     cfg = load_config(root / "configs" / "default.toml")
     assert cfg.recognition.engine == "auto" and cfg.recognition.fit_margin == 15.0
-    assert load_config(None).recognition.engine == "hmm"  # the dataclass default: the seed's recogniser
+    assert load_config(None).recognition.engine == "auto"  # no config: the default recipe's
     assert load_config(root / "configs" / "default.toml", ["recognition.engine=pocketsphinx"]).recognition.engine == "pocketsphinx"
     with pytest.raises(ConfigError, match="engine"):
         load_config(root / "configs" / "default.toml", ["recognition.engine=kaldi"])

@@ -79,7 +79,9 @@ def dropout_system(tmp_path_factory):
         "features": {"cache": str(tmp / "cache")},
         "units": {"inventory": "phone"},
         "training": {"init_iterations": 1, "embedded_iterations": 1, "tied_iterations": 1, "mixup_iterations": 1},
-        "model": {"mixtures": {"speech": 2, "lf0": 1, "lips": 1}, "recognition_mixtures": {"speech": 2, "lf0": 1}},
+        "model": {"max_skip": 0, "mixtures": {"speech": 2, "lf0": 1, "lips": 1},
+                  "recognition_mixtures": {"speech": 2, "lf0": 1}},
+        "recognition": {"engine": "hmm"},
         "clustering": {"criterion": "threshold", "threshold": -1.0, "min_occupancy": 0.0},
     })
 
@@ -243,6 +245,7 @@ def test_no_unit_segment_long_enough_for_hinit_starts_embedded_training_from_the
         "model": {"states": 5, "max_skip": 1, "mixtures": {"speech": 1, "lf0": 1, "lips": 1},
                   "recognition_mixtures": {"speech": 1, "lf0": 1}},
         "training": {"init_iterations": 1, "embedded_iterations": 3, "tied_iterations": 1, "mixup_iterations": 1},
+        "recognition": {"engine": "hmm"},
         "clustering": {"min_occupancy": 2.0},
     })
     lines = []

@@ -32,7 +32,9 @@ def tiny_config(tmp: Path, **over) -> dict:
         "corpus": {"root": "demo", "test_glob": ["vtl014?"], "max_utterances": 36},
         "features": {"cache": str(tmp / "cache")},
         "training": {"init_iterations": 1, "embedded_iterations": 2, "tied_iterations": 1, "mixup_iterations": 1},
-        "model": {"mixtures": {"speech": 2, "lf0": 1, "lips": 1}, "recognition_mixtures": {"speech": 2, "lf0": 1}},
+        "model": {"max_skip": 0, "mixtures": {"speech": 2, "lf0": 1, "lips": 1},
+                  "recognition_mixtures": {"speech": 2, "lf0": 1}},
+        "recognition": {"engine": "hmm"},
     }
     for sec, vals in over.items():
         cfg.setdefault(sec, {}).update(vals)

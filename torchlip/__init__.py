@@ -5,10 +5,12 @@ the modules here hold parameters and configuration and call them. The pipeline, 
 :mod:`torchlip.features` (the front end: :class:`~torchlip.features.FeatureConfig`, waveform → speech
 streams, markers → lip features), :mod:`torchlip.corpus` (readers, the feature cache, per-utterance
 screening), :mod:`torchlip.units`, :mod:`torchlip.hmm` (the HMM engine, decision trees),
-:mod:`torchlip.system` (the HTS-style recipe and the trained system), :mod:`torchlip.nn` (the neural lip
-model), :mod:`torchlip.synthesis` (one interface of every trained model), :mod:`torchlip.animation`
-(skinning, rig, exports), :mod:`torchlip.evaluation`; ``train.py`` and ``evaluate.py`` are
-:mod:`torchlip.training` and :mod:`torchlip.evaluation.cli`.
+:mod:`torchlip.synthesis` (one interface of every trained model), :mod:`torchlip.animation` (skinning, rig,
+exports), :mod:`torchlip.evaluation`. The model kinds, one package each, registered in :mod:`torchlip.kinds`:
+:mod:`torchlip.system` (the seed's HTS-style HMM recipe), :mod:`torchlip.joint` (the joint-density trajectory
+HMM), :mod:`torchlip.nn` (the neural lip models), :mod:`torchlip.ensemble`; their recipes are
+:mod:`torchlip.recipes`. ``train.py`` and ``evaluate.py`` are :mod:`torchlip.training` (:func:`train`,
+:func:`fit`) and :mod:`torchlip.evaluation.cli`.
 """
 
 from torchlip import functional
@@ -40,9 +42,15 @@ __all__ += [
     "Corpus", "FeatureCache", "FeatureConfig", "Utterance", "open_corpus", "MotionUnits",
 ]
 
-from torchlip.synthesis import LipSynthesizer, Synthesis
+from torchlip.synthesis import FrameSynthesizer, LipSynthesizer, Synthesis
 
-__all__ += ["LipSynthesizer", "Synthesis"]
+__all__ += ["FrameSynthesizer", "LipSynthesizer", "Synthesis"]
+
+from torchlip.config import Config, load_config
+from torchlip.kinds import ModelKind, get_kind, register_kind
+from torchlip.training import fit, train
+
+__all__ += ["Config", "load_config", "ModelKind", "get_kind", "register_kind", "fit", "train"]
 
 from torchlip import nn
 from torchlip.nn import NeuralLipModel

@@ -22,6 +22,18 @@ file first (relative to this one) and overrides it key by key, so per-inventory 
 ``[neural]``   the neural lip model (:mod:`torchlip.nn.config`).
 ``[joint]``    the joint-density GMM / ergodic joint HMM lip model (:mod:`torchlip.joint.config`).
 ``[ensemble]`` an ensemble of joint and neural models whose trajectories are fused (:mod:`torchlip.ensemble.config`).
+
+The last three are the model kinds' own sections: a kind registered in :mod:`torchlip.kinds` brings its section,
+read only for that kind (and an ensemble's member kinds) unless the file has it. Every section is a
+:class:`Section` dataclass and is read by the one :meth:`Section.from_dict`. Each kind keeps its own generation
+(``global_variance``, ``gv_weight``, ``gv_iterations``), ``seed`` and ``threads`` keys instead of sharing
+``[generation]``: an ensemble trains members of several kinds from one file, and they need different values
+(the joint members generate with global variance, the BiLSTM members without; each member's seed is its kind's
+``seed`` plus its index).
+
+A config is a *recipe*: a TOML file, or the name of one shipped inside the package (``"default"``,
+``"stem-e2va"``, ...: :func:`recipe_names`, :func:`recipe_path`). ``load_config(None)`` is the ``default`` recipe,
+and the dataclass defaults equal its values except ``[corpus] test_glob`` (the demo corpus's held-out split).
 """
 
 from __future__ import annotations
@@ -29,25 +41,98 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
-import importlib
-import warnings
 import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any, ClassVar, Dict, List, Optional, Union
 
-from torchlip.features.frontend import RENAMED_KEYS, FeatureConfig
+from torchlip.features.frontend import FeatureConfig
+from torchlip.kinds import get_kind, kind_names, kind_sections
 
-__all__ = ["ConfigError", "Config", "load_config", "config_from_dict", "model_config", "apply_overrides", "SECTIONS"]
+__all__ = ["ConfigError", "Config", "Section", "load_config", "config_from_dict", "model_config", "apply_overrides",
+           "sections", "recipe_names", "recipe_path"]
 
 
 class ConfigError(ValueError):
     """A config that cannot be used: unknown keys, wrong types, values out of range (named in the message)."""
 
 
+def _check_type(where: str, default: Any, value: Any) -> Any:
+    """``value`` checked against the type of the field's ``default`` (ints accepted for floats, a string for a
+    one-element list); :class:`ConfigError` naming ``where`` otherwise."""
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    elif isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+    elif isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        value = float(value)
+    elif isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+    elif isinstance(default, list):
+        if isinstance(value, str):
+            value = [value]
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+    elif isinstance(default, dict):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {value!r}")
+    return value
+
+
+class Section:
+    """Base of every config section (a dataclass): one reader for all of them.
+
+    ``CHOICES``: ``key -> allowed values``; ``MERGED``: table keys whose given entries are merged into the default
+    table (``[model] mixtures = { lips = 2 }`` keeps the other streams' counts); :meth:`validate` checks values.
+    """
+
+    CHOICES: ClassVar[Dict[str, tuple]] = {}
+    MERGED: ClassVar[tuple] = ()
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the key of a value out of range (the section's own rules)."""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = ""):
+        """The section of a TOML-shaped table ``d``, checked: unknown keys, types (against the defaults), choices and
+        :meth:`validate`; every error is a :class:`ConfigError` naming ``source`` and the key."""
+        where = source or cls.__name__
+        if not isinstance(d, dict):
+            raise ConfigError(f"{where}: expected a table, got {type(d).__name__}")
+        defaults = cls()
+        names = {f.name for f in dataclasses.fields(cls)}
+        bad = sorted(set(d) - names)
+        if bad:
+            raise ConfigError(f"{where}: unknown key(s) {bad}; known keys are {sorted(names)}")
+        values = {}
+        for k, v in d.items():
+            values[k] = _check_type(f"{where} {k}", getattr(defaults, k), v)
+            choices = cls.CHOICES.get(k)
+            if choices is not None and values[k] not in choices:
+                raise ConfigError(f"{where} {k} = {values[k]!r}; expected one of {list(choices)}")
+            if k in cls.MERGED:
+                values[k] = {**getattr(defaults, k), **values[k]}
+        sec = cls(**values)
+        try:
+            sec.validate()
+        except ValueError as e:
+            raise ConfigError(f"{where} {e}") from None
+        return sec
+
+
 @dataclass
-class CorpusSection:
+class CorpusSection(Section):
+    CHOICES: ClassVar[Dict[str, tuple]] = {"on_error": ("exclude", "fail")}
+
     root: str = "demo"
     layout: str = ""
     test_glob: list = field(default_factory=list)
@@ -89,7 +174,8 @@ def _features_section():
         shared.append((f.name, type(v), field(default_factory=functools.partial(copy.deepcopy, v))))
     own = [("motion", list, field(default_factory=lambda: ["opening", "protrusion"])),
            ("cache", str, field(default="out/cache"))]
-    cls = dataclasses.make_dataclass("FeaturesSection", shared + own, namespace={"feature_config": _feature_config})
+    cls = dataclasses.make_dataclass("FeaturesSection", shared + own, bases=(Section,),
+                                     namespace={"feature_config": _feature_config})
     cls.__module__ = __name__
     return cls
 
@@ -98,7 +184,9 @@ FeaturesSection = _features_section()
 
 
 @dataclass
-class UnitsSection:
+class UnitsSection(Section):
+    CHOICES: ClassVar[Dict[str, tuple]] = {"inventory": ("2vis", "sVis", "pbVis", "eVis", "phone", "motion"),
+                                           "context": ("triphone", "none"), "labels": ("", "pocketsphinx")}
     inventory: str = "eVis"
     phone_set: str = ""  # empty: the corpus's own (corpus.json phone_set), else arpabet
     silence: str = "sil"  # silence phones become this unit ("" keeps the inventory's own mapping)
@@ -108,17 +196,22 @@ class UnitsSection:
 
 
 @dataclass
-class ModelSection:
-    kind: str = "hmm"
+class ModelSection(Section):
+    MERGED: ClassVar[tuple] = ("mixtures",)
+    kind: str = "hmm"  # a registered kind (torchlip.kinds)
     states: int = 5
-    max_skip: int = 0
+    max_skip: int = 1
     mixtures: dict = field(default_factory=lambda: {"speech": 2, "lf0": 1, "lips": 1})
     recognition_mixtures: dict = field(default_factory=lambda: {"speech": 4, "lf0": 1})
 
+    def validate(self) -> None:
+        if self.kind not in kind_names():
+            raise ValueError(f"kind = {self.kind!r}; expected one of {kind_names()}")
+
 
 @dataclass
-class TrainingSection:
-    init_iterations: int = 4
+class TrainingSection(Section):
+    init_iterations: int = 3
     embedded_iterations: int = 4
     mixup_iterations: int = 2
     tied_iterations: int = 3
@@ -129,7 +222,8 @@ class TrainingSection:
 
 
 @dataclass
-class ClusteringSection:
+class ClusteringSection(Section):
+    CHOICES: ClassVar[Dict[str, tuple]] = {"criterion": ("mdl", "threshold")}
     criterion: str = "mdl"  # mdl | threshold
     mdl_factor: float = 1.0
     threshold: float = 0.0
@@ -137,8 +231,10 @@ class ClusteringSection:
 
 
 @dataclass
-class RecognitionSection:
-    engine: str = "hmm"  # hmm | pocketsphinx | auto (see torchlip.recognition)
+class RecognitionSection(Section):
+    CHOICES: ClassVar[Dict[str, tuple]] = {"engine": ("hmm", "pocketsphinx", "auto"),
+                                           "realign": ("transcript", "always", "never")}
+    engine: str = "auto"  # hmm | pocketsphinx | auto (see torchlip.recognition)
     # an external recogniser's units: realigned by the model's speech streams only when a transcript gave them
     # ("transcript"), always, or never (its spans kept, each unit's states spread evenly)
     realign: str = "transcript"
@@ -150,7 +246,8 @@ class RecognitionSection:
 
 
 @dataclass
-class GenerationSection:
+class GenerationSection(Section):
+    CHOICES: ClassVar[Dict[str, tuple]] = {"mixture": ("em", "best")}
     mixture: str = "em"  # em | best
     em_iterations: int = 5
     global_variance: bool = True
@@ -160,14 +257,15 @@ class GenerationSection:
 
 
 @dataclass
-class RefineSection:
+class RefineSection(Section):
+    CHOICES: ClassVar[Dict[str, tuple]] = {"method": ("none", "mge", "trajectory")}
     method: str = "none"  # none | mge | trajectory
     iterations: int = 50
     learning_rate: float = 0.01
     variances: bool = True
 
 
-SECTIONS = {
+CORE_SECTIONS = {
     "corpus": CorpusSection,
     "features": FeaturesSection,
     "units": UnitsSection,
@@ -177,61 +275,23 @@ SECTIONS = {
     "recognition": RecognitionSection,
     "generation": GenerationSection,
     "refine": RefineSection,
-    "neural": "torchlip.nn.config:NeuralConfig",
-    "joint": "torchlip.joint.config:JointConfig",
-    "ensemble": "torchlip.ensemble.config:EnsembleConfig",
-}
-
-_CHOICES = {
-    ("corpus", "on_error"): ("exclude", "fail"),
-    ("units", "inventory"): ("2vis", "sVis", "pbVis", "eVis", "phone", "motion"),
-    ("units", "context"): ("triphone", "none"),
-    ("units", "labels"): ("", "pocketsphinx"),
-    ("model", "kind"): ("hmm", "neural", "joint", "ensemble"),
-    ("clustering", "criterion"): ("mdl", "threshold"),
-    ("recognition", "engine"): ("hmm", "pocketsphinx", "auto"),
-    ("recognition", "realign"): ("transcript", "always", "never"),
-    ("generation", "mixture"): ("em", "best"),
-    ("refine", "method"): ("none", "mge", "trajectory"),
 }
 
 
-def _section_class(name: str):
-    target = SECTIONS[name]
-    if isinstance(target, str):
-        mod, _, cls = target.partition(":")
-        target = getattr(importlib.import_module(mod), cls)
-    return target
-
-
-def _check_type(where: str, default: Any, value: Any) -> Any:
-    if isinstance(default, bool):
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true or false, got {value!r}")
-    elif isinstance(default, int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-    elif isinstance(default, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        value = float(value)
-    elif isinstance(default, str):
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-    elif isinstance(default, list):
-        if isinstance(value, str):
-            value = [value]
-        if not isinstance(value, list):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-    elif isinstance(default, dict):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where}: expected a table, got {value!r}")
-    return value
+def sections() -> Dict[str, type]:
+    """``name -> Section class`` of every section a config may have: the core ones, then each registered kind's."""
+    return {**CORE_SECTIONS, **{name: k.config_class() for name, k in kind_sections().items()}}
 
 
 @dataclass
 class Config:
-    """A validated configuration; ``cfg.corpus.root``, ``cfg.model.states``, ... (see the module docstring)."""
+    """A validated configuration; ``cfg.corpus.root``, ``cfg.model.states``, ... (see the module docstring).
+
+    The kinds' own sections live in ``kinds`` (``section name -> Section``; only those the config has) and read
+    as attributes: ``cfg.neural`` (a :class:`~torchlip.nn.config.NeuralConfig`), ``cfg.joint``
+    (:class:`~torchlip.joint.config.JointConfig`), ``cfg.ensemble`` (:class:`~torchlip.ensemble.config.EnsembleConfig`)
+    are ``cfg.kinds.get(name)``, ``None`` when absent; assigning ``None`` drops one, assigning another type is an error.
+    """
 
     corpus: CorpusSection = field(default_factory=CorpusSection)
     features: FeaturesSection = field(default_factory=FeaturesSection)
@@ -242,24 +302,51 @@ class Config:
     recognition: RecognitionSection = field(default_factory=RecognitionSection)
     generation: GenerationSection = field(default_factory=GenerationSection)
     refine: RefineSection = field(default_factory=RefineSection)
-    neural: Any = None
-    joint: Any = None
-    ensemble: Any = None
+    kinds: Dict[str, Section] = field(default_factory=dict)
     source: str = ""
 
+    def __getattr__(self, name: str):  # only for names that are not fields: the kinds' sections
+        if not name.startswith("__") and name in kind_sections():
+            return self.__dict__.get("kinds", {}).get(name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def __setattr__(self, name: str, value) -> None:
+        if name in kind_sections() and name not in CORE_SECTIONS:
+            expected = kind_sections()[name].config_class()
+            if value is None:
+                self.kinds.pop(name, None)
+            elif not isinstance(value, expected):
+                raise TypeError(f"Config.{name}: expected a {expected.__name__}, got {type(value).__name__}")
+            else:
+                self.kinds[name] = value
+            return
+        object.__setattr__(self, name, value)
+
+    def section(self, name: str) -> Optional[Section]:
+        """The section ``name`` (a core one, or a kind's; ``None`` for a kind section the config does not have)."""
+        return self.kinds.get(name) if name not in CORE_SECTIONS else getattr(self, name)
+
+    def kind_section(self, kind: Optional[str] = None) -> Optional[Section]:
+        """The own section of ``kind`` (default: ``[model] kind``), or its defaults when the config has none;
+        ``None`` for a kind without a section."""
+        k = get_kind(kind or self.model.kind)
+        if k.section is None:
+            return None
+        sec = self.kinds.get(k.section)
+        return sec if sec is not None else k.config_class()()
+
     def to_dict(self) -> dict:
-        out = {}
-        for name in SECTIONS:
-            sec = getattr(self, name)
-            if sec is not None:
-                out[name] = dataclasses.asdict(sec)
+        out = {name: getattr(self, name).to_dict() for name in CORE_SECTIONS}
+        for name in sections():
+            if name in self.kinds:
+                out[name] = self.kinds[name].to_dict()
         return out
 
 
 def _merge(base: dict, over: dict) -> dict:
     out = dict(base)
     for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict) and k in SECTIONS:
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
             out[k] = {**out[k], **v}
         else:
             out[k] = v
@@ -283,53 +370,53 @@ def _read(path: Path, seen: tuple = ()) -> dict:
     return data
 
 
+def _own_sections(data: dict) -> set:
+    """The kind sections a config dict uses: its kind's, and an ensemble's member kinds'."""
+    kind = (data.get("model") or {}).get("kind", ModelSection.kind)
+    own = set()
+    try:
+        k = get_kind(kind)
+    except ValueError:
+        return own
+    if k.section:
+        own.add(k.section)
+    members = (data.get(k.section) or {}).get("members") if k.section else None
+    if isinstance(members, list):
+        for m in members:
+            try:
+                mk = get_kind(m) if isinstance(m, str) else None
+            except ValueError:
+                continue  # the section's own validation names it
+            if mk is not None and mk.section:
+                own.add(mk.section)
+    elif k.section:
+        default_members = getattr(k.config_class()(), "members", None)
+        for m in default_members or ():
+            own.add(get_kind(m).section)
+    return own
+
+
 def config_from_dict(data: dict, source: str = "<dict>") -> Config:
     """Validate a plain dict (TOML-shaped) into a :class:`Config`; errors name ``source`` and the key."""
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a table of sections")
-    unknown = sorted(set(data) - set(SECTIONS))
+    known = sections()
+    unknown = sorted(set(data) - set(known))
     if unknown:
-        raise ConfigError(f"{source}: unknown section(s) {unknown}; known sections are {sorted(SECTIONS)}")
+        raise ConfigError(f"{source}: unknown section(s) {unknown}; known sections are {sorted(known)}")
     cfg = Config(source=source)
-    kind = (data.get("model") or {}).get("kind")
-    own = {kind}
-    if kind == "ensemble":  # an ensemble's member kinds have their sections too
-        members = (data.get("ensemble") or {}).get("members", ["joint", "neural"])
-        own |= set(members) if isinstance(members, list) and all(isinstance(m, str) for m in members) else set()
-    for name in SECTIONS:
+    own = _own_sections(data)
+    for name, cls in known.items():
         raw = data.get(name)
-        if raw is None and name in ("neural", "joint", "ensemble") and name not in own:
+        if raw is None and name not in CORE_SECTIONS and name not in own:
             continue  # a model kind's own section exists only for that kind (or where the file has one)
-        raw = {} if raw is None else raw
-        if not isinstance(raw, dict):
+        if raw is not None and not isinstance(raw, dict):
             raise ConfigError(f"{source}: [{name}] must be a table")
-        if name == "features" and any(k in raw for k in RENAMED_KEYS):
-            old = [k for k in RENAMED_KEYS if k in raw]
-            warnings.warn(f"{source}: [features] " + ", ".join(f"{k} is now called {RENAMED_KEYS[k]}" for k in old),
-                          DeprecationWarning, stacklevel=3)
-            raw = {RENAMED_KEYS.get(k, k): v for k, v in raw.items()}
-        cls = _section_class(name)
-        defaults = cls()
-        fields = {f.name for f in dataclasses.fields(cls)}
-        bad = sorted(set(raw) - fields)
-        if bad:
-            raise ConfigError(f"{source}: unknown key(s) {bad} in [{name}]; known keys are {sorted(fields)}")
-        values = {}
-        for k, v in raw.items():
-            values[k] = _check_type(f"{source}: [{name}] {k}", getattr(defaults, k), v)
-            choices = _CHOICES.get((name, k))
-            if choices is not None and values[k] not in choices:
-                raise ConfigError(f"{source}: [{name}] {k} = {values[k]!r}; expected one of {list(choices)}")
-        if isinstance(getattr(defaults, "mixtures", None), dict) and "mixtures" in values:
-            values["mixtures"] = {**defaults.mixtures, **values["mixtures"]}
-        sec = cls(**values)
-        check = getattr(sec, "validate", None)
-        if callable(check):
-            try:
-                check()
-            except ValueError as e:
-                raise ConfigError(f"{source}: [{name}] {e}") from None
-        setattr(cfg, name, sec)
+        sec = cls.from_dict({} if raw is None else raw, f"{source}: [{name}]")
+        if name in CORE_SECTIONS:
+            setattr(cfg, name, sec)
+        else:
+            cfg.kinds[name] = sec
     _validate(cfg, source)
     return cfg
 
@@ -394,21 +481,70 @@ def apply_overrides(data: dict, overrides, source: str = "--set") -> dict:
     return data
 
 
-def load_config(path: Union[str, os.PathLike, None] = None, overrides=()) -> Config:
-    """Read and validate a TOML config (``None``: the built-in defaults, i.e. ``configs/default.toml``'s).
+def recipe_names() -> List[str]:
+    """The recipes shipped inside the package (``torchlip/recipes/*.toml``), by name."""
+    from importlib import resources
 
-    ``overrides``: ``"section.key=value"`` strings applied on top (see :func:`apply_overrides`).
+    return sorted(p.name[:-5] for p in resources.files("torchlip.recipes").iterdir() if p.name.endswith(".toml"))
+
+
+def recipe_path(name: str) -> Path:
+    """The file of the shipped recipe ``name`` (``"default"``, ``"stem-e2va"``, ...); :class:`ConfigError` listing
+    the recipes when there is none of that name."""
+    from importlib import resources
+
+    if name.endswith(".toml"):
+        name = name[:-5]
+    path = Path(str(resources.files("torchlip.recipes") / f"{name}.toml"))
+    if not name or "/" in name or "\\" in name or not path.is_file():
+        raise ConfigError(f"{name!r}: no such config file or recipe; the recipes are {recipe_names()}")
+    return path
+
+
+def _config_path(config: Union[str, os.PathLike]) -> Path:
+    """A config argument as a file: an existing path, else (a bare name) the shipped recipe of that name."""
+    path = Path(config)
+    if path.is_file():
+        return path.resolve()
+    if len(path.parts) == 1:
+        return recipe_path(path.name)
+    raise ConfigError(f"{path}: config file not found (a shipped recipe is named without a folder, e.g. "
+                      f"'stem-e2va'; the recipes are {recipe_names()})")
+
+
+def load_config(path: Union[str, os.PathLike, None] = None, overrides=()) -> Config:
+    """Read and validate a config: a TOML file, or the name of a shipped recipe (``"default"``, ``"stem-e2va"``:
+    :func:`recipe_names`); ``None`` is the ``default`` recipe.
+
+    ``overrides``: ``"section.key=value"`` strings applied on top (see :func:`apply_overrides`); an error in one
+    names the override, not the file.
     """
-    if path is None:
-        return config_from_dict(apply_overrides({}, overrides), "<defaults>")
-    path = Path(path).resolve()
-    return config_from_dict(apply_overrides(_read(path), overrides), str(path))
+    path = _config_path("default" if path is None else path)
+    data = _read(path)
+    if overrides:
+        source = f"{path} with --set {' '.join(str(o) for o in overrides)}"
+        data = apply_overrides(data, overrides)
+        _check_overrides(data, overrides)
+    else:
+        source = str(path)
+    return config_from_dict(data, source)
+
+
+def _check_overrides(data: dict, overrides) -> None:
+    """An override that names an unknown section or key is an error naming the override (not the file)."""
+    known = sections()
+    for item in overrides:
+        keys = str(item).partition("=")[0].strip().split(".")
+        if keys[0] not in known:
+            raise ConfigError(f"--set {item!r}: unknown section [{keys[0]}]; known sections are {sorted(known)}")
+        names = {f.name for f in dataclasses.fields(known[keys[0]])}
+        if keys[1] not in names:
+            raise ConfigError(f"--set {item!r}: unknown key {keys[1]!r} in [{keys[0]}]; known keys are {sorted(names)}")
 
 
 def model_config(meta: dict, source: str = "model.json") -> Config:
     """The typed :class:`Config` a model was trained with, rebuilt from its ``model.json`` (``meta["config"]``)
-    and validated as a TOML config is; keys the model does not record (older versions) take their defaults,
-    renamed keys are read under their new names."""
+    and validated as a TOML config is; keys the model does not record take their defaults."""
     data = meta.get("config") if isinstance(meta, dict) else None
     if data is None:
         data = {}

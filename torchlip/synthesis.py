@@ -5,8 +5,9 @@ Every trained model lives in a *model directory*::
     MODEL_DIR/model.json          {"format": "torchlip.model", "version": 1, "kind": "hmm" | "neural" | "joint" | "ensemble", ...}
     MODEL_DIR/*.safetensors       plain tensors (never pickles)
 
-``LipSynthesizer.load(MODEL_DIR)`` reads ``model.json``, refuses anything it did not write, and hands the
-directory to the class registered for its ``kind``. All kinds share one interface::
+(:mod:`torchlip.modeldir`). ``LipSynthesizer.load(MODEL_DIR)`` reads ``model.json``, refuses anything it did not
+write, and hands the directory to the synthesizer of its ``kind`` (:mod:`torchlip.kinds`); ``synth.save(DIR)``
+writes one. All kinds share one interface::
 
     synth = LipSynthesizer.load("models/default")
     out = synth.synth(waveform, sample_rate)              # waveform (samples,) or (channels, samples)
@@ -22,8 +23,6 @@ No file I/O is needed; :meth:`LipSynthesizer.synth_file` is the convenience that
 
 from __future__ import annotations
 
-import importlib
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,28 +32,12 @@ import torch
 from torch import Tensor
 
 from torchlip.corpus.labels import Segment
+from torchlip.kinds import get_kind
+from torchlip.modeldir import (MODEL_FORMAT, MODEL_VERSION, ModelFormatError, meta_field, read_model_json,
+                               save_module_files)
 
-__all__ = ["Synthesis", "LipSynthesizer", "FrameSynthesizer", "ModelFormatError", "MODEL_FORMAT", "MODEL_VERSION", "read_model_json", "save_module_files", "meta_field",
-           "register_kind"]
-
-MODEL_FORMAT = "torchlip.model"
-MODEL_VERSION = 1
-
-_KINDS = {
-    "hmm": "torchlip.system.synthesizer:HMMLipSynthesizer",
-    "neural": "torchlip.nn.synthesizer:NeuralLipSynthesizer",
-    "joint": "torchlip.joint.synthesizer:JointLipSynthesizer",
-    "ensemble": "torchlip.ensemble.synthesizer:EnsembleLipSynthesizer",
-}
-
-
-class ModelFormatError(ValueError):
-    """A model directory that torchlip did not write (or a newer, unknown version)."""
-
-
-def register_kind(kind: str, target: str) -> None:
-    """Register ``"module:Class"`` as the loader of model directories of ``kind``."""
-    _KINDS[kind] = target
+__all__ = ["Synthesis", "LipSynthesizer", "FrameSynthesizer", "ModelFormatError", "MODEL_FORMAT", "MODEL_VERSION",
+           "read_model_json", "save_module_files", "meta_field", "load_module_files"]
 
 
 @dataclass
@@ -91,51 +74,48 @@ class Synthesis:
         return int(self.trajectory.shape[0])
 
 
-def save_module_files(model_dir: Union[str, os.PathLike], module, meta: dict, kind: str) -> None:
-    """Write a single-module model directory atomically: ``model.safetensors`` (``module``'s state dict, plain
-    tensors) and ``model.json`` (``meta``); the format of the ``neural`` and ``joint`` kinds."""
-    import json
+def load_module_files(model_dir: Union[str, os.PathLike], meta: dict, kind: str, build):
+    """The ``(module, FeatureConfig)`` of a checked single-module model folder (what :func:`save_module_files` wrote).
 
-    from safetensors.torch import save_file
+    ``build(config, meta, feature_config) -> nn.Module`` makes the empty module from the kind's config section
+    (``meta["config"][kind]``, rebuilt with its dataclass's ``from_dict``); its state dict is then read from
+    ``model.safetensors`` strictly. Every failure is a :class:`ModelFormatError` naming the file."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
 
-    from torchlip.io import atomic_path, atomic_write_text
+    from torchlip.features.frontend import FeatureConfig
 
     model_dir = Path(model_dir)
-    model_dir.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().contiguous().clone() for k, v in module.state_dict().items()}
-    with atomic_path(model_dir / "model.safetensors") as tmp:
-        save_file(tensors, str(tmp), metadata={"format": MODEL_FORMAT, "kind": kind})
-    atomic_write_text(model_dir / "model.json", json.dumps(meta, indent=2, sort_keys=True) + "\n")
-
-
-def meta_field(meta: dict, key: str, typ, path, kind: str):
-    """``meta[key]``, or :class:`ModelFormatError` naming ``path`` when it is missing or not of ``typ``."""
-    if key not in meta:
-        raise ModelFormatError(f"{path}: {kind} model without {key!r}")
-    if not isinstance(meta[key], typ):
-        raise ModelFormatError(f"{path}: {key!r} has the wrong type ({type(meta[key]).__name__})")
-    return meta[key]
-
-
-def read_model_json(model_dir: Union[str, os.PathLike]) -> dict:
-    """``model.json`` of a model directory, checked: a torchlip model of a version this code reads."""
-    model_dir = Path(model_dir)
-    path = model_dir / "model.json"
-    if not model_dir.is_dir():
-        raise FileNotFoundError(f"{model_dir}: no such model directory")
-    if not path.is_file():
-        raise ModelFormatError(f"{model_dir}: not a torchlip model directory (no model.json)")
+    js = model_dir / "model.json"
+    cfg = meta_field(meta, "config", dict, js, kind)
+    section = get_kind(kind).section or kind
+    sec_d = meta_field(cfg, section, dict, js, kind)
+    feats = meta_field(meta, "features", dict, js, kind)
+    names = meta_field(meta, "lip_names", list, js, kind)
+    meta_field(meta, "frame_rate", (int, float), js, kind)
+    if not names or not all(isinstance(n, str) for n in names):
+        raise ModelFormatError(f"{js}: 'lip_names' must be a non-empty list of names")
     try:
-        meta = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ModelFormatError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(meta, dict) or meta.get("format") != MODEL_FORMAT:
-        raise ModelFormatError(f"{path}: not a torchlip model (format is {meta.get('format') if isinstance(meta, dict) else None!r})")
-    if meta.get("version") != MODEL_VERSION:
-        raise ModelFormatError(f"{path}: model version {meta.get('version')!r}; this torchlip reads version {MODEL_VERSION}")
-    if meta.get("kind") not in _KINDS:
-        raise ModelFormatError(f"{path}: unknown model kind {meta.get('kind')!r}; known kinds {sorted(_KINDS)}")
-    return meta
+        sec = get_kind(kind).config_class().from_dict(sec_d, f"{js}: config.{section}")
+        fc = FeatureConfig.from_dict(feats)
+    except (TypeError, ValueError) as e:
+        raise ModelFormatError(f"{js}: {e}") from None
+    wpath = model_dir / "model.safetensors"
+    if not wpath.is_file():
+        raise ModelFormatError(f"{model_dir}: {kind} model without model.safetensors")
+    try:
+        state = load_file(str(wpath))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise ModelFormatError(f"{wpath}: not a readable safetensors file ({e})") from None
+    try:
+        module = build(sec, meta, fc)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ModelFormatError(f"{js}: {e}") from None
+    try:
+        module.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise ModelFormatError(f"{wpath}: weights do not fit the model in model.json ({e})") from None
+    return module, fc
 
 
 def _as_waveform(w, i: int) -> Tensor:
@@ -168,14 +148,17 @@ class LipSynthesizer:
     @classmethod
     def load(cls, model_dir: Union[str, os.PathLike], **kwargs) -> "LipSynthesizer":
         meta = read_model_json(model_dir)
-        mod, _, name = _KINDS[meta["kind"]].partition(":")
-        target = getattr(importlib.import_module(mod), name)
+        target = get_kind(meta["kind"]).synthesizer_class()
         if cls is not LipSynthesizer and not issubclass(target, cls):
             raise ModelFormatError(f"{model_dir}: a {meta['kind']!r} model, not a {cls.__name__}")
         return target._load(Path(model_dir), meta, **kwargs)
 
     @classmethod
     def _load(cls, model_dir: Path, meta: dict, **kwargs) -> "LipSynthesizer":  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def save(self, model_dir: Union[str, os.PathLike]) -> Path:  # pragma: no cover - abstract
+        """Write this model as the model folder ``model_dir`` (what :meth:`load` reads back)."""
         raise NotImplementedError
 
     def _synth_batch(self, waveforms: List[Tensor], sample_rate: int) -> List[Synthesis]:  # pragma: no cover
@@ -213,19 +196,6 @@ class LipSynthesizer:
         audio = load_audio(path)
         return self.synth(audio.waveform, audio.sample_rate, text=text)
 
-    # the operation's former names: synth (tensors) and synth_file (a file) are the two
-    def __call__(self, *args, **kwargs):
-        _renamed("LipSynthesizer(...)", "synth")
-        return self.synth(*args, **kwargs)
-
-    def synthesize_file(self, *args, **kwargs) -> Synthesis:
-        _renamed("synthesize_file", "synth_file")
-        return self.synth_file(*args, **kwargs)
-
-    def synthesize(self, *args, **kwargs) -> Synthesis:
-        _renamed("synthesize", "synth_file")
-        return self.synth_file(*args, **kwargs)
-
 
 class FrameSynthesizer(LipSynthesizer):
     """A :class:`LipSynthesizer` whose model maps the front end's speech streams straight to lips (the neural,
@@ -244,10 +214,16 @@ class FrameSynthesizer(LipSynthesizer):
     def synth_features(self, speech: List[Tensor], lf0: List[Tensor], voiced: List[Tensor]) -> List[Synthesis]:
         raise NotImplementedError
 
+    def save(self, model_dir: Union[str, os.PathLike]) -> Path:
+        """Write the model folder of a single-module kind: ``model.safetensors`` (``self.model``'s state dict) and
+        ``model.json`` (``self.meta``), atomically (:func:`save_module_files`)."""
+        save_module_files(model_dir, self.model, self.meta, self.kind)
+        return Path(model_dir)
+
     def _synth_batch(self, waveforms: List[Tensor], sample_rate: int) -> List[Synthesis]:
         from torchlip.corpus.cache import waveform_features
         from torchlip.functional.chunks import speech_chunks, stitch_chunks
-        from torchlip.nn.model import torch_threads
+        from torchlip.runtime import torch_threads
 
         with torch_threads(self.threads):
             streams = [waveform_features(w, sample_rate, self.feature_config) for w in waveforms]
@@ -273,9 +249,3 @@ class FrameSynthesizer(LipSynthesizer):
                 res.append(Synthesis(trajectory=stitch_chunks([p.trajectory for p in parts], cs, T),
                                      lip_names=parts[0].lip_names, frame_rate=parts[0].frame_rate, variance=variance))
             return res
-
-
-def _renamed(old: str, new: str) -> None:
-    import warnings
-
-    warnings.warn(f"LipSynthesizer.{old} is LipSynthesizer.{new}", DeprecationWarning, stacklevel=3)

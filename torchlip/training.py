@@ -1,16 +1,19 @@
-"""``python train.py``: train a torchlip model from a TOML config.
+"""Training: :func:`train` (the Python entry point, ``torchlip.train``) and ``train.py`` (:func:`main`).
 
-    python train.py                                   # configs/default.toml on the built-in demo corpus
-    python train.py --config configs/NAME.toml [--data DIR] [--out MODEL_DIR] [--resume] [--strict]
+    python train.py                                   # the default recipe on the built-in demo corpus
+    python train.py --config NAME|FILE.toml [--data DIR] [--out MODEL_DIR] [--resume] [--strict]
     torchrun --nproc_per_node=2 train.py --config ...  # EM statistics all-reduced over the processes (gloo)
 
-The config's ``[model] kind`` picks the HMM system (:class:`torchlip.system.Trainer`, default), the neural
-lip model (:func:`torchlip.nn.train.train_neural`), the joint-density GMM / ergodic joint HMM
-(:func:`torchlip.joint.train.train_joint`) or an ensemble of the latter two
-(:func:`torchlip.ensemble.train.train_ensemble`). The model directory appears only when training has
-finished (checkpoints live beside it until then); ``--resume`` continues an interrupted run from its last
-checkpoint. At the end the model is scored on its held-out split (:func:`torchlip.evaluation.heldout.held_out`).
-Errors print ``train.py: message`` and exit with status 2.
+    import torchlip
+    model_dir = torchlip.train("stem-e2va", data="path/to/corpus", out="models/mine")
+
+A config is a recipe name (:func:`torchlip.config.recipe_names`: ``default``, ``stem-e2va``, ``generic``,
+``neural``, ...), a TOML file or a :class:`~torchlip.config.Config`. Its ``[model] kind`` names a registered kind
+(:mod:`torchlip.kinds`: the HMM system, the neural lip model, the joint-density trajectory HMM, the ensemble),
+whose trainer writes the model directory; the directory appears only when training has finished (checkpoints
+live beside it until then) and ``resume`` continues an interrupted run from its last checkpoint. ``train.py``
+then scores the model on its held-out split (:func:`torchlip.evaluation.heldout.held_out`). Its errors print
+``train.py: message`` and exit with status 2.
 """
 
 from __future__ import annotations
@@ -20,16 +23,157 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Callable, Optional, Sequence, Union
 
-__all__ = ["main", "build_parser"]
+__all__ = ["train", "fit", "main", "build_parser"]
 
 PROG = "train.py"
 
 
-def build_parser(default_config: str = "configs/default.toml") -> argparse.ArgumentParser:
+def _world_size() -> int:
+    try:
+        return int(os.environ.get("WORLD_SIZE", "1"))
+    except ValueError:
+        return 1
+
+
+def train(config="default", data: Union[str, os.PathLike, None] = None, out: Union[str, os.PathLike, None] = None,
+          *, overrides: Sequence[str] = (), resume: bool = False, strict: bool = False,
+          log: Callable[[str], None] = print, progress: bool = True) -> Path:
+    """Train the model of ``config`` and return its model directory.
+
+    ``config``: a recipe name, a TOML path or a :class:`~torchlip.config.Config`; ``data``: the corpus folder
+    (overrides ``[corpus] root``); ``out``: the model directory (default ``models/<recipe name>``);
+    ``overrides``: ``"section.key=value"`` strings; ``strict``: fail when any utterance cannot be used
+    (``[corpus] on_error = "fail"``); ``log``: where progress lines go; ``progress``: progress bars (on a terminal).
+    Errors are :class:`ValueError` (:class:`~torchlip.config.ConfigError`, the corpus's and the trainers' errors)
+    or :class:`FileNotFoundError`, naming the file and the problem.
+    """
+    import copy
+
+    from torchlip.config import Config, apply_overrides, config_from_dict, load_config
+    from torchlip.kinds import get_kind
+
+    if isinstance(config, Config):
+        cfg = copy.deepcopy(config)
+        if overrides:
+            cfg = config_from_dict(apply_overrides(cfg.to_dict(), overrides), f"{cfg.source or '<config>'} with --set")
+        name = Path(cfg.source).stem if cfg.source and not cfg.source.startswith("<") else cfg.model.kind
+    else:
+        cfg = load_config(config, overrides=overrides)
+        name = Path(str(config)).stem
+    if data is not None:
+        cfg.corpus.root = str(data)
+    if strict:
+        cfg.corpus.on_error = "fail"
+    kind = get_kind(cfg.model.kind)
+    if _world_size() > 1 and not kind.distributed:
+        raise ValueError(f"{cfg.source}: [model] kind = {kind.name!r} does not train under torchrun (only "
+                         f"{[k.name for k in _distributed_kinds()]} split their work over processes); "
+                         "run it in one process")
+    out = Path(out) if out is not None else Path("models") / name
+    return Path(kind.trainer()(cfg, out, resume=resume, log=log, progress=progress))
+
+
+def fit(config, audio: Sequence, lips: Sequence, *, sample_rate: int, lip_names: Sequence[str],
+        out: Union[str, os.PathLike, None] = None, overrides: Sequence[str] = (), log: Callable[[str], None] = print,
+        progress: bool = False):
+    """Train a frame-level kind (``neural``, ``joint``, ``ensemble``: :func:`torchlip.kinds.kinds`) on tensors in
+    memory, with no corpus on disk; returns the trained :class:`~torchlip.synthesis.FrameSynthesizer`.
+
+    ``audio``: one waveform per utterance (``(samples,)`` or ``(channels, samples)`` float at ``sample_rate``);
+    ``lips``: one ``(T_i, D)`` float tensor per utterance, the static lip features ``lip_names`` (e.g. opening and
+    protrusion in mm) at the front end's frame rate (``1 / [features] frame_shift``, 100 frames/s by default;
+    NaN marks frames without data), ``T_i`` within ``[features] tolerance`` seconds of the audio's frame count
+    (cropped or masked to it). Δ and Δ² are computed here with the config's windows, as the corpus readers do.
+    ``config`` as for :func:`train`; ``[features] motion`` becomes ``lip_names``. ``out``: keep the model folder
+    there (default: a temporary folder, removed once the model is loaded). Every utterance is training data;
+    the returned model's ``meta["metrics"]`` holds no held-out score.
+
+    Trained on the same waveforms and lips, ``fit`` gives the model that :func:`train` gives on a corpus of them,
+    to rounding (the corpus readers compute Δ and Δ² before the lips are rounded to float32, ``fit`` after).
+    """
+    import copy
+    import math
+    import tempfile
+
+    import torch
+
+    from torchlip.config import Config, load_config
+    from torchlip.corpus.base import Corpus, Utterance
+    from torchlip.corpus.cache import UtteranceFeatures, waveform_features
+    from torchlip.corpus.screen import ScreenReport, Splits
+    from torchlip.kinds import get_kind
+    from torchlip.synthesis import LipSynthesizer, _as_waveform
+    from torchlip.windows import apply_windows, window_mask
+
+    cfg = copy.deepcopy(config) if isinstance(config, Config) else load_config(config, overrides=overrides)
+    kind = get_kind(cfg.model.kind)
+    if not kind.frame_level:
+        raise ValueError(f"fit: [model] kind = {kind.name!r} learns from labelled utterances; train it on a corpus "
+                         f"with torchlip.train (fit trains {[k.name for k in _frame_level_kinds()]})")
+    audio, lips, names = list(audio), list(lips), [str(n) for n in lip_names]
+    if not audio or len(audio) != len(lips):
+        raise ValueError(f"fit: expected one lip tensor per waveform, got {len(audio)} waveforms and {len(lips)}")
+    if not names or len(set(names)) != len(names):
+        raise ValueError(f"fit: lip_names {names}: expected distinct names, one per lip column")
+    if not isinstance(sample_rate, int) or sample_rate <= 0:
+        raise ValueError(f"fit: sample_rate: expected a positive integer, got {sample_rate!r}")
+    cfg.features.motion = list(names)
+    fc = cfg.features.feature_config()
+    slack = math.ceil(fc.tolerance / fc.frame_shift)
+    prefixes = ["", "d_", "dd_"] + [f"w{k}_" for k in range(3, len(fc.windows))]
+    all_names = tuple(p + n for p in prefixes[: len(fc.windows)] for n in names)
+    feats = []
+    for i, (w, y) in enumerate(zip(audio, lips)):
+        sp = waveform_features(_as_waveform(w, i), sample_rate, fc)
+        T = sp.speech.shape[0]
+        y = torch.as_tensor(y)
+        if y.dim() != 2 or y.shape[1] != len(names) or not y.dtype.is_floating_point:
+            raise ValueError(f"fit: lips[{i}]: expected a float tensor (T, {len(names)}), got {y.dtype} {tuple(y.shape)}")
+        if abs(y.shape[0] - T) > slack:
+            raise ValueError(f"fit: lips[{i}]: {y.shape[0]} frames for {T} frames of audio (more than [features] "
+                             f"tolerance = {fc.tolerance} s apart)")
+        y = y.float()[:T]
+        if y.shape[0] < T:
+            y = torch.cat([y, y.new_full((T - y.shape[0], y.shape[1]), float("nan"))])
+        valid = torch.isfinite(y).all(-1)
+        filled = torch.where(valid[:, None], y, torch.zeros_like(y))
+        values = apply_windows(filled, fc.windows, dim=-2)
+        ok = window_mask(valid, fc.windows).all(-1)
+        feats.append(UtteranceFeatures(f"utt{i:04d}", sp.speech, sp.lf0, sp.lf0_voiced, values.float(), ok, all_names,
+                                       frame_shift=fc.frame_shift))
+    corpus = Corpus("in-memory", Path("<memory>"), [Utterance(f.id, "s", (), lambda: None) for f in feats])
+    empty = Corpus("in-memory", Path("<memory>"), [])
+    splits = Splits(corpus, corpus, empty, fc, feats, [],
+                    {"train": ScreenReport("train", len(feats)).to_dict(), "test": ScreenReport("test", 0).to_dict()})
+    trainer = kind.trainer()
+    if out is not None:
+        trainer(cfg, Path(out), log=log, progress=progress, splits=splits)
+        return LipSynthesizer.load(out)
+    with tempfile.TemporaryDirectory(prefix="torchlip-fit-") as tmp:
+        model_dir = trainer(cfg, Path(tmp) / "model", log=log, progress=progress, splits=splits)
+        return LipSynthesizer.load(model_dir)
+
+
+def _frame_level_kinds():
+    from torchlip.kinds import kinds
+
+    return kinds(frame_level=True)
+
+
+def _distributed_kinds():
+    from torchlip.kinds import kinds
+
+    return [k for k in kinds() if k.distributed]
+
+
+def build_parser(default_config: str = "default") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0].replace("``", ""),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default=str(default_config), help="TOML config (default: %(default)s)")
+    p.add_argument("--config", default=str(default_config),
+                   help="a shipped recipe's name (default, stem-e2va, generic, neural, ...) or a TOML file "
+                        "(default: %(default)s)")
     p.add_argument("--data", help="corpus directory, overriding [corpus] root")
     p.add_argument("--out", help="model directory (default: models/<config name>)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint of this --out")
@@ -44,7 +188,7 @@ def build_parser(default_config: str = "configs/default.toml") -> argparse.Argum
 
 
 def _init_distributed():
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+    if _world_size() > 1:
         import torch.distributed as dist
 
         dist.init_process_group("gloo")
@@ -52,47 +196,28 @@ def _init_distributed():
     return None
 
 
-def main(argv=None, default_config: str = "configs/default.toml") -> int:
+def main(argv=None, default_config: str = "default") -> int:
     """Parse ``argv`` (``sys.argv[1:]`` when ``None``), train, print the held-out score; the exit status."""
     args = build_parser(default_config).parse_args(argv)
     from torchlip.config import ConfigError, load_config
+    from torchlip.io import OutputError, check_writable, writing
 
     try:
         cfg = load_config(args.config, overrides=args.set)
-    except ConfigError as e:
-        print(f"train.py: {e}", file=sys.stderr)
+        out = Path(args.out) if args.out else Path("models") / Path(args.config).stem
+        check_writable(out, folder=True)
+    except (ConfigError, OutputError) as e:
+        print(f"{PROG}: {e}", file=sys.stderr)
         return 2
-    if args.data:
-        cfg.corpus.root = args.data
-    if args.strict:
-        cfg.corpus.on_error = "fail"
-    out = Path(args.out) if args.out else Path("models") / Path(args.config).stem
-    dist = _init_distributed()
-    rank = dist.get_rank() if dist else 0
+    dist, rank = None, 0
     t0 = time.perf_counter()
     try:
-        if cfg.model.kind == "neural":
-            from torchlip.nn.train import train_neural
-
-            if args.quiet and cfg.neural is not None:
-                cfg.neural.progress = False  # --quiet silences the epoch bars too
-            train_neural(cfg, out, resume=args.resume)
-        elif cfg.model.kind == "joint":
-            from torchlip.joint.train import train_joint
-
-            train_joint(cfg, out, resume=args.resume)
-        elif cfg.model.kind == "ensemble":
-            from torchlip.ensemble.train import train_ensemble
-
-            if args.quiet and cfg.neural is not None:
-                cfg.neural.progress = False
-            train_ensemble(cfg, out, resume=args.resume)
-        else:
-            from torchlip.system import Trainer
-
-            Trainer(cfg, out, resume=args.resume, progress=not args.quiet).run()
-    except (ValueError, FileNotFoundError) as e:
-        print(f"train.py: {e}", file=sys.stderr)
+        dist = _init_distributed()
+        rank = dist.get_rank() if dist is not None else 0
+        with writing(out, folder=True):  # a full disk while writing the model or its checkpoints: one line
+            train(cfg, args.data, out, resume=args.resume, strict=args.strict, progress=not args.quiet)
+    except (ValueError, FileNotFoundError, OutputError) as e:
+        print(f"{PROG}: {e}", file=sys.stderr)
         return 2
     finally:
         if dist is not None:
@@ -107,7 +232,7 @@ def main(argv=None, default_config: str = "configs/default.toml") -> int:
         try:
             res = held_out(out)
         except ValueError as e:
-            print(f"train.py: held-out evaluation: {e}", file=sys.stderr)
+            print(f"{PROG}: held-out evaluation: {e}", file=sys.stderr)
             return 2
         if res is None:
             print("no held-out utterances ([corpus] test_glob is empty): no closure score")
@@ -116,4 +241,3 @@ def main(argv=None, default_config: str = "configs/default.toml") -> int:
                 print(res["screening"].summary())
             print(held_out_line(res))
     return 0
-

@@ -32,7 +32,7 @@ from typing import Callable, Iterable, List, Optional, Sequence, Tuple
 
 from torchlip.corpus.base import Corpus, CorpusError, Utterance
 
-__all__ = ["ScreenPolicy", "Finding", "ScreenReport", "ScreenError", "judge", "screen_features", "screened_splits",
+__all__ = ["ScreenPolicy", "Finding", "ScreenReport", "ScreenError", "judge", "screen_features", "screened_splits", "Splits",
            "ACTIONS"]
 
 ACTIONS = ("exclude", "mask", "warn")
@@ -246,17 +246,43 @@ def screen_features(corpus: Corpus, get: Callable, policy: ScreenPolicy = Screen
     return feats, report
 
 
-def screened_splits(cfg, log: Callable[[str], None] = print):
+@dataclass
+class Splits:
+    """A config's corpus split and the screened features of both parts (what :func:`screened_splits` returns).
+
+    ``corpus``: the opened :class:`~torchlip.corpus.Corpus`; ``train_utterances`` / ``test_utterances``: the
+    split (by ``[corpus] test_glob``, at most ``max_utterances`` training utterances); ``feature_config``: the
+    front end's settings; ``train`` / ``test``: the usable utterances' features; ``screening``:
+    ``{"train": report, "test": report}`` as dicts (what ``model.json`` records); ``root``, ``layout``,
+    ``test_glob``: the config's ``[corpus]`` keys as given (``"demo"`` stays ``"demo"``)."""
+
+    corpus: Corpus
+    train_utterances: Corpus
+    test_utterances: Corpus
+    feature_config: object
+    train: list
+    test: list
+    screening: dict
+    root: str = ""
+    layout: str = ""
+    test_glob: tuple = ()
+
+    def record(self) -> dict:
+        """The ``corpus`` entry of ``model.json``: root, layout, test split and the utterance ids."""
+        return {"root": self.root or str(self.corpus.root), "layout": self.layout or self.corpus.layout,
+                "test_glob": list(self.test_glob), "train_ids": [f.id for f in self.train],
+                "test_ids": [u.id for u in self.test_utterances]}
+
+
+def screened_splits(cfg, log: Callable[[str], None] = print, *, findings: bool = True) -> Splits:
     """The screened features of a config's training and test splits, for the trainers that need no labels
-    (the neural and joint kinds; the HMM recipe screens inside :class:`torchlip.system.recipe.Recipe`).
+    (the frame-level kinds; the HMM recipe screens inside :class:`torchlip.system.recipe.Trainer`).
 
     ``cfg``: a :class:`torchlip.config.Config` (``[corpus]`` root, layout, ``test_glob``, ``max_utterances``,
     the screening keys; ``[features]``). Opens the corpus, splits it by ``test_glob``, computes or reads the
     cached features (:class:`torchlip.corpus.FeatureCache`) and screens both splits (:func:`screen_features`),
-    logging one summary per split; raises :class:`ScreenError` when too few training utterances are usable.
-
-    Returns ``(corpus, train utterances, test utterances, FeatureConfig, train features, test features,
-    {"train": report, "test": report})`` with the reports as dicts (what ``model.json`` records).
+    logging one summary per split (``findings=False``: only the feature count line, for a caller that has
+    logged them already); raises :class:`ScreenError` when too few training utterances are usable.
     """
     import time
 
@@ -276,9 +302,10 @@ def screened_splits(cfg, log: Callable[[str], None] = print):
     train_f, train_r = screen_features(train_c, cache.get, policy, split="train")
     test_f, test_r = screen_features(test_c, cache.get, policy, split="test")
     for r in (train_r, test_r):
-        if r.findings:
+        if r.findings and findings:
             log(r.summary())
     train_r.require(policy, str(corpus.root))
     log(f"features: {len(train_f)} training + {len(test_f)} test utterances of {corpus.name} "
         f"({cache.hits} cached, {cache.misses} computed, {time.perf_counter() - t0:.1f}s)")
-    return corpus, train_c, test_c, fc, train_f, test_f, {"train": train_r.to_dict(), "test": test_r.to_dict()}
+    return Splits(corpus, train_c, test_c, fc, train_f, test_f, {"train": train_r.to_dict(), "test": test_r.to_dict()},
+                  str(cfg.corpus.root), cfg.corpus.layout, tuple(cfg.corpus.test_glob))

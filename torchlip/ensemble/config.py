@@ -6,19 +6,25 @@ The members are trained from the same config file: member kind ``k`` uses the fi
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 
-from torchlip.nn.config import NeuralConfig
+from torchlip.config import Section
+from torchlip.kinds import kinds
 
-__all__ = ["EnsembleConfig", "MEMBER_KINDS", "SPREAD"]
+__all__ = ["EnsembleConfig", "member_kinds", "SPREAD"]
 
-MEMBER_KINDS = ("joint", "neural")  # the frame-level kinds (one shared front end, no recognition)
+
+def member_kinds() -> list:
+    """The kinds an ensemble may have as members: the registered frame-level kinds (one shared front end, no
+    recognition) other than the ensemble itself."""
+    return [k.name for k in kinds(frame_level=True) if k.name != "ensemble"]
+
+
 SPREAD = ("members", "gv", "none")
 
 
 @dataclass
-class EnsembleConfig:
+class EnsembleConfig(Section):
     members: list = field(default_factory=lambda: ["joint", "neural"])  # member kinds, each trained `seeds` times
     seeds: int = 1  # models per member kind (seeds seed, seed + 1, ... of the kind's section)
     weights: list = field(default_factory=list)  # one per member kind, normalised (empty: equal); split over seeds
@@ -31,8 +37,9 @@ class EnsembleConfig:
             if not cond:
                 raise ValueError(f"{key} = {getattr(self, key)!r}: {msg}")
 
-        need(bool(self.members) and all(isinstance(m, str) and m in MEMBER_KINDS for m in self.members),
-             "members", f"expected a non-empty list of {list(MEMBER_KINDS)}")
+        allowed = member_kinds()
+        need(bool(self.members) and all(isinstance(m, str) and m in allowed for m in self.members),
+             "members", f"expected a non-empty list of {allowed}")
         need(len(set(self.members)) == len(self.members), "members", "a kind is named twice (use seeds for more models)")
         need(self.seeds >= 1, "seeds", "must be >= 1")
         need(not self.weights or len(self.weights) == len(self.members), "weights",
@@ -47,8 +54,3 @@ class EnsembleConfig:
         w = [float(x) for x in self.weights] if self.weights else [1.0] * len(self.members)
         total = sum(w)
         return [wk / total / self.seeds for wk in w for _ in range(self.seeds)]
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    from_dict = classmethod(NeuralConfig.from_dict.__func__)

@@ -104,6 +104,27 @@ class EnsembleLipSynthesizer(FrameSynthesizer):
         except ValueError as e:
             raise ModelFormatError(f"{model_dir}: {e}") from None
 
+    def save(self, model_dir, member_dirs: Optional[Sequence[Path]] = None) -> Path:
+        """Write the ensemble's model folder: every member as a complete model folder under ``members/`` (the
+        ``dir`` of each ``meta["members"]`` entry; copied from ``member_dirs`` where given, else written by the
+        member's own ``save``) and ``model.json`` (``self.meta``)."""
+        import shutil
+
+        from torchlip.modeldir import write_model_json
+
+        model_dir = Path(model_dir)
+        entries = self.meta.get("members") or []
+        if len(entries) != len(self.members):
+            raise ValueError(f"{model_dir}: the ensemble's meta lists {len(entries)} members, it has {len(self.members)}")
+        model_dir.mkdir(parents=True, exist_ok=True)
+        for i, (e, m) in enumerate(zip(entries, self.members)):
+            if member_dirs is not None:
+                shutil.copytree(member_dirs[i], model_dir / e["dir"])
+            else:
+                m.save(model_dir / e["dir"])
+        write_model_json(model_dir, self.meta)
+        return model_dir
+
     @torch.no_grad()
     def synth_features(self, speech: List[Tensor], lf0: List[Tensor], voiced: List[Tensor]) -> List[Synthesis]:
         """Synthesis from precomputed speech streams (lists of ``(T_i, 39)``, ``(T_i, 3)``, ``(T_i, 3)``)."""

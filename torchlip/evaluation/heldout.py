@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
-__all__ = ["held_out", "held_out_line"]
+import torch
+
+__all__ = ["held_out", "held_out_line", "evaluate_split", "split_summary"]
 
 
 def held_out(model_dir, *, tolerance: int = 2, thresholds: str = "utterance", cache_dir=None) -> Optional[dict]:
@@ -57,3 +59,36 @@ def held_out_line(res: dict) -> str:
     return (f"held-out ({s['n_utterances']} utterances): closure score {s['closure_score']:.1f} "
             f"(precision {100 * s['closure_precision']:.1f}, F1 {100 * s['closure_f1']:.1f}), {key} r = {r:.3f} "
             f"(mean per utterance {r_u:.3f}), synthesis RTF {res['synthesis_rtf']:.4f}")
+
+
+@torch.no_grad()
+def evaluate_split(synth, items: List[dict], batch_size: int = 8) -> Optional[dict]:
+    """The evaluation summary (:func:`torchlip.evaluation.evaluate_pairs`: closure scores, RMSE, pooled and
+    per-utterance r, dynamic range) of a frame-level model (a :class:`~torchlip.synthesis.FrameSynthesizer`) on
+    ``items`` (:func:`torchlip.corpus.frame_items`) — the same scores as ``evaluate.py``, computed from the cached
+    features instead of the audio. ``None`` when no item has two valid lip frames."""
+    from torchlip.evaluation import align_pair, evaluate_pairs
+
+    D = len(synth.lip_names)
+    pairs = []
+    for s in range(0, len(items), batch_size):
+        chunk = items[s: s + batch_size]
+        outs = synth.synth_features([it["speech"] for it in chunk], [it["lf0"] for it in chunk],
+                                    [it["voiced"] for it in chunk])
+        for it, o in zip(chunk, outs):
+            if int(it["valid"].sum()) >= 2:
+                pairs.append(align_pair(it["id"], it["y"][:, :D], synth.lip_names, o.trajectory, synth.lip_names,
+                                        synth.frame_rate, it["valid"]))
+    return evaluate_pairs(pairs)["summary"] if pairs else None
+
+
+def split_summary(metrics: Optional[dict], motion, what: str = "") -> str:
+    """One line of :func:`evaluate_split`'s figures for a training log: the opening's (else the first lip
+    feature's) RMSE and r, the closure score; ``what`` names the model after the utterance count."""
+    if not metrics:
+        return "held-out test split: no utterance with lip motion to score"
+    key = "opening" if "opening" in motion else motion[0]
+    return (f"held-out test split ({metrics['n_utterances']} utterances){what}: {key} RMSE {metrics['rmse'][key]:.3f}, "
+            f"r {metrics['correlation'][key]:.3f} (mean per utterance "
+            f"{metrics['per_utterance_mean']['correlation'][key]:.3f}); closure score {metrics['closure_score']:.1f} "
+            f"(F1 {100 * metrics['closure_f1']:.1f})")

@@ -26,9 +26,8 @@ from torchlip.features.f0 import f0_msd_streams, track_pitch
 from torchlip.features.speech import mel_cepstrum
 from torchlip.windows import DELTA_WINDOWS, apply_windows
 
-__all__ = ["FeatureConfig", "SpeechStreams", "waveform_features", "FrontEnd", "RENAMED_KEYS"]
+__all__ = ["FeatureConfig", "SpeechStreams", "waveform_features", "FrontEnd"]
 
-RENAMED_KEYS = {"f_min": "f0_min", "f_max": "f0_max"}
 """Old names of :class:`FeatureConfig` fields (read from old ``model.json`` files and configs)."""
 
 
@@ -73,11 +72,9 @@ class FeatureConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "FeatureConfig":
-        """The inverse of ``json.loads(config.to_json())``: lists back to tuples, old key names
-        (:data:`RENAMED_KEYS`) read as the new ones, keys of other sections ignored."""
+        """The inverse of ``json.loads(config.to_json())``: lists back to tuples, keys of other sections ignored."""
         names = {f.name for f in dataclasses.fields(cls)}
-        d = {RENAMED_KEYS.get(k, k): v for k, v in dict(d).items()}
-        d = {k: v for k, v in d.items() if k in names}
+        d = {k: v for k, v in dict(d).items() if k in names}
         if "windows" in d:
             d["windows"] = tuple((int(l), int(r), tuple(float(x) for x in c)) for l, r, c in d["windows"])
         d["markers"] = tuple(d.get("markers", ()))
@@ -140,7 +137,7 @@ class FrontEnd(torch.nn.Module):
 
     @classmethod
     def of_model(cls, model_dir) -> "FrontEnd":
-        from torchlip.synthesis import read_model_json
+        from torchlip.modeldir import read_model_json
 
         return cls(FeatureConfig.from_dict(read_model_json(model_dir).get("features") or {}))
 

@@ -1,15 +1,15 @@
 """``[joint]``: the joint-density GMM / ergodic joint HMM lip model (read by :func:`torchlip.config.load_config`).
 
-Every key has a default; ``configs/stem-e2va.toml`` documents each one. The config loader checks the types
-against the defaults and rejects unknown keys; :meth:`JointConfig.validate` checks the values.
+Every key has a default; the ``stem-e2va`` recipe (``torchlip/recipes/stem-e2va.toml``) documents each one. The
+config loader (:meth:`torchlip.config.Section.from_dict`) checks the types against the defaults and rejects unknown
+keys; :meth:`JointConfig.validate` checks the values.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 
-from torchlip.nn.config import NeuralConfig
+from torchlip.config import Section
 
 __all__ = ["JointConfig", "TRANSITIONS", "MIXTURE"]
 
@@ -20,7 +20,7 @@ REFINE_PARAMETERS = ("means", "variances", "regression")  # torchlip.joint.refin
 
 
 @dataclass
-class JointConfig:
+class JointConfig(Section):
     # speech input z: standardised statics (mel-cepstra + energy, interpolated log F0, voicing) with context, PCA
     context: int = 5  # +-frames stacked around each frame
     context_stride: int = 1  # frames between the stacked frames (the window spans +-context * context_stride)
@@ -79,10 +79,3 @@ class JointConfig:
         need(self.gv_weight >= 0.0, "gv_weight", "must be >= 0")
         need(self.gv_iterations >= 0, "gv_iterations", "must be >= 0")
         need(self.threads >= 0, "threads", "must be >= 0")
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    # Rebuild from to_dict() output (e.g. a model's model.json), checked like the loader does: the one
-    # implementation of [neural], which only uses the dataclass's fields and validate().
-    from_dict = classmethod(NeuralConfig.from_dict.__func__)

@@ -9,11 +9,16 @@ import torch
 from torch import Tensor
 
 from torchlip.joint.model import JointDensityModel, speech_statics
-from torchlip.joint.persistence import load_model_files
-from torchlip.nn.model import torch_threads
-from torchlip.synthesis import FrameSynthesizer, Synthesis
+from torchlip.modeldir import ModelFormatError, meta_field
+from torchlip.runtime import torch_threads
+from torchlip.synthesis import FrameSynthesizer, Synthesis, load_module_files
 
 __all__ = ["JointLipSynthesizer"]
+
+
+def _build(jcfg, meta: dict, fc) -> JointDensityModel:
+    """The empty model of a joint model folder (its buffers are loaded into it)."""
+    return JointDensityModel(len(meta["lip_names"]), jcfg, meta["input_dim"], fc.windows)
 
 
 class JointLipSynthesizer(FrameSynthesizer):
@@ -50,8 +55,13 @@ class JointLipSynthesizer(FrameSynthesizer):
               transitions: Optional[str] = None, threads: Optional[int] = None, **kwargs) -> "JointLipSynthesizer":
         if kwargs:
             raise TypeError(f"JointLipSynthesizer.load: unexpected argument(s) {sorted(kwargs)}")
-        model, fc = load_model_files(model_dir, meta)
-        return cls(model, fc, meta["lip_names"], meta["frame_rate"], meta, global_variance, transitions, threads)
+        meta_field(meta, "input_dim", int, model_dir / "model.json", "joint")
+        model, fc = load_module_files(model_dir, meta, "joint", _build)
+        try:
+            model.refresh()
+        except ValueError as e:
+            raise ModelFormatError(f"{model_dir / 'model.safetensors'}: {e}") from None
+        return cls(model.eval(), fc, meta["lip_names"], meta["frame_rate"], meta, global_variance, transitions, threads)
 
     @torch.no_grad()
     def synth_features(self, speech: List[Tensor], lf0: List[Tensor], voiced: List[Tensor]) -> List[Synthesis]:

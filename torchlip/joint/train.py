@@ -33,14 +33,13 @@ from typing import Callable
 
 import torch
 
-from torchlip.features.lips import lip_calibration, motion_columns
+from torchlip.corpus.frames import frame_items
+from torchlip.features.lips import lip_calibration
 from torchlip.joint import functional as JF
-from torchlip.joint.config import JointConfig
 from torchlip.joint.model import JointDensityModel, speech_statics
-from torchlip.joint.persistence import save_model_files
 from torchlip.joint.refine import joint_from_conditional, refine_conditional
 from torchlip.joint.synthesizer import JointLipSynthesizer
-from torchlip.nn.model import torch_threads
+from torchlip.runtime import torch_threads
 from torchlip.windows import window_mask
 
 __all__ = ["train_joint", "joint_items"]
@@ -49,19 +48,15 @@ _F64 = torch.float64
 
 
 def joint_items(feats, motion, windows, n_ceps: int, normalise: str = "none", position: int = 0) -> list:
-    """Per utterance: ``id``; the front end's ``speech``, ``lf0``, ``voiced`` (what synthesis reads); ``x``
-    ``(T, n_ceps + 3)`` speech statics; ``y`` ``(T, K·D)`` the motion columns (zeros where not valid);
-    ``valid (T,)`` frames with valid lip features; ``usable (T,)`` valid frames whose every window reads only
-    valid frames (the training frames of the mixture)."""
+    """Per utterance, :func:`torchlip.corpus.frame_items` (``id``, the front end's ``speech``, ``lf0``, ``voiced``:
+    what synthesis reads; ``y``, ``valid``) with ``y`` in float64, plus ``x (T, n_ceps + 3)`` the speech statics
+    and ``usable (T,)`` the valid frames whose every window reads only valid frames (the mixture's training
+    frames)."""
     out = []
-    for f in feats:
-        cols = motion_columns(f.lip_names, motion)
-        y = f.lips[:, cols].to(_F64)
-        valid = f.lips_valid.bool() & torch.isfinite(y).all(-1)
-        usable = window_mask(valid, windows, dim=0).all(-1) & valid
-        out.append({"id": f.id, "speech": f.speech.float(), "lf0": f.lf0.float(), "voiced": f.lf0_voiced.bool(),
-                    "x": speech_statics(f.speech, f.lf0, f.lf0_voiced, n_ceps, normalise, position),
-                    "y": torch.where(valid[:, None], y, torch.zeros_like(y)), "valid": valid, "usable": usable})
+    for f, it in zip(feats, frame_items(feats, motion, _F64)):
+        usable = window_mask(it["valid"], windows, dim=0).all(-1) & it["valid"]
+        out.append({**it, "usable": usable,
+                    "x": speech_statics(f.speech, f.lf0, f.lf0_voiced, n_ceps, normalise, position)})
     return out
 
 
@@ -92,29 +87,29 @@ def _normalise(p: torch.Tensor, floor: float) -> torch.Tensor:
     return torch.log(p / p.sum(-1, keepdim=True))
 
 
-def train_joint(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None] = print) -> Path:
+def train_joint(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None] = print, progress: bool = True,
+                splits=None) -> Path:
     """Train the joint-density model of ``cfg`` (a :class:`torchlip.config.Config`) into the model directory
-    ``out_dir`` (see the module docstring); returns ``out_dir``."""
-    from torchlip import __version__
+    ``out_dir`` (see the module docstring); returns ``out_dir``. ``splits``: the corpus already screened
+    (:func:`torchlip.corpus.screened_splits`); ``progress`` is unused (the steps are logged as lines)."""
+    from torchlip.corpus.screen import screened_splits
+    from torchlip.evaluation.heldout import evaluate_split, split_summary
+    from torchlip.evaluation.report import to_json
     from torchlip.functional import gv_statistics
     from torchlip.io import atomic_dir
-    from torchlip.corpus.screen import screened_splits
-    from torchlip.evaluation.report import to_json
-    from torchlip.nn.train import evaluate_split, split_summary
-    from torchlip.synthesis import MODEL_FORMAT, MODEL_VERSION
+    from torchlip.modeldir import model_meta
 
     out_dir = Path(out_dir)
-    if cfg.model.kind != "joint":
-        raise ValueError(f"{cfg.source}: [model] kind = {cfg.model.kind!r}; train_joint needs kind = \"joint\"")
-    jc = cfg.joint if cfg.joint is not None else JointConfig()
+    jc = cfg.kind_section("joint")
     jc.validate()
     if resume:
         log("resume: the joint model keeps no checkpoints (training is deterministic); training from the start")
     motion = list(cfg.features.motion)
-    corpus, train_c, test_c, fc, train_f, test_f, screening = screened_splits(cfg, log)
+    splits = splits if splits is not None else screened_splits(cfg, log)
+    fc = splits.feature_config
     windows = fc.windows
-    items = joint_items(train_f, motion, windows, fc.n_ceps, jc.normalise, jc.position)
-    test_items = joint_items(test_f, motion, windows, fc.n_ceps, jc.normalise, jc.position)
+    items = joint_items(splits.train, motion, windows, fc.n_ceps, jc.normalise, jc.position)
+    test_items = joint_items(splits.test, motion, windows, fc.n_ceps, jc.normalise, jc.position)
     fit = [it for it in items if int(it["usable"].sum()) > 0]
     if len(fit) < max(1, cfg.corpus.min_utterances):
         raise ValueError(f"{cfg.source}: {len(fit)} of {len(items)} training utterances have frames with valid lip "
@@ -195,29 +190,15 @@ def train_joint(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None
         metrics = evaluate_split(synth, test_items)
 
     log(split_summary(metrics, motion))
-    meta = {
-        "format": MODEL_FORMAT,
-        "version": MODEL_VERSION,
-        "kind": "joint",
-        "torchlip_version": __version__,
-        "config": cfg.to_dict(),
-        "features": json.loads(fc.to_json()),
-        "lip_names": list(motion),
-        "frame_rate": frame_rate,
-        "corpus": {"root": str(cfg.corpus.root), "layout": cfg.corpus.layout or corpus.layout,
-                   "test_glob": list(cfg.corpus.test_glob), "train_ids": [f.id for f in train_f],
-                   "test_ids": [u.id for u in test_c]},
-        "screening": screening,
-        "training": {"seconds": round(seconds, 2), "frames": int(J.shape[0]), "fit_ids": [it["id"] for it in fit],
-                     "em_iterations": em.iterations, "em_converged": em.converged,
-                     "em_log_likelihood": em.history, "baum_welch_log_likelihood": bw,
-                     "mge_error": mge},
-        "metrics": {"test": to_json(metrics)},
-        "n_static": D,
-        "input_dim": int(X.shape[1]),
-        "lip_calibration": lip_calibration(statics, motion),
-    }
+    synth.meta = model_meta(
+        "joint", cfg, features=json.loads(fc.to_json()), lip_names=motion, frame_rate=frame_rate,
+        corpus=splits.record(), screening=splits.screening,
+        training={"seconds": round(seconds, 2), "frames": int(J.shape[0]), "fit_ids": [it["id"] for it in fit],
+                  "em_iterations": em.iterations, "em_converged": em.converged, "em_log_likelihood": em.history,
+                  "baum_welch_log_likelihood": bw, "mge_error": mge},
+        metrics={"test": to_json(metrics)}, lip_calibration=lip_calibration(statics, motion),
+        n_static=D, input_dim=int(X.shape[1]))
     with atomic_dir(out_dir) as tmp:
-        save_model_files(tmp, model, meta)
+        synth.save(tmp)
     log(f"model written to {out_dir}")
     return out_dir

@@ -1,13 +1,15 @@
 """``[neural]``: the neural lip model and its training (read by :func:`torchlip.config.load_config`).
 
-Every key has a default; ``configs/neural.toml`` documents each one. The config loader checks the types
-against the defaults and rejects unknown keys; :meth:`NeuralConfig.validate` checks the values.
+Every key has a default; the ``neural`` recipe (``torchlip/recipes/neural.toml``) documents each one. The config
+loader (:meth:`torchlip.config.Section.from_dict`) checks the types against the defaults and rejects unknown keys;
+:meth:`NeuralConfig.validate` checks the values.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
+
+from torchlip.config import Section
 
 __all__ = ["NeuralConfig", "ENCODERS", "HEADS", "LOSSES"]
 
@@ -17,7 +19,7 @@ LOSSES = ("mge", "trajectory")
 
 
 @dataclass
-class NeuralConfig:
+class NeuralConfig(Section):
     # network
     encoder: str = "bilstm"  # bilstm | bigru | conformer
     hidden: int = 64  # recurrent units per direction; the conformer's model width
@@ -46,7 +48,7 @@ class NeuralConfig:
     patience: int = 10  # epochs without a validation improvement before stopping (0: never stop early)
     seed: int = 0
     threads: int = 1  # torch intra-op threads while training and synthesising (0: leave as set)
-    progress: bool = True  # tqdm progress bar per epoch
+    progress: bool = True  # a progress bar per epoch (on a terminal; plain lines in a log)
 
     def validate(self) -> None:
         def need(cond: bool, key: str, msg: str) -> None:
@@ -81,30 +83,3 @@ class NeuralConfig:
         need(0.0 <= self.validation_fraction < 1.0, "validation_fraction", "must be in [0, 1)")
         need(self.patience >= 0, "patience", "must be >= 0 (0: no early stopping)")
         need(self.threads >= 0, "threads", "must be >= 0")
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict, source: str = "neural config") -> "NeuralConfig":
-        """Rebuild from :meth:`to_dict` output (e.g. a model's ``model.json``), checked like the loader does."""
-        if not isinstance(d, dict):
-            raise ValueError(f"{source}: expected a table, got {type(d).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
-        bad = sorted(set(d) - names)
-        if bad:
-            raise ValueError(f"{source}: unknown key(s) {bad}")
-        defaults = cls()
-        for k, v in d.items():
-            dv = getattr(defaults, k)
-            ok = isinstance(v, bool) if isinstance(dv, bool) else (
-                isinstance(v, (int, float)) and not isinstance(v, bool) if isinstance(dv, float) else
-                isinstance(v, int) and not isinstance(v, bool) if isinstance(dv, int) else isinstance(v, type(dv)))
-            if not ok:
-                raise ValueError(f"{source}: {k} = {v!r}: expected a {type(dv).__name__}")
-        cfg = cls(**{k: (float(v) if isinstance(getattr(defaults, k), float) else v) for k, v in d.items()})
-        try:
-            cfg.validate()
-        except ValueError as e:
-            raise ValueError(f"{source}: {e}") from None
-        return cfg

@@ -29,7 +29,7 @@ Losses (normalised units, averaged over the frames that exist and have valid lip
   the trajectory-HMM likelihood of the reference statics ``y`` in units of ``s`` (``N`` valid frames).
 
 The package has one idea per module: :mod:`torchlip.nn.functional` (the pure tensor functions above),
-:mod:`torchlip.nn.encoders`, this module (the model), :mod:`torchlip.nn.persistence` (the model directory,
+:mod:`torchlip.nn.encoders`, this module (the model), :mod:`torchlip.modeldir` (the model directory,
 ``model.json`` + ``model.safetensors``, written by :func:`torchlip.nn.train.train_neural`) and
 :mod:`torchlip.nn.synthesizer` (:class:`~torchlip.nn.synthesizer.NeuralLipSynthesizer`, the
 :class:`~torchlip.synthesis.LipSynthesizer` of model directories of kind ``"neural"``).
@@ -37,7 +37,6 @@ The package has one idea per module: :mod:`torchlip.nn.functional` (the pure ten
 
 from __future__ import annotations
 
-import contextlib
 from typing import List, NamedTuple, Optional, Sequence
 
 import torch
@@ -51,7 +50,7 @@ from torchlip.nn.functional import (MLPG_ENGINE, correlation_loss, head_statisti
 from torchlip.windows import DELTA_WINDOWS, as_windows
 
 __all__ = [
-    "N_SPEECH", "N_LF0", "INPUT_DIM", "NeuralOutput", "NeuralLipModel", "MLPG_ENGINE", "torch_threads",
+    "N_SPEECH", "N_LF0", "INPUT_DIM", "NeuralOutput", "NeuralLipModel", "MLPG_ENGINE",
 ]
 
 N_SPEECH = 39  # speech columns of the default front end (FeatureConfig.speech_dim)
@@ -59,24 +58,6 @@ N_LF0 = 3  # log-F0 columns (FeatureConfig.lf0_dim)
 INPUT_DIM = N_SPEECH + 2 * N_LF0  # speech | lf0 | voicing flags, default front end
 
 
-
-
-@contextlib.contextmanager
-def torch_threads(n: int):
-    """Run the block with ``n`` torch intra-op threads (``n <= 0``: unchanged), restored afterwards.
-
-    The recurrent encoders here are small: one thread is as fast as two on an idle machine, and on a busy one
-    a second OpenMP thread that waits for a core slows every operation down several-fold.
-    """
-    old = torch.get_num_threads()
-    if n <= 0 or n == old:
-        yield
-        return
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
 
 
 class NeuralOutput(NamedTuple):

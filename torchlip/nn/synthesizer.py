@@ -9,11 +9,15 @@ import torch
 from torch import Tensor, nn
 
 from torchlip.functional.paramgen import mlpg_variance
-from torchlip.nn.model import MLPG_ENGINE, NeuralLipModel, torch_threads
-from torchlip.nn.persistence import load_model_files
-from torchlip.synthesis import FrameSynthesizer, Synthesis
+from torchlip.nn.model import MLPG_ENGINE, NeuralLipModel
+from torchlip.synthesis import FrameSynthesizer, Synthesis, load_module_files
 
 __all__ = ["NeuralLipSynthesizer"]
+
+
+def _build(ncfg, meta: dict, fc) -> NeuralLipModel:
+    """The empty network of a neural model folder (its weights are loaded into it)."""
+    return NeuralLipModel(len(meta["lip_names"]), ncfg, fc.windows, fc.speech_dim, fc.lf0_dim)
 
 
 class NeuralLipSynthesizer(FrameSynthesizer):
@@ -45,8 +49,8 @@ class NeuralLipSynthesizer(FrameSynthesizer):
               **kwargs) -> "NeuralLipSynthesizer":
         if kwargs:
             raise TypeError(f"NeuralLipSynthesizer.load: unexpected argument(s) {sorted(kwargs)}")
-        model, fc = load_model_files(model_dir, meta)
-        return cls(model, fc, meta["lip_names"], meta["frame_rate"], meta, global_variance, threads)
+        model, fc = load_module_files(model_dir, meta, "neural", _build)
+        return cls(model.eval(), fc, meta["lip_names"], meta["frame_rate"], meta, global_variance, threads)
 
     @torch.no_grad()
     def synth_features(self, speech: List[Tensor], lf0: List[Tensor], voiced: List[Tensor]) -> List[Synthesis]:

@@ -32,34 +32,19 @@ from typing import Callable, Iterator, List, Optional, Sequence
 import torch
 from torch import Tensor, nn
 
-from torchlip.nn.config import NeuralConfig
-from torchlip.features.lips import lip_calibration, motion_columns
-from torchlip.nn.model import NeuralLipModel, torch_threads
-from torchlip.nn.persistence import save_model_files
+from torchlip.corpus.frames import frame_items
+from torchlip.features.lips import lip_calibration
+from torchlip.nn.model import NeuralLipModel
 from torchlip.nn.synthesizer import NeuralLipSynthesizer
+from torchlip.runtime import torch_threads
 
-__all__ = ["train_neural", "LengthBucketSampler", "collate", "time_warp", "select_lip_columns", "fit_normalisation",
-           "checkpoint_path", "evaluate_split"]
+__all__ = ["train_neural", "LengthBucketSampler", "collate", "time_warp", "fit_normalisation", "checkpoint_path"]
 # Keys of [neural] that may differ when a run is resumed (they do not change what one epoch computes).
 _RESUMABLE = ("epochs", "patience", "progress", "threads")
 
 
 # ---------------------------------------------------------------------------------------------------------
 # Data
-
-
-select_lip_columns = motion_columns  # (the name this module exported first)
-
-
-def _items(feats, motion) -> list:
-    out = []
-    for f in feats:
-        cols = select_lip_columns(f.lip_names, motion)
-        y = f.lips[:, cols].float()
-        valid = f.lips_valid.bool() & torch.isfinite(y).all(-1)
-        out.append({"id": f.id, "speech": f.speech.float(), "lf0": f.lf0.float(), "voiced": f.lf0_voiced.bool(),
-                    "y": torch.where(valid[:, None], y, torch.zeros_like(y)), "valid": valid})
-    return out
 
 
 def time_warp(item: dict, factor: float) -> dict:
@@ -179,38 +164,6 @@ def _validation_loss(model: NeuralLipModel, items: List[dict], batch_size: int) 
     return tot / max(n, 1.0)
 
 
-@torch.no_grad()
-def evaluate_split(synth: NeuralLipSynthesizer, items: List[dict], batch_size: int = 8) -> Optional[dict]:
-    """The evaluation summary (:func:`torchlip.evaluation.evaluate_pairs`: closure scores, RMSE, pooled and
-    per-utterance r, dynamic range) of the model on ``items`` — the same scores as ``evaluate.py``, computed
-    from the cached features instead of the audio. ``None`` when no item has two valid lip frames."""
-    from torchlip.evaluation import align_pair, evaluate_pairs
-
-    D = len(synth.lip_names)
-    pairs = []
-    for s in range(0, len(items), batch_size):
-        chunk = items[s: s + batch_size]
-        outs = synth.synth_features([it["speech"] for it in chunk], [it["lf0"] for it in chunk],
-                                    [it["voiced"] for it in chunk])
-        for it, o in zip(chunk, outs):
-            if int(it["valid"].sum()) >= 2:
-                pairs.append(align_pair(it["id"], it["y"][:, :D], synth.lip_names, o.trajectory, synth.lip_names,
-                                        synth.frame_rate, it["valid"]))
-    return evaluate_pairs(pairs)["summary"] if pairs else None
-
-
-def split_summary(metrics: Optional[dict], motion, what: str = "") -> str:
-    """One line of :func:`evaluate_split`'s figures for a training log: the opening's (else the first lip
-    feature's) RMSE and r, the closure score; ``what`` names the model after the utterance count."""
-    if not metrics:
-        return "held-out test split: no utterance with lip motion to score"
-    key = "opening" if "opening" in motion else motion[0]
-    return (f"held-out test split ({metrics['n_utterances']} utterances){what}: {key} RMSE {metrics['rmse'][key]:.3f}, "
-            f"r {metrics['correlation'][key]:.3f} (mean per utterance "
-            f"{metrics['per_utterance_mean']['correlation'][key]:.3f}); closure score {metrics['closure_score']:.1f} "
-            f"(F1 {100 * metrics['closure_f1']:.1f})")
-
-
 # ---------------------------------------------------------------------------------------------------------
 # Checkpoints
 
@@ -291,26 +244,26 @@ def _load_checkpoint(path: Path, model, opt, fingerprint: dict):
 # Training
 
 
-def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None] = print) -> Path:
+def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None] = print, progress: bool = True,
+                 splits=None) -> Path:
     """Train the neural lip model of ``cfg`` (a :class:`torchlip.config.Config`) into the model directory
-    ``out_dir`` (see the module docstring); returns ``out_dir``."""
-    from tqdm import tqdm
-
-    from torchlip import __version__
+    ``out_dir`` (see the module docstring); returns ``out_dir``. ``splits``: the corpus already screened
+    (:func:`torchlip.corpus.screened_splits`); ``progress``: epoch bars (with ``[neural] progress``)."""
     from torchlip.corpus.screen import screened_splits
+    from torchlip.evaluation.heldout import evaluate_split
     from torchlip.evaluation.report import to_json
     from torchlip.io import atomic_dir
-    from torchlip.synthesis import MODEL_FORMAT, MODEL_VERSION
+    from torchlip.modeldir import model_meta
+    from torchlip.progress import progress as progress_bar
 
     out_dir = Path(out_dir)
-    if cfg.model.kind != "neural":
-        raise ValueError(f"{cfg.source}: [model] kind = {cfg.model.kind!r}; train_neural needs kind = \"neural\"")
-    ncfg = cfg.neural if cfg.neural is not None else NeuralConfig()
+    ncfg = cfg.kind_section("neural")
     ncfg.validate()
     motion = list(cfg.features.motion)
-    corpus, train_c, test_c, fc, train_f, test_f, screening = screened_splits(cfg, log)
-    items = _items(train_f, motion)
-    test_items = _items(test_f, motion)
+    splits = splits if splits is not None else screened_splits(cfg, log)
+    fc = splits.feature_config
+    items = frame_items(splits.train, motion)
+    test_items = frame_items(splits.test, motion)
 
     n_val = 0
     if ncfg.validation_fraction > 0 and len(items) >= 2:
@@ -367,8 +320,8 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
             sampler.set_epoch(epoch)
             warp_gen.manual_seed(ncfg.seed * 1_000_003 + epoch)
             tot = n = 0.0
-            bar = tqdm(loader, desc=f"epoch {epoch}/{ncfg.epochs}", leave=False, disable=not ncfg.progress,
-                       unit="batch")
+            bar = progress_bar(loader, desc=f"epoch {epoch}/{ncfg.epochs}", enabled=progress and ncfg.progress,
+                               unit="batch", leave=False)
             for b in bar:
                 opt.zero_grad(set_to_none=True)
                 loss = model.loss(b["speech"], b["lf0"], b["voiced"], b["lengths"], b["y"][..., :D], b["valid"])
@@ -422,30 +375,18 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
     else:
         log("held-out test split: no utterance with lip motion to score")
 
-    meta = {
-        "format": MODEL_FORMAT,
-        "version": MODEL_VERSION,
-        "kind": "neural",
-        "torchlip_version": __version__,
-        "config": cfg.to_dict(),
-        "features": json.loads(fc.to_json()),
-        "lip_names": list(lip_names),
-        "frame_rate": frame_rate,
-        "corpus": {"root": str(cfg.corpus.root), "layout": cfg.corpus.layout or corpus.layout,
-                   "test_glob": list(cfg.corpus.test_glob), "train_ids": [f.id for f in train_f],
-                   "test_ids": [u.id for u in test_c]},
-        "screening": screening,
-        "training": {"epochs": state["epoch"], "best_epoch": state["best_epoch"], "best_valid": state["best_val"],
-                     "early_stopped": state["stopped"], "fit_ids": fingerprint["train_ids"],
-                     "valid_ids": fingerprint["valid_ids"], "history": state["history"],
-                     "seconds": round(sum(h["seconds"] for h in state["history"]), 2)},
-        "metrics": {"test": to_json(metrics)},
-        "n_static": D,
-        "lip_calibration": lip_calibration([it["y"][it["valid"], :D] for it in fit_items], motion),
-        "input_dim": fc.speech_dim + 2 * fc.lf0_dim,
-    }
+    synth.meta = model_meta(
+        "neural", cfg, features=json.loads(fc.to_json()), lip_names=lip_names, frame_rate=frame_rate,
+        corpus=splits.record(), screening=splits.screening,
+        training={"epochs": state["epoch"], "best_epoch": state["best_epoch"], "best_valid": state["best_val"],
+                  "early_stopped": state["stopped"], "fit_ids": fingerprint["train_ids"],
+                  "valid_ids": fingerprint["valid_ids"], "history": state["history"],
+                  "seconds": round(sum(h["seconds"] for h in state["history"]), 2)},
+        metrics={"test": to_json(metrics)},
+        lip_calibration=lip_calibration([it["y"][it["valid"], :D] for it in fit_items], motion),
+        n_static=D, input_dim=fc.speech_dim + 2 * fc.lf0_dim)
     with atomic_dir(out_dir) as tmp:
-        save_model_files(tmp, model, meta)
+        synth.save(tmp)
     shutil.rmtree(ckpt.parent, ignore_errors=True)
     log(f"model written to {out_dir}")
     return out_dir

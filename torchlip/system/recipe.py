@@ -38,7 +38,6 @@ from __future__ import annotations
 import json
 import math
 import shutil
-import sys
 import time
 from pathlib import Path
 from typing import Callable, Dict, List, Optional
@@ -54,6 +53,7 @@ from torchlip.hmm.training import (Reduce, Reestimation, all_reduce, clone_stati
                                    split_mixtures, update_pool)
 from torchlip.io import atomic_dir, checkpoint_dir
 from torchlip.lm import BigramLM
+from torchlip.modeldir import model_meta
 from torchlip.features.lips import lip_calibration, motion_columns
 from torchlip.functional.paramgen import gv_statistics
 from torchlip.system.data import (MSD_STREAMS, STREAMS, Item, contexts, corpus_phone_set, make_batches, make_streams,
@@ -61,7 +61,7 @@ from torchlip.system.data import (MSD_STREAMS, STREAMS, Item, contexts, corpus_p
 from torchlip.system.hmm_system import HMMSystem, make_pool
 from torchlip.system.refine import lip_alignment, refine
 
-__all__ = ["Trainer", "TrainingError", "checkpoint_dir"]
+__all__ = ["Trainer", "TrainingError", "checkpoint_dir", "train_hmm"]
 
 
 class TrainingError(ValueError):
@@ -136,9 +136,9 @@ class Trainer:
     def _bar(self, it, desc: str, total=None):
         if not self.progress or self.rank != 0:
             return it
-        from tqdm import tqdm
+        from torchlip.progress import progress
 
-        return tqdm(it, desc=desc, total=total, leave=False, file=sys.stderr, dynamic_ncols=True)
+        return progress(it, desc=desc, total=total, leave=False)
 
     # -- data -------------------------------------------------------------------------------------------------
 
@@ -283,19 +283,12 @@ class Trainer:
         streams = {s: make_pool(s, hs.num_states, 1, dims[s]) for s in STREAMS}
         model = MultiStreamHMM(hs, streams, stream_weights={"lips": cfg.training.lip_stream_weight})
         fc = self.feature_config
-        meta = {
-            "config": cfg.to_dict(),
-            "features": json.loads(fc.to_json()),
-            "lip_names": self.motion,
-            "frame_rate": 1.0 / fc.frame_shift,
-            "silence": cfg.units.silence,
-            "gv": self.gv,
-            "lip_calibration": self.calibration,
-            "phone_set": self.phone_set,
-            "corpus": {"root": str(cfg.corpus.root), "layout": cfg.corpus.layout, "test_glob": list(cfg.corpus.test_glob),
-                       "train_ids": [it.id for it in self.items], "test_ids": self.test_set.ids},
-            "screening": {"train": self.screening.to_dict()},
-        }
+        meta = model_meta(
+            "hmm", cfg, features=json.loads(fc.to_json()), lip_names=self.motion, frame_rate=1.0 / fc.frame_shift,
+            corpus={"root": str(cfg.corpus.root), "layout": cfg.corpus.layout, "test_glob": list(cfg.corpus.test_glob),
+                    "train_ids": [it.id for it in self.items], "test_ids": self.test_set.ids},
+            screening={"train": self.screening.to_dict()}, lip_calibration=self.calibration,
+            silence=cfg.units.silence, gv=self.gv, phone_set=self.phone_set)
         return HMMSystem(model, self.units, meta)
 
     # -- EM ---------------------------------------------------------------------------------------------------
@@ -631,3 +624,11 @@ def _stats_dict(st) -> Dict[str, Tensor]:
     if st.space is not None:
         d["space"] = st.space
     return d
+
+
+def train_hmm(cfg: Config, out_dir, *, resume: bool = False, log: Callable[[str], None] = print,
+              progress: bool = True, splits=None) -> Path:
+    """The ``hmm`` kind's trainer (:mod:`torchlip.kinds`): :class:`Trainer` ``(cfg, out_dir).run()``. ``splits`` is
+    not used: the recipe screens its utterances itself, labels included (:meth:`Trainer.prepare`), and splits
+    the training utterances over the ``torchrun`` processes."""
+    return Trainer(cfg, out_dir, resume=resume, log=log, progress=progress).run()

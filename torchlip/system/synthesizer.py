@@ -119,6 +119,10 @@ class HMMLipSynthesizer(LipSynthesizer):
             raise TypeError(f"HMMLipSynthesizer.load: unexpected argument(s) {sorted(kwargs)}")
         return cls(HMMSystem.load(model_dir, meta), recognizer=recognizer)
 
+    def save(self, model_dir) -> Path:
+        """Write the system's model folder (:meth:`HMMSystem.save <torchlip.system.hmm_system.HMMSystem.save>`)."""
+        return self.system.save(model_dir)
+
     def resolve_recognizer(self, recognizer) -> Recognizer:
         """The recogniser for ``recognizer``: an engine name (``"hmm"``: the model's own; ``"pocketsphinx"``;
         ``"auto"``: per utterance, the model's own where the speech fits its training voice
