@@ -81,7 +81,8 @@ def train(name: str, split: str, config: str = "stem-e2va-units.toml", sets=()) 
     tfile = MODELS / f"{split}-{name}.time.json"
     if (out / "model.json").exists():
         return out
-    cmd = [PY, str(ROOT / "train.py"), "--config", str(ROOT / "configs" / config), "--out", str(out),
+    path = ROOT / "experiments" / "configs" / config if config == "stem-e2va-study.toml" else ROOT / "configs" / config
+    cmd = [PY, str(ROOT / "train.py"), "--config", str(path), "--out", str(out),
            "--quiet", "--no-eval", "--resume"]
     if split == "val":
         cmd += ["--data", str(prepare()), "--set", 'corpus.test_glob=["*1[2-3]"]']
@@ -399,7 +400,7 @@ def build(name: str, split: str) -> Path:
         base, _, seed = name.partition("-seed")
         sets = ('model.kind="joint"', _GMM) + JOINT[base]  # one joint model (configs/stem-e2va.toml is an ensemble of them)
         return train(name, split, "stem-e2va.toml", sets + ((f"joint.seed={int(seed)}",) if seed else ()))
-    if name == "study-config":  # configs/stem-e2va-study.toml as written (must equal hmm-k12-mge-ip10)
+    if name == "study-config":  # experiments/configs/stem-e2va-study.toml as written (must equal hmm-k12-mge-ip10)
         return train(name, split, "stem-e2va-study.toml")
     if "-seed" in name:  # an HMM variant with another training.seed (the motion units' k-means)
         base, _, seed = name.partition("-seed")

@@ -97,11 +97,11 @@ def table1() -> None:
 
 
 def ablations() -> None:
-    base = train("evis", "evis.toml")
+    base = train("evis", "default.toml")
     rows = [_row("eVis, GV on (default)", evaluate(base)),
             _row("eVis, GV off", evaluate(variant(base, "evis-nogv", global_variance=False)))]
     for m in (1, 2, 4):
-        model = train(f"evis-mix{m}", "evis.toml", f"model.mixtures.speech={m}", f"model.mixtures.lips={m}",
+        model = train(f"evis-mix{m}", "default.toml", f"model.mixtures.speech={m}", f"model.mixtures.lips={m}",
                       f"model.recognition_mixtures.speech={max(m, 1)}")
         rows.append(_row(f"eVis, {m} mixture(s) (speech, lips, recognition)", evaluate(model)))
     write("ablations", "Ablations: global variance and mixtures (eVis, demo corpus)", rows)
@@ -109,7 +109,7 @@ def ablations() -> None:
 
 def refine() -> None:
     rows = []
-    for label, name, cfg, extra in (("demo eVis", "evis", "evis.toml", ()),
+    for label, name, cfg, extra in (("demo eVis", "evis", "default.toml", ()),
                                     ("STEM K = 6", "stem-k6", "stem-e2va-units.toml", ("units.motion_units=6",))):
         if cfg.startswith("stem") and not STEM.is_dir():
             continue
@@ -121,7 +121,7 @@ def refine() -> None:
 
 
 def baselines() -> None:
-    rows = [_row("demo: HMM system (eVis, ML)", evaluate(train("evis", "evis.toml"))),
+    rows = [_row("demo: HMM system (eVis, ML)", evaluate(train("evis", "default.toml"))),
             _row("demo: neural + MLPG head", evaluate(train("neural", "neural.toml"))),
             _row("demo: BiLSTM regression (no MLPG)", evaluate(train("bilstm", "bilstm.toml")))]
     if STEM.is_dir():
