@@ -36,7 +36,7 @@ TOLERANCE = 0.02  # s
 
 def boundaries(segs) -> list:
     """Inner boundaries (s) of a segment list after merging equal neighbours."""
-    from torchlip.system.data import merge_segments
+    from torchlip.corpus.labels import merge_segments
 
     m = merge_segments(sorted(segs, key=lambda s: s.start))
     return [s.end for s in m[:-1]]

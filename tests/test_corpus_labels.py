@@ -4,12 +4,14 @@ from torchlip.corpus import (
     LabelError,
     Segment,
     frame_labels,
+    merge_segments,
     read_lab,
     read_textgrid,
     segments_from_frames,
     write_htk_lab,
     write_textgrid,
 )
+from torchlip.corpus.labels import unit_frames
 
 SEGS = [Segment(0.0, 0.25, "sil"), Segment(0.25, 0.3125, "p"), Segment(0.3125, 0.5, "aa"), Segment(0.5, 0.71, "sil")]
 
@@ -68,3 +70,20 @@ def test_frame_labels_and_back():
     segs = segments_from_frames(f, 0.01)
     assert [s.label for s in segs] == ["sil", "p", "aa", "sil"]
     assert segs[1].start == pytest.approx(0.25) and segs[1].end == pytest.approx(0.32)
+
+
+def test_merge_segments_joins_equal_neighbours():
+    segs = [Segment(0, 0.1, "sil"), Segment(0.1, 0.2, "p"), Segment(0.2, 0.3, "p"), Segment(0.3, 0.4, "sil"),
+            Segment(0.4, 0.5, "p")]
+    merged = merge_segments(segs)
+    assert merged == [Segment(0.0, 0.1, "sil"), Segment(0.1, 0.3, "p"), Segment(0.3, 0.4, "sil"),
+                      Segment(0.4, 0.5, "p")]
+    assert all(type(s.start) is float and type(s.end) is float and type(s.label) is str for s in merged)
+    assert merge_segments([]) == []
+    assert merge_segments(SEGS) == SEGS
+
+
+def test_unit_frames_round_inner_boundaries_and_cover_the_grid():
+    assert unit_frames(SEGS, 71, 0.01) == [(0, 25), (25, 31), (31, 50), (50, 71)]
+    assert unit_frames(SEGS, 40, 0.01) == [(0, 25), (25, 31), (31, 40), (40, 40)]
+    assert unit_frames([], 10, 0.01) == []

@@ -25,6 +25,8 @@ __all__ = [
     "write_textgrid",
     "frame_labels",
     "segments_from_frames",
+    "merge_segments",
+    "unit_frames",
     "HTK_UNITS_PER_SECOND",
 ]
 
@@ -172,3 +174,29 @@ def segments_from_frames(labels: Sequence, frame_shift: float = 0.01) -> list[Se
             out.append(Segment(start * frame_shift, t * frame_shift, str(labels[start])))
             start = t
     return out
+
+
+def merge_segments(segments: Sequence[Segment]) -> list[Segment]:
+    """Consecutive segments with one label joined into one (start of the first, end of the last); times as
+    ``float``, labels as ``str``."""
+    out: list[Segment] = []
+    for s in segments:
+        label = str(s.label)
+        if out and out[-1].label == label:
+            out[-1] = Segment(out[-1].start, float(s.end), label)
+        else:
+            out.append(Segment(float(s.start), float(s.end), label))
+    return out
+
+
+def unit_frames(segments: Sequence[Segment], n_frames: int, frame_shift: float) -> list[tuple]:
+    """Frame spans ``[a, b)`` of consecutive segments on the feature grid (frame t at ``t * shift``).
+
+    Boundaries are rounded to the nearest frame; the first span starts at 0 and the last ends at ``n_frames``.
+    """
+    spans = []
+    for i, s in enumerate(segments):
+        a = 0 if i == 0 else int(round(s.start / frame_shift))
+        b = n_frames if i == len(segments) - 1 else int(round(s.end / frame_shift))
+        spans.append((min(a, n_frames), min(max(b, a), n_frames)))
+    return spans

@@ -18,11 +18,11 @@ import sys
 from pathlib import Path
 from typing import Iterator, Optional
 
-from torchlip.corpus.labels import Segment
+from torchlip.corpus.labels import Segment, merge_segments
 from torchlip.evaluation.report import EvaluationError, UtterancePair, align_pair
 
 __all__ = ["model_info", "load_synthesizer", "feature_config", "screen_policy", "config_of", "test_corpus", "split_seen", "phone_set_of", "reference_units",
-           "recognised_units", "merge_units", "synthesise_pairs"]
+           "recognised_units", "synthesise_pairs"]
 
 
 def _meta(model_dir) -> dict:
@@ -133,17 +133,6 @@ def phone_set_of(meta: dict, corpus) -> str:
     return "arpabet"
 
 
-def merge_units(segments) -> list:
-    """Consecutive segments with one label merged into one (start of the first, end of the last)."""
-    out = []
-    for s in segments:
-        if out and out[-1].label == s.label:
-            out[-1] = Segment(out[-1].start, s.end, s.label)
-        else:
-            out.append(Segment(float(s.start), float(s.end), str(s.label)))
-    return out
-
-
 def reference_units(labels, inventory: str, phone_set: str, silence: str = "sil") -> list:
     """Phone segments → merged unit segments (see the module docstring)."""
     from torchlip.units import get_phone_set, to_units
@@ -156,13 +145,13 @@ def reference_units(labels, inventory: str, phone_set: str, silence: str = "sil"
         else:
             unit = to_units([seg.label], inventory, phone_set)[0]
         out.append(Segment(seg.start, seg.end, unit))
-    return merge_units(out)
+    return merge_segments(out)
 
 
 def recognised_units(segments) -> list:
     from torchlip.units import parse_triphone
 
-    return merge_units([Segment(s.start, s.end, parse_triphone(s.label)[1]) for s in segments])
+    return merge_segments([Segment(s.start, s.end, parse_triphone(s.label)[1]) for s in segments])
 
 
 def screen_policy(meta: dict):

@@ -53,7 +53,7 @@ class HMMRecognizer:
 
     def __init__(self, system, recognition, feature_config, frame_rate: float, max_chunk_seconds: float = 30.0):
         from torchlip.lm import bigram_matrix
-        from torchlip.system.data import MSD_STREAMS
+        from torchlip.features.streams import MSD_STREAMS
 
         self.system = system
         self.recognition = recognition
@@ -97,7 +97,7 @@ class HMMRecognizer:
         if speech.features is not None:
             return speech.features
         from torchlip.corpus.cache import waveform_features
-        from torchlip.system.data import make_streams
+        from torchlip.features.streams import make_streams
 
         sp = waveform_features(speech.waveform, speech.sample_rate, self.feature_config)
         speech.features = make_streams(sp.speech, sp.lf0, sp.lf0_voiced)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import List, Sequence
 
-from torchlip.corpus.labels import Segment
+from torchlip.corpus.labels import Segment, merge_segments, unit_frames
 from torchlip.recognition.base import RecognizerError
 
 __all__ = ["phones_to_units", "unit_spans"]
@@ -22,7 +22,6 @@ def phones_to_units(segments: Sequence[Segment], phone_set: str, *, model_phone_
                     silence: str, units: Sequence[str]) -> List[Segment]:
     """Timed phones of ``phone_set`` → timed units of a model (inventory ``inventory`` over ``model_phone_set``,
     unit names ``units``, silence unit ``silence``); gaps between phones become silence, equal neighbours merge."""
-    from torchlip.system.data import merge_segments
     from torchlip.units import UnknownPhoneError, get_inventory, get_phone_set
     from torchlip.units.crossmap import map_phone
 
@@ -52,8 +51,6 @@ def phones_to_units(segments: Sequence[Segment], phone_set: str, *, model_phone_
 def unit_spans(segments: Sequence[Segment], n_frames: int, frame_rate: float, index) -> List[tuple]:
     """``[(unit id, start frame, end frame), ...]`` covering ``0..n_frames`` exactly: boundaries rounded to the
     nearest frame, units that round to no frame dropped, equal neighbours merged; ``index(name) -> id``."""
-    from torchlip.system.data import unit_frames
-
     if not segments:
         return []
     spans = unit_frames(list(segments), n_frames, 1.0 / frame_rate)

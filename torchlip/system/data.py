@@ -1,13 +1,7 @@
 """Training data of the HMM system: streams per utterance, unit labels, contexts and batches.
 
-Streams (the seed's five, with F0 as three MSD streams as HTS models it)::
-
-    speech  (T, 39)    12 mel-cepstra + energy, Δ, Δ² (3 (n_ceps + 1))      Gaussian mixtures
-    lf0     (T, 1)     log F0            NaN where unvoiced                  MSD
-    dlf0    (T, 1)     Δ log F0          NaN where its window is unvoiced    MSD
-    ddlf0   (T, 1)     Δ² log F0                                             MSD
-    lips    (T, 3 D)   [static D | Δ D | Δ² D] of the configured motion features; all-NaN rows where the
-                       sensors dropped out (marginalised by the Gaussian pool)
+The streams (the seed's five, F0 as three MSD streams) are those of :mod:`torchlip.features.streams`,
+re-exported here with :func:`~torchlip.corpus.labels.unit_frames`, for the recipe.
 
 Units come from the utterance's phone labels through the configured inventory (silence phones become the
 silence unit, consecutive identical units merge into one segment), or from data-driven motion units fitted
@@ -17,31 +11,21 @@ on the training lip trajectories. Contexts are triphones ``(L, C, R)`` with the 
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Sequence
 
 import torch
 from torch import Tensor
 
-from torchlip.corpus.labels import Segment
-from torchlip.features.lips import motion_columns  # noqa: F401  (re-exported: the recipe's column selection)
+from torchlip.corpus.labels import Segment, merge_segments, unit_frames
+from torchlip.features.lips import motion_columns
+from torchlip.features.streams import MSD_STREAMS, SPEECH_STREAMS, STREAMS, make_streams, stream_dims
 from torchlip.units import get_inventory, get_phone_set
 
-__all__ = ["STREAMS", "SPEECH_STREAMS", "Item", "stream_dims", "make_streams", "motion_columns", "corpus_phone_set",
-           "phone_units", "merge_segments", "contexts", "context_label", "make_batches", "unit_frames"]
-
-STREAMS = ("speech", "lf0", "dlf0", "ddlf0", "lips")
-SPEECH_STREAMS = ("speech", "lf0", "dlf0", "ddlf0")
-MSD_STREAMS = ("lf0", "dlf0", "ddlf0")
-
-
-def stream_dims(n_motion: int, speech_dim: int = 39, n_windows: int = 3) -> Dict[str, int]:
-    """Dimensions of the five streams: ``speech_dim`` = :attr:`FeatureConfig.speech_dim
-    <torchlip.features.FeatureConfig.speech_dim>` (39 for 12 cepstra + energy), one per MSD stream, and
-    ``n_windows * n_motion`` for the lip stream."""
-    return {"speech": int(speech_dim), "lf0": 1, "dlf0": 1, "ddlf0": 1, "lips": n_windows * n_motion}
+# the streams, unit_frames and motion_columns (the recipe's column selection) are re-exported for the recipe
+__all__ = ["STREAMS", "SPEECH_STREAMS", "MSD_STREAMS", "Item", "stream_dims", "make_streams", "motion_columns",
+           "corpus_phone_set", "phone_units", "contexts", "context_label", "make_batches", "unit_frames"]
 
 
 @dataclass
@@ -58,21 +42,6 @@ class Item:
         return int(self.features["speech"].shape[0])
 
 
-def make_streams(speech: Tensor, lf0: Tensor, lf0_voiced: Tensor, lips: Optional[Tensor] = None,
-                 lips_valid: Optional[Tensor] = None) -> Dict[str, Tensor]:
-    """HMM streams from front-end features (see the module docstring); ``lips`` already column-selected."""
-    nan = torch.tensor(float("nan"))
-    out = {"speech": speech.float()}
-    for k, name in enumerate(MSD_STREAMS):
-        out[name] = torch.where(lf0_voiced[:, k : k + 1], lf0[:, k : k + 1].float(), nan)
-    if lips is not None:
-        x = lips.float()
-        if lips_valid is not None:
-            x = torch.where(lips_valid[:, None], x, nan)
-        out["lips"] = x
-    return out
-
-
 def corpus_phone_set(root, configured: str = "") -> str:
     """The phone set of the labels: the config's, else the corpus's ``corpus.json`` ``phone_set``, else arpabet."""
     if configured:
@@ -82,17 +51,6 @@ def corpus_phone_set(root, configured: str = "") -> str:
         return str(meta.get("phone_set", "arpabet"))
     except (OSError, ValueError):
         return "arpabet"
-
-
-def merge_segments(segments: Sequence[Segment]) -> List[Segment]:
-    """Join consecutive segments with the same label."""
-    out: List[Segment] = []
-    for s in segments:
-        if out and out[-1].label == s.label:
-            out[-1] = Segment(out[-1].start, s.end, s.label)
-        else:
-            out.append(Segment(s.start, s.end, s.label))
-    return out
 
 
 def phone_units(segments: Sequence[Segment], inventory: str, phone_set: str, silence: str = "sil",
@@ -127,19 +85,6 @@ def unit_names(inventory: str, phone_set: str, silence: str = "sil", motion_unit
     if silence and silence not in names:
         names.append(silence)
     return names
-
-
-def unit_frames(segments: Sequence[Segment], n_frames: int, frame_shift: float) -> List[tuple]:
-    """Frame spans ``[a, b)`` of consecutive segments on the feature grid (frame t at ``t * shift``).
-
-    Boundaries are rounded to the nearest frame; the first span starts at 0 and the last ends at ``n_frames``.
-    """
-    spans = []
-    for i, s in enumerate(segments):
-        a = 0 if i == 0 else int(round(s.start / frame_shift))
-        b = n_frames if i == len(segments) - 1 else int(round(s.end / frame_shift))
-        spans.append((min(a, n_frames), min(max(b, a), n_frames)))
-    return spans
 
 
 def contexts(units: Sequence[str], boundary: str = "sil") -> List[tuple]:

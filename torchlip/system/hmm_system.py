@@ -19,9 +19,8 @@ Model directory (written by :meth:`HMMSystem.save`, atomically)::
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, Optional, Sequence
 
 import torch
 from torch import Tensor
@@ -30,7 +29,8 @@ from torchlip.hmm import GaussianMixturePool, HMMSet, MSDPool, MultiStreamHMM
 from torchlip.io import atomic_dir
 from torchlip.lm import BigramLM
 from torchlip.synthesis import MODEL_FORMAT, MODEL_VERSION, ModelFormatError, read_model_json
-from torchlip.system.data import MSD_STREAMS, STREAMS, context_label
+from torchlip.features.streams import MSD_STREAMS
+from torchlip.system.data import context_label
 
 __all__ = ["HMMSystem", "make_pool"]
 
