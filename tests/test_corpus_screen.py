@@ -221,3 +221,21 @@ def test_train_py_strict_names_every_defect_at_once(defective_stem):
     for uid in (d["corrupt"], d["truncated"], *d["clipped"], d["mismatch"]):
         assert uid in res.stderr, uid
     assert "--strict" in res.stderr and "5 of" in res.stderr
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_an_ensemble_reports_its_screening_once(defective_stem, workers):
+    """The ensemble screens the corpus once; its members (in this process or in worker processes) do not log
+    the same findings again."""
+    tmp, root, d = defective_stem
+    out = tmp / f"ensemble-{workers}"
+    small = ["ensemble.seeds=1", f"ensemble.workers={workers}", "joint.components=4", "joint.context=2", "joint.pca=8",
+             "joint.iterations=10", "joint.hmm_iterations=1", "neural.hidden=8", "neural.layers=1", "neural.epochs=1",
+             "neural.patience=0"]
+    res = _run(["train.py", "--config", "stem-e2va", "--data", str(root), "--out", str(out), "--quiet", "--no-eval",
+                "--set", 'corpus.test_glob=["*14"]', "--set", f"features.cache=\"{tmp / 'cache'}\"",
+                *[a for s in small for a in ("--set", s)]])
+    assert res.returncode == 0, res.stderr[-3000:] + res.stdout[-3000:]
+    lines = [l for l in res.stdout.splitlines() if "excluded" in l and "utterances:" in l]
+    assert [l.split(":")[0] for l in lines] == ["train", "test"], lines  # once per split, by the ensemble
+    assert "1.7 % of samples clipped" in lines[0] and res.stdout.count("samples clipped") == 2
