@@ -226,14 +226,3 @@ def test_the_maths_layer_imports_no_domain_package():
     for path in sorted((ROOT / "torchlip/functional").glob("*.py")) + [ROOT / "torchlip/windows.py"]:
         own = [m for m in _imports(path) if m.startswith("torchlip") and not m.startswith(allowed)]
         assert own == [], (path.name, own)
-    import warnings
-
-    import torchlip.functional as F
-
-    with warnings.catch_warnings(record=True) as w:  # the old re-exports still resolve, with a warning
-        warnings.simplefilter("always")
-        from torchlip.features.speech import mel_cepstrum
-        from torchlip.lm import bigram_matrix
-
-        assert F.mel_cepstrum is mel_cepstrum and F.bigram_matrix is bigram_matrix
-    assert sum(issubclass(x.category, DeprecationWarning) for x in w) == 2

@@ -69,24 +69,3 @@ from torchlip.windows import window_mask
 from torchlip.functional.decode import Decoded, unit_loop_viterbi
 
 __all__ += ["window_mask", "Decoded", "unit_loop_viterbi"]
-
-# Names this package re-exported from domain packages before the maths layer stopped importing them; they still
-# resolve, with a DeprecationWarning naming their home.
-_MOVED = {
-    "frame_energy": "torchlip.features.speech", "mel_cepstrum": "torchlip.features.speech",
-    "speech_features": "torchlip.features.speech", "f0_msd_streams": "torchlip.features.f0",
-    "track_pitch": "torchlip.features.f0", "yin_difference": "torchlip.features.f0",
-    "fill_gaps": "torchlip.features.lips", "lip_features": "torchlip.features.lips",
-    "lip_geometry": "torchlip.features.lips", "resample_motion": "torchlip.features.lips",
-    "mean_variance_normalise": "torchlip.features.normalise", "bigram_matrix": "torchlip.lm",
-}
-
-
-def __getattr__(name):
-    if name in _MOVED:
-        import importlib
-        import warnings
-
-        warnings.warn(f"torchlip.functional.{name} is {_MOVED[name]}.{name}", DeprecationWarning, stacklevel=2)
-        return getattr(importlib.import_module(_MOVED[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
