@@ -303,14 +303,14 @@ def threading_probe(mode, repeats):
     environment). Prints one line of best / median times."""
     import numba
 
-    from torchlip.functional import hmm as H
+    from torchlip.functional import _hmm_compiled as HC
 
     B, T, S = 64, 300, 5
     g = torch.Generator().manual_seed(0)
     em = torch.randn(B, T, S, generator=g, dtype=torch.float64) * 3 - 50
     A = torch.log(torch.tensor([[0.9, 0.1]] * (S - 1) + [[1.0, 0.0]], dtype=torch.float64))
     init = torch.log(torch.eye(S, dtype=torch.float64)[0])
-    H._PARALLEL_WORK = {k: (0 if mode == "parallel" else 1 << 62) for k in H._PARALLEL_WORK}
+    HC._PARALLEL_WORK = {k: (0 if mode == "parallel" else 1 << 62) for k in HC._PARALLEL_WORK}
     z = torch.randn(B, T, S, dtype=torch.float64)
     y = torch.randn(B * T, 79, dtype=torch.float64)
     w = torch.randn(79, 10, dtype=torch.float64)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from torchlip.functional import _hmm_compiled as HC
 from torchlip.functional import hmm as H
 from torchlip.functional.hmm import forward_backward, log_partition, viterbi
 
@@ -240,10 +241,10 @@ def test_threads_give_the_same_results(monkeypatch):
     kw = dict(log_final=final, banded=True)
     serial_fb = forward_backward(em, A, init, lengths, return_transitions=True, **kw)
     serial_v = viterbi(em, A, init, lengths, **kw)
-    monkeypatch.setattr(H, "_PARALLEL_WORK", {"forward_backward": 0, "viterbi": 0})
-    monkeypatch.setattr(H, "_VITERBI_LANES", 4)
+    monkeypatch.setattr(HC, "_PARALLEL_WORK", {"forward_backward": 0, "viterbi": 0})
+    monkeypatch.setattr(HC, "_VITERBI_LANES", 4)
     monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
-    assert H._kernel_threads("forward_backward", 13, 1) == 2
+    assert HC._kernel_threads("forward_backward", 13, 1) == 2
     par_fb = forward_backward(em, A, init, lengths, return_transitions=True, **kw)
     par_v = viterbi(em, A, init, lengths, **kw)
     for x, y in zip(par_fb, serial_fb):
@@ -329,7 +330,7 @@ def test_transition_posteriors_match_hmmlearn():
 def test_memory_bound_falls_back_to_the_tensor_recursion(monkeypatch):
     em, A, init, final, lengths = problem(3, 15, 5, 1, banded=False)
     compiled = forward_backward(em, A, init, lengths, log_final=final, return_transitions=True)
-    monkeypatch.setattr(H, "_KERNEL_MEMORY", 0)
+    monkeypatch.setattr(HC, "_KERNEL_MEMORY", 0)
     calls = []
     real = H._prepare
     monkeypatch.setattr(H, "_prepare", lambda *a: calls.append(1) or real(*a))
@@ -415,7 +416,7 @@ def test_viterbi_kernels_agree_on_wide_and_narrow_states(lanes, monkeypatch):
     em = torch.randn(B, T, S, generator=g, dtype=torch.float64)
     init = torch.log_softmax(torch.randn(S, generator=g, dtype=torch.float64), -1)
     lengths = torch.randint(1, T + 1, (B,), generator=g)
-    monkeypatch.setattr(H, "_VITERBI_LANES", lanes)
+    monkeypatch.setattr(HC, "_VITERBI_LANES", lanes)
     b = viterbi(em, A, init, lengths, engine="tensor")
     for _ in range(2):
         a = viterbi(em, A, init, lengths)

@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from torchlip.functional import hmm as H
+from torchlip.functional import _hmm_compiled as HC
 from torchlip.functional.hmm import viterbi
 
 NEG = float("-inf")
@@ -69,7 +69,7 @@ def integer_problem(kind, B, T, S, seed, dtype, shared):
 def test_lanes_match_enumeration_with_exact_ties(kind, dtype, shared, lanes, monkeypatch):
     """Scores and paths, ties included, equal to enumeration of every path; groups of 3 lanes put groups at
     offsets 3, 6, ... and a last partial group."""
-    monkeypatch.setattr(H, "_VITERBI_LANES", lanes)
+    monkeypatch.setattr(HC, "_VITERBI_LANES", lanes)
     banded = kind != "ergodic"
     B, T, S = 11, 5, 4
     em, A, init, final, lengths = integer_problem(kind, B, T, S, 7 + lanes, dtype, shared)

@@ -42,7 +42,7 @@ class Twin:
     """A batch kernel compiled twice: ``serial`` (the calling thread) and ``parallel`` (numba's pool, ``prange``).
 
     ``kernel(*args, threads=n)`` runs the serial twin for ``n <= 1`` and otherwise the parallel one on
-    ``min(n, NUMBA_NUM_THREADS)`` threads; the caller decides (see ``hmm._kernel_threads``).
+    ``min(n, NUMBA_NUM_THREADS)`` threads; the caller decides (see ``_hmm_compiled._kernel_threads``).
     """
 
     def __init__(self, fn):

@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 
 from torchlip.functional import _decode_kernel
-from torchlip.functional.hmm import _check_finite_or_neg_inf, check_lengths
+from torchlip.functional._hmm_inputs import _check_finite_or_neg_inf, check_lengths
 
 __all__ = ["Decoded", "unit_loop_viterbi"]
 
