@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from torchlip.functional import DELTA_WINDOWS, mlpg, mlpg_variance, trajectory_log_likelihood
-from torchlip.functional import _mlpg_kernel, paramgen
+from torchlip.functional import _mlpg_kernel, _mlpg_system
 from torchlip.functional.banded import SingularSystemError
+from torchlip.windows import as_windows
 
 from mlpg_oracle import dense_W, dense_per_sequence
 
@@ -54,7 +55,7 @@ def kernel_calls(monkeypatch):
 
 def band_kernel(monkeypatch):
     """Route every CPU solve through the band kernel (the streaming one is used below 8 dimensions)."""
-    monkeypatch.setattr(paramgen, "_STREAM_BELOW_D", 0)
+    monkeypatch.setattr(_mlpg_system, "_STREAM_BELOW_D", 0)
 
 
 def values_and_gradients(mean, prec, windows, weights, **kw):
@@ -136,12 +137,12 @@ def test_broadcast_upstream_gradient_equals_an_explicit_one():
 
 
 def test_wide_batches_and_wide_windows_take_the_band_kernel(kernel_calls):
-    mean, prec = random_problem(2, 30, 3, paramgen._STREAM_BELOW_D)
+    mean, prec = random_problem(2, 30, 3, _mlpg_system._STREAM_BELOW_D)
     mlpg(mean, prec)
     five = [(0, 0, [1.0]), (2, 2, [-0.2, -0.1, 0.0, 0.1, 0.2])]
     mlpg(*random_problem(2, 30, 2, 2), five)
     assert kernel_calls["forward"] == 0
-    mlpg(*random_problem(2, 30, 3, paramgen._STREAM_BELOW_D - 1))
+    mlpg(*random_problem(2, 30, 3, _mlpg_system._STREAM_BELOW_D - 1))
     assert kernel_calls["forward"] == 1
 
 
@@ -209,11 +210,11 @@ def general_path(mean, prec, windows, w):
     B, T, KD = mean.shape
     K = len(windows)
     D = KD // K
-    taps, cf, left, right = paramgen._three_taps(paramgen.as_windows(windows))
+    taps, cf, left, right = _mlpg_system._three_taps(as_windows(windows))
     mm, pp = mean.reshape(B, T, K, D), prec.reshape(B, T, K, D)
-    mf, ms = paramgen._flat(mm)
-    pf, ps = paramgen._flat(pp)
-    no_mask = paramgen._NO_MASK
+    mf, ms = _mlpg_system._flat(mm)
+    pf, ps = _mlpg_system._flat(pp)
+    no_mask = _mlpg_system._NO_MASK
     c = np.zeros((B, T, D))
     gm, gp = np.zeros((B, T, K, D)), np.zeros((B, T, K, D))
     for b in range(B):
@@ -266,14 +267,14 @@ def test_paired_and_single_systems_mixed_match_dense_and_gradcheck(name, monkeyp
 
 def test_kernel_reports_flags_and_worst_pivot():
     mean, prec = random_problem(2, 12, 3, 2, seed=4)
-    inp = paramgen._Inputs(mean, prec, DELTA_WINDOWS, None, None)
-    sys_ = paramgen._System(inp)
+    inp = _mlpg_system._Inputs(mean, prec, DELTA_WINDOWS, None, None)
+    sys_ = _mlpg_system._System(inp)
     assert sys_._fac.worst == float(sys_._fac.relative_pivot.min())
     prec[1, 4, 1] = float("nan")
     with pytest.raises(ValueError, match="precision: contains NaN"):
         mlpg(mean, prec)
-    inp = paramgen._Inputs(mean, prec, DELTA_WINDOWS, None, None)
-    sys_ = paramgen._System(inp, check_finite=False)  # no raise: flags ignored, the NaN system flagged by its pivot
+    inp = _mlpg_system._Inputs(mean, prec, DELTA_WINDOWS, None, None)
+    sys_ = _mlpg_system._System(inp, check_finite=False)  # no raise: flags ignored, the NaN system flagged by its pivot
     assert not (sys_._fac.worst > 0)
     with pytest.raises(SingularSystemError):
         sys_.factor()
@@ -284,7 +285,7 @@ def test_kernel_reports_flags_and_worst_pivot():
 def test_relative_pivot_records_a_nan_row_without_the_finite_check(D, t):
     """With ``check_finite=False`` (what ``mlpg_em`` runs) a NaN precision must still reach the relative pivot,
     also in the last frame, whose NaN diagonal no later row inherits."""
-    from torchlip.functional.paramgen import _Inputs, _System
+    from torchlip.functional._mlpg_system import _Inputs, _System
     from torchlip.windows import DELTA_WINDOWS
 
     m = torch.zeros(1, 20, 3 * D, dtype=torch.float64)

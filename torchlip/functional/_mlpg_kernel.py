@@ -8,7 +8,7 @@ forward, all in scalar registers, and a second pass substitutes back (finishing 
 the backward pass). There is no band array and no loop over lanes, so a batch with few dimensions (the lip
 stream's ``D = 2``) costs no more per system than a wide one, which the band kernels of
 :mod:`torchlip.functional._ldl_sweep` (``D`` systems side by side as lanes) cannot offer; those stay in
-charge of wide batches (``D >= 8``, ``paramgen._STREAM_BELOW_D``) and of windows that reach further. The ``N = B D`` systems run in
+charge of wide batches (``D >= 8``, ``_mlpg_system._STREAM_BELOW_D``) and of windows that reach further. The ``N = B D`` systems run in
 parallel threads when there are enough of them.
 
 Complete systems (every frame exists: no ``lengths``/``mask`` cut, the usual case) go two at a time, with the
