@@ -13,6 +13,7 @@ import torch
 
 from torchlip.corpus import FeatureCache, FeatureConfig, open_corpus
 from torchlip.corpus.labels import Segment
+from torchlip.evaluation import UtterancePair
 from torchlip.kinds import ModelKind, register_kind
 from torchlip.synthesis import LipSynthesizer, Synthesis
 
@@ -116,3 +117,20 @@ def train_py(args, cwd, timeout=600):
     """``python train.py *args`` in ``cwd`` (one OpenMP thread), its output captured as text."""
     return subprocess.run([sys.executable, str(REPO / "train.py"), *args], capture_output=True, text=True, cwd=cwd,
                           timeout=timeout, env=dict(os.environ, OMP_NUM_THREADS="1"))
+
+
+# --- hand-made utterance pairs with known closings -------------------------------------------------------------
+
+
+def square(closures, T=100, closed=5.0, open_=15.0, width=6):
+    x = torch.full((T,), open_, dtype=torch.float64)
+    for c in closures:
+        x[c : c + width] = closed
+    return x
+
+
+def pair(uid, ref_closures, syn_closures, T=100, seed=0, **kw):
+    g = torch.Generator().manual_seed(seed)
+    ref = torch.stack([square(ref_closures, T), 10 + torch.randn(T, generator=g, dtype=torch.float64)], 1)
+    syn = torch.stack([square(syn_closures, T), 10 + torch.randn(T, generator=g, dtype=torch.float64)], 1)
+    return UtterancePair(uid, ref, syn, ("opening", "protrusion"), 100.0, **kw)

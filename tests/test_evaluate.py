@@ -17,26 +17,12 @@ from torchlip.evaluation import EvaluationError, UtterancePair, align_pair, comp
 from torchlip.evaluation.cli import main
 from torchlip.metrics import closure_events, closure_thresholds
 
-from fixture_models import REPO, TEST_IDS, make_model  # the replaying model kind; the trained fixtures: conftest
+from fixture_models import REPO, TEST_IDS, make_model, pair, square  # the replaying model kind; the trained fixtures: conftest
 REPORT_KEYS = {"closure_score", "closure_precision", "closure_recall", "closure_f1", "rmse", "correlation",
                "dynamic_range_ratio", "n_utterances", "closure_by_tolerance", "recognition", "model"}
 
 
 # --- pure report computation -----------------------------------------------------------------------------
-
-
-def square(closures, T=100, closed=5.0, open_=15.0, width=6):
-    x = torch.full((T,), open_, dtype=torch.float64)
-    for c in closures:
-        x[c : c + width] = closed
-    return x
-
-
-def pair(uid, ref_closures, syn_closures, T=100, seed=0, **kw):
-    g = torch.Generator().manual_seed(seed)
-    ref = torch.stack([square(ref_closures, T), 10 + torch.randn(T, generator=g, dtype=torch.float64)], 1)
-    syn = torch.stack([square(syn_closures, T), 10 + torch.randn(T, generator=g, dtype=torch.float64)], 1)
-    return UtterancePair(uid, ref, syn, ("opening", "protrusion"), 100.0, **kw)
 
 
 def test_closure_counts_are_pooled_over_utterances():

@@ -207,7 +207,7 @@ def test_evaluate_report_on_a_full_disk_leaves_nothing(tmp_path, feature_cache, 
 
 
 def test_evaluate_compare_and_ab_results_outputs(tmp_path, blocked, disk_full, capsys):
-    from test_evaluate import pair
+    from fixture_models import pair
 
     p = [pair("a", [10, 40], [10, 40])]
     write_report(tmp_path / "rep", evaluate_pairs(p), p, {"name": "m", "kind": "hmm"})
