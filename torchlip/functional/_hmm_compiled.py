@@ -100,8 +100,12 @@ def _raise_bad(name: str, status: int) -> None:
 
 
 def _np64(x: Tensor, batched_dims: int):
-    """``x`` as a float64 C-contiguous array, with a leading batch dim of 1 if it has ``batched_dims - 1`` dims."""
-    a = x.detach().to(torch.float64).contiguous().numpy()
+    """``x`` as a float64 C-contiguous array, with a leading batch dim of 1 if it has ``batched_dims - 1`` dims: a
+    view of ``x`` when it is float64 and C-contiguous already (no copy, no cast), else a converted copy."""
+    x = x.detach()
+    if x.dtype != torch.float64 or not x.is_contiguous():
+        x = x.to(torch.float64).contiguous()
+    a = x.numpy()
     return a.reshape(1, *a.shape) if a.ndim < batched_dims else a
 
 
@@ -243,15 +247,6 @@ def _compiled_forward_backward(inp: _KernelInputs, want_gamma: bool, want_xi: bo
     return _run_kernel(inp, want_gamma, want_xi)
 
 
-def _as_np64(x: Tensor, batched_dims: int):
-    """:func:`_np64` without the copies and casts when ``x`` is float64 and C-contiguous already."""
-    x = x.detach()
-    if x.dtype != torch.float64 or not x.is_contiguous():
-        x = x.to(torch.float64).contiguous()
-    a = x.numpy()
-    return a.reshape(1, *a.shape) if a.ndim < batched_dims else a
-
-
 _MODEL_CACHE: dict = {}
 _MODEL_CACHE_SIZE = 32
 _MODEL_CACHE_ELEMENTS = 1 << 12  # larger models (all their arrays together) are converted and analysed every call
@@ -278,10 +273,10 @@ def _viterbi_model(initial: Tensor, final: Optional[Tensor], A: Tensor, banded: 
         hit = _MODEL_CACHE.get(key)
         if hit is not None:
             return hit
-    # copies (_as_np64 may return a view of the caller's tensor, which may change after it is remembered)
-    init_np = _np_values_checked("log_initial", _as_np64(initial, 2).copy())
-    final_np = np.zeros((1, S)) if final is None else _np_values_checked("log_final", _as_np64(final, 2).copy())
-    ilo, inn, wf, bad = _hmm_kernel.transition_structure(_as_np64(A, 3), banded)
+    # copies (_np64 may return a view of the caller's tensor, which may change after it is remembered)
+    init_np = _np_values_checked("log_initial", _np64(initial, 2).copy())
+    final_np = np.zeros((1, S)) if final is None else _np_values_checked("log_final", _np64(final, 2).copy())
+    ilo, inn, wf, bad = _hmm_kernel.transition_structure(_np64(A, 3), banded)
     if bad:
         _raise_bad("log_transitions", bad)
     arrays = (init_np, final_np, ilo, inn, wf)
