@@ -106,7 +106,7 @@ def main(argv=None) -> int:
                 if mode == "text" and not text:
                     continue
                 sp = Speech(a.waveform[0], a.sample_rate, text if mode == "text" else None)
-                phones = (ps_rhubarb if mode == "rhubarb" else ps).recognise(sp)
+                phones = (ps_rhubarb if mode == "rhubarb" else ps).recognize(sp)
                 row = "pocketsphinx" + {"phones": "", "rhubarb": "/rhubarb", "text": "+text"}[mode]
                 print("  " + add(row, recognition_accuracy(speech_only(ref, "sil"), speech_only(phones, "sil")),
                                  *boundary_hits(ref, phones)))

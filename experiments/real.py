@@ -325,7 +325,7 @@ _F = ("joint.covariance_floor=0.001",)
 JOINT = {
     "joint": _F,
     "joint-ergodic": _F + ('joint.transitions="ergodic"',),
-    "joint-cmn": _F + ('joint.normalise="utterance"',),
+    "joint-cmn": _F + ('joint.normalize="utterance"',),
     "joint-mge": _F + ("joint.refine_epochs=20", "joint.refine_lr=0.002"),
     "joint-mge-mv": _F + ("joint.refine_epochs=30", "joint.refine_lr=0.003",
                           'joint.refine_parameters=["means","variances"]'),

@@ -64,8 +64,8 @@ def test_trajectory_measures_pool_all_valid_frames():
 
 def test_recognition_is_pooled_and_absent_without_units():
     u = lambda *labels: [Segment(i * 0.1, (i + 1) * 0.1, l) for i, l in enumerate(labels)]
-    a = pair("a", [10], [10], reference_units=u("sil", "closed", "open"), recognised_units=u("sil", "open"))
-    b = pair("b", [10], [10], reference_units=u("open"), recognised_units=u("open", "closed"))
+    a = pair("a", [10], [10], reference_units=u("sil", "closed", "open"), recognized_units=u("sil", "open"))
+    b = pair("b", [10], [10], reference_units=u("open"), recognized_units=u("open", "closed"))
     rec = evaluate_pairs([a, b])["summary"]["recognition"]
     # a: H=2, D=1; b: H=1, I=1 -> N=4, %Corr = 75, %Acc = 50
     assert (rec["hits"], rec["deletions"], rec["substitutions"], rec["insertions"], rec["n"]) == (3, 1, 0, 1, 4)
@@ -89,7 +89,7 @@ def test_align_pair_truncates_one_frame_and_refuses_more():
 def test_write_report_files_and_keys(tmp_path):
     pairs = [pair("a", [10, 40, 70], [11, 43, 90],
                   reference_units=[Segment(0, 0.5, "closed"), Segment(0.5, 1.0, "open")],
-                  recognised_units=[Segment(0, 1.0, "open")]),
+                  recognized_units=[Segment(0, 1.0, "open")]),
              pair("b", [20], [21, 60], seed=1)]
     ev = evaluate_pairs(pairs)
     out = write_report(tmp_path / "rep", ev, pairs, {"name": "m", "kind": "hmm"}, "hand-made", n_figures=1)
@@ -318,7 +318,7 @@ def test_end_to_end_hmm_model(hmm_model, tmp_path):
 
 
 def test_reference_units_follow_the_system_mapping():
-    from torchlip.evaluation.data import recognised_units, reference_units
+    from torchlip.evaluation.data import recognized_units, reference_units
     from torchlip.system.data import phone_units
 
     labels = open_corpus("demo")["vtl0131"].load_labels()
@@ -330,7 +330,7 @@ def test_reference_units_follow_the_system_mapping():
     assert reference_units(labels, "2vis", "sampa-de", "")[0].label == "closed"  # the inventory's own silence
     segs = [Segment(0, 0.1, "sil"), Segment(0.1, 0.2, "sil-C_bilabial+V_open"), Segment(0.2, 0.3, "C_bilabial"),
             Segment(0.3, 0.4, "V_open")]
-    assert recognised_units(segs) == [Segment(0, 0.1, "sil"), Segment(0.1, 0.3, "C_bilabial"), Segment(0.3, 0.4, "V_open")]
+    assert recognized_units(segs) == [Segment(0, 0.1, "sil"), Segment(0.1, 0.3, "C_bilabial"), Segment(0.3, 0.4, "V_open")]
 
 
 def test_a_damaged_model_directory_exits_2(hmm_model, tmp_path, capsys):

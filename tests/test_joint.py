@@ -456,8 +456,8 @@ def test_utterance_normalisation_of_the_speech_statics():
     torch.testing.assert_close(cmn[:, :-1].mean(0), torch.zeros(14, dtype=torch.float64), atol=1e-12, rtol=0)
     torch.testing.assert_close(cmn[:, :-1], plain[:, :-1] - plain[:, :-1].mean(0))
     assert torch.equal(cmn[:, -1], plain[:, -1])  # the voicing flag is kept as it is
-    with pytest.raises(ConfigError, match="normalise"):
-        load_config("configs/stem-e2va.toml", overrides=['joint.normalise="speaker"'])
+    with pytest.raises(ConfigError, match="normalize"):
+        load_config("configs/stem-e2va.toml", overrides=['joint.normalize="speaker"'])
 
 
 def test_generic_config_trains_an_unlabelled_corpus(tmp_path):

@@ -11,7 +11,7 @@ from torchlip.config import ConfigError, load_config
 from torchlip.corpus import open_corpus
 from torchlip.corpus.base import Corpus
 from torchlip.corpus.labels import Segment
-from torchlip.recognition.labelling import recognised_labels
+from torchlip.recognition.labelling import recognized_labels
 
 needs_ps = pytest.mark.skipif(importlib.util.find_spec("pocketsphinx") is None, reason="pocketsphinx not installed")
 
@@ -23,7 +23,7 @@ class CountingRecognizer:
         self.calls = 0
         self.decoder_options = {"lw": 0.8}
 
-    def recognise(self, speech):
+    def recognize(self, speech):
         self.calls += 1
         d = speech.duration
         return [Segment(0.0, d / 3, "sil"), Segment(d / 3, d / 2, "B"), Segment(d / 2, d, "AA")]
@@ -32,16 +32,16 @@ class CountingRecognizer:
 def test_labels_are_recognised_once_and_cached(tmp_path):
     utt = open_corpus("demo")[0]
     rec = CountingRecognizer()
-    a = recognised_labels(utt, "pocketsphinx", tmp_path, recognizer=rec)
-    b = recognised_labels(utt, "pocketsphinx", tmp_path, recognizer=rec)
+    a = recognized_labels(utt, "pocketsphinx", tmp_path, recognizer=rec)
+    b = recognized_labels(utt, "pocketsphinx", tmp_path, recognizer=rec)
     assert rec.calls == 1 and a == b and [s.label for s in a] == ["sil", "B", "AA"]
     (path,) = (tmp_path / "labels-pocketsphinx").glob("*.json")
     assert json.loads(path.read_text())[1][2] == "B" and not list(path.parent.glob("*.tmp"))
     rec.decoder_options = {"lw": 6.5}  # other settings: another cache entry
-    recognised_labels(utt, "pocketsphinx", tmp_path, recognizer=rec)
+    recognized_labels(utt, "pocketsphinx", tmp_path, recognizer=rec)
     assert rec.calls == 2 and len(list(path.parent.glob("*.json"))) == 2
     with pytest.raises(ValueError, match="known labellers"):
-        recognised_labels(utt, "nonsense", tmp_path)
+        recognized_labels(utt, "nonsense", tmp_path)
 
 
 def test_cache_is_keyed_by_the_settings_recognition_runs_with(tmp_path, monkeypatch):
@@ -52,7 +52,7 @@ def test_cache_is_keyed_by_the_settings_recognition_runs_with(tmp_path, monkeypa
     class Counting(P.PocketSphinxRecognizer):
         calls = 0
 
-        def recognise(self, speech):
+        def recognize(self, speech):
             Counting.calls += 1
             return [Segment(0.0, speech.duration, "AA")]
 
@@ -60,11 +60,11 @@ def test_cache_is_keyed_by_the_settings_recognition_runs_with(tmp_path, monkeypa
     assert rec.phone_options == {"lw": P.PHONE_LM_WEIGHT, "ds": P.PHONE_FRAME_STEP, "phone_lm": True}
     assert Counting(lw=6.5, ds=1).phone_options["lw"] == 6.5
     utt = open_corpus("demo")[0]
-    recognised_labels(utt, "pocketsphinx", tmp_path, recognizer=rec)
-    recognised_labels(utt, "pocketsphinx", tmp_path, recognizer=rec)
+    recognized_labels(utt, "pocketsphinx", tmp_path, recognizer=rec)
+    recognized_labels(utt, "pocketsphinx", tmp_path, recognizer=rec)
     assert Counting.calls == 1
     monkeypatch.setattr(P, "PHONE_FRAME_STEP", 1)
-    recognised_labels(utt, "pocketsphinx", tmp_path, recognizer=rec)
+    recognized_labels(utt, "pocketsphinx", tmp_path, recognizer=rec)
     assert Counting.calls == 2 and len(list((tmp_path / "labels-pocketsphinx").glob("*.json"))) == 2
 
 

@@ -92,7 +92,7 @@ def test_missing_pocketsphinx_says_how_to_install(monkeypatch):
     with pytest.raises(RecognizerError, match=r"torchlip\[english\]"):
         load_pocketsphinx()
     with pytest.raises(RecognizerError, match=r"torchlip\[english\]"):
-        PocketSphinxRecognizer().recognise(Speech(torch.zeros(1600), 16000))
+        PocketSphinxRecognizer().recognize(Speech(torch.zeros(1600), 16000))
 
 
 def test_engines_by_name():
@@ -113,7 +113,7 @@ def test_pocketsphinx_aligns_a_transcript_and_recognises_phones():
     for utt in list(corpus) + [corpus[0]]:
         a = utt.load_audio()
         labels = [s for s in utt.load_labels() if s.label.rstrip("012") not in ("sp", "sil")]
-        aligned = r.recognise(Speech(a.waveform[0], a.sample_rate, SENTENCE))
+        aligned = r.recognize(Speech(a.waveform[0], a.sample_rate, SENTENCE))
         phones = [s for s in aligned if s.label != "sil"]
         # the CMU dictionary's pronunciations, which the Haskins PHONES tables follow
         assert [s.label for s in phones] == [s.label.rstrip("012") for s in labels]
@@ -122,7 +122,7 @@ def test_pocketsphinx_aligns_a_transcript_and_recognises_phones():
         bil = [(p, l) for p, l in zip(phones, labels) if p.label in ("B", "M", "P")]
         assert len(bil) == 3 and all(abs(p.start - l.start) < 0.05 for p, l in bil)
         assert all(a.end <= b.start + 1e-9 for a, b in zip(aligned, aligned[1:]))
-        free = r.recognise(Speech(a.waveform[0], a.sample_rate))
+        free = r.recognize(Speech(a.waveform[0], a.sample_rate))
         assert len(free) > 10 and {s.label for s in free} <= set(ARPABET.names()) | {"sil"}
         if first is None:
             first = (aligned, free)
@@ -135,9 +135,9 @@ def test_decoder_options_reach_pocketsphinx():
     from torchlip.recognition.pocketsphinx import RHUBARB_PHONETIC
 
     quiet = Speech(torch.randn(16000) * 1e-3, 16000)
-    assert PocketSphinxRecognizer(**RHUBARB_PHONETIC).recognise(quiet)[0].label == "sil"
+    assert PocketSphinxRecognizer(**RHUBARB_PHONETIC).recognize(quiet)[0].label == "sil"
     with pytest.raises(RecognizerError, match="nonsense_option"):
-        PocketSphinxRecognizer(nonsense_option=1).recognise(quiet)
+        PocketSphinxRecognizer(nonsense_option=1).recognize(quiet)
     # phone recognition weights the phone bigram by PHONE_LM_WEIGHT unless the caller sets lw
     from torchlip.recognition.pocketsphinx import PHONE_LM_WEIGHT, POCKETSPHINX_DEFAULTS
 
@@ -149,7 +149,7 @@ def test_decoder_options_reach_pocketsphinx():
 def test_words_outside_the_dictionary_are_named():
     r = PocketSphinxRecognizer()
     with pytest.raises(RecognizerError, match="zzyzxq"):
-        r.recognise(Speech(torch.zeros(16000), 16000, "hello zzyzxq"))
+        r.recognize(Speech(torch.zeros(16000), 16000, "hello zzyzxq"))
     r = PocketSphinxRecognizer(pronunciations={"zzyzxq": "Z IH Z IH K S"})
     assert r.check_words("hello zzyzxq") == ["hello", "zzyzxq"]
 
@@ -167,7 +167,7 @@ class FixedPhones:
         self.segments = segments
         self.calls = []
 
-    def recognise(self, speech):
+    def recognize(self, speech):
         self.calls.append(speech)
         return list(self.segments)
 
@@ -230,7 +230,7 @@ def test_the_hmm_engine_is_todays_synthesis(hmm_model):
     assert default.recognizer is default.own_recognizer
     x, y = default.synth(a.waveform, a.sample_rate), named.synth(a.waveform, a.sample_rate)
     assert torch.equal(x.trajectory, y.trajectory) and x.units == y.units and x.phones == [] and x.phone_set is None
-    segs = named.own_recognizer.recognise(Speech(a.waveform[0], a.sample_rate))
+    segs = named.own_recognizer.recognize(Speech(a.waveform[0], a.sample_rate))
     assert [s.label for s in segs] == [s.label for s in x.units]
 
 

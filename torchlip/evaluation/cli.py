@@ -63,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_model(args) -> int:
-    from torchlip.evaluation.data import load_synthesizer, model_info, split_seen, synthesise_pairs, test_corpus
+    from torchlip.evaluation.data import load_synthesizer, model_info, split_seen, synthesize_pairs, test_corpus
     from torchlip.evaluation.report import evaluate_pairs, write_report
 
     if args.tolerance < 0:
@@ -89,7 +89,7 @@ def run_model(args) -> int:
             raise EvaluationError(f"{args.data}: every utterance was used to train {model_dir}; nothing is held out "
                                   "(--include-training scores them anyway, as training data)")
     screening = ScreenReport("test")
-    pairs = list(synthesise_pairs(synth, meta, corpus, args.cache, progress=not args.no_progress, report=screening))
+    pairs = list(synthesize_pairs(synth, meta, corpus, args.cache, progress=not args.no_progress, report=screening))
     if screening.findings:
         print(f"{PROG}: {screening.summary()}", file=sys.stderr)
     if not pairs:
@@ -98,7 +98,7 @@ def run_model(args) -> int:
     evaluation = evaluate_pairs(pairs, args.tolerance, thresholds=args.thresholds)
     training = None
     if seen is not None and len(seen) and args.include_training:
-        train_pairs = list(synthesise_pairs(synth, meta, seen, args.cache, progress=not args.no_progress,
+        train_pairs = list(synthesize_pairs(synth, meta, seen, args.cache, progress=not args.no_progress,
                                             report=ScreenReport("train")))
         if train_pairs:
             training = evaluate_pairs(train_pairs, args.tolerance, thresholds=args.thresholds)["summary"]

@@ -22,7 +22,7 @@ from torchlip.corpus.labels import Segment, merge_segments
 from torchlip.evaluation.report import EvaluationError, UtterancePair, align_pair
 
 __all__ = ["model_info", "load_synthesizer", "feature_config", "screen_policy", "config_of", "test_corpus", "split_seen", "phone_set_of", "reference_units",
-           "recognised_units", "synthesise_pairs"]
+           "recognized_units", "synthesize_pairs"]
 
 
 def _meta(model_dir) -> dict:
@@ -148,7 +148,7 @@ def reference_units(labels, inventory: str, phone_set: str, silence: str = "sil"
     return merge_segments(out)
 
 
-def recognised_units(segments) -> list:
+def recognized_units(segments) -> list:
     from torchlip.units import parse_triphone
 
     return merge_segments([Segment(s.start, s.end, parse_triphone(s.label)[1]) for s in segments])
@@ -159,7 +159,7 @@ def screen_policy(meta: dict):
     return config_of(meta).corpus.screen_policy(feature_config(meta).tolerance)
 
 
-def synthesise_pairs(synth, meta: dict, corpus, cache_dir=None, progress: bool = True,
+def synthesize_pairs(synth, meta: dict, corpus, cache_dir=None, progress: bool = True,
                      report=None) -> Iterator[UtterancePair]:
     """:class:`UtterancePair` for every usable utterance of ``corpus`` (progress on stderr when ``progress``: a bar
     on a terminal, a few plain lines otherwise, :func:`torchlip.progress.progress`).
@@ -215,6 +215,6 @@ def synthesise_pairs(synth, meta: dict, corpus, cache_dir=None, progress: bool =
                 if not warned:
                     print(f"evaluate.py: {utt.id}: no reference units ({e}); %Corr/%Acc left out", file=sys.stderr)
                     warned = True
-        rec_units = recognised_units(out.units) if out.units else None
+        rec_units = recognized_units(out.units) if out.units else None
         yield align_pair(utt.id, feats.lips[:, :D], feats.lip_names[:D], out.trajectory.detach().cpu(),
                          out.lip_names, frame_rate, feats.lips_valid, ref_units, rec_units)

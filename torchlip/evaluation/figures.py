@@ -49,7 +49,7 @@ def plot_utterance(path, pair, detail: dict, tolerance: int) -> None:
 
     r, s = (x.numpy() for x in pair.opening())
     t = np.arange(len(r)) / pair.frame_rate
-    has_units = pair.reference_units is not None or pair.recognised_units is not None
+    has_units = pair.reference_units is not None or pair.recognized_units is not None
     fig = _figure(9, 4.2 if has_units else 3.2)
     if has_units:
         ax = fig.add_axes([0.08, 0.36, 0.9, 0.56])
@@ -82,7 +82,7 @@ def plot_utterance(path, pair, detail: dict, tolerance: int) -> None:
     if ux is not None:
         duration = max(t[-1], 1e-3)
         _segments(ux, pair.reference_units, 1.0, "C0", duration)
-        _segments(ux, pair.recognised_units, 0.0, "C1", duration)
+        _segments(ux, pair.recognized_units, 0.0, "C1", duration)
         ux.set_ylim(0, 1.8)
         ux.set_yticks([0.4, 1.4])
         ux.set_yticklabels(["recognised", "reference"], fontsize=7)

@@ -1,6 +1,6 @@
 """The held-out score a training run prints: the model on its own test split, as ``evaluate.py`` scores it.
 
-:func:`held_out` is :func:`~torchlip.evaluation.data.synthesise_pairs` + :func:`~torchlip.evaluation.evaluate_pairs`
+:func:`held_out` is :func:`~torchlip.evaluation.data.synthesize_pairs` + :func:`~torchlip.evaluation.evaluate_pairs`
 on ``model.json``'s ``corpus.test_ids`` (screened as in training; what could not be scored is in
 ``screening``), plus the synthesis real-time factor of the loop (audio seconds per second of synthesis,
 the first call's kernel compilation excluded).
@@ -21,7 +21,7 @@ def held_out(model_dir, *, tolerance: int = 2, thresholds: str = "utterance", ca
     """``{"summary", "utterances", "screening", "synthesis_rtf"}`` of the model on its test split; ``None``
     when ``model.json`` lists no test utterances."""
     from torchlip.corpus import ScreenReport
-    from torchlip.evaluation.data import load_synthesizer, synthesise_pairs, test_corpus
+    from torchlip.evaluation.data import load_synthesizer, synthesize_pairs, test_corpus
     from torchlip.evaluation.report import EvaluationError, evaluate_pairs
 
     model_dir = Path(model_dir)
@@ -39,7 +39,7 @@ def held_out(model_dir, *, tolerance: int = 2, thresholds: str = "utterance", ca
     audio_s = 0.0
     t0 = time.perf_counter()
     pairs = []
-    for p in synthesise_pairs(synth, meta, corpus, cache_dir, progress=False, report=screening):
+    for p in synthesize_pairs(synth, meta, corpus, cache_dir, progress=False, report=screening):
         pairs.append(p)
         audio_s += p.n_frames / p.frame_rate
     seconds = time.perf_counter() - t0

@@ -50,7 +50,7 @@ class EvaluationError(ValueError):
 class UtterancePair:
     """One test utterance: ``reference (T, D)`` and ``synthesised (T, D)`` static lip features (columns
     ``names``, one of them ``"opening"``) on one frame grid at ``frame_rate`` frames/s; ``valid (T,)``: the
-    reference's valid frames (``None``: all); ``reference_units``/``recognised_units``: timed unit
+    reference's valid frames (``None``: all); ``reference_units``/``recognized_units``: timed unit
     sequences for %Corr/%Acc and the figures (``None``: not available)."""
 
     id: str
@@ -60,7 +60,7 @@ class UtterancePair:
     frame_rate: float
     valid: Optional[torch.Tensor] = None
     reference_units: Optional[list] = None
-    recognised_units: Optional[list] = None
+    recognized_units: Optional[list] = None
 
     def __post_init__(self):
         self.reference = torch.as_tensor(self.reference, dtype=torch.float64)
@@ -90,7 +90,7 @@ class UtterancePair:
 
 def align_pair(uid: str, reference: torch.Tensor, reference_names: Sequence[str], synthesised: torch.Tensor,
                synthesised_names: Sequence[str], frame_rate: float, valid: Optional[torch.Tensor] = None,
-               reference_units=None, recognised_units=None) -> UtterancePair:
+               reference_units=None, recognized_units=None) -> UtterancePair:
     """Put a synthesis on its reference: the reference's columns named like the synthesis's, and both cut
     to the shorter length when they differ by one frame (more raises :class:`EvaluationError`)."""
     reference_names, synthesised_names = tuple(reference_names), tuple(synthesised_names)
@@ -106,7 +106,7 @@ def align_pair(uid: str, reference: torch.Tensor, reference_names: Sequence[str]
                               "apart, so they are not on one frame grid")
     T = min(T_r, T_s)
     v = None if valid is None else torch.as_tensor(valid, dtype=torch.bool)[:T]
-    return UtterancePair(uid, ref[:T], syn[:T], synthesised_names, frame_rate, v, reference_units, recognised_units)
+    return UtterancePair(uid, ref[:T], syn[:T], synthesised_names, frame_rate, v, reference_units, recognized_units)
 
 
 def _num(x) -> Optional[float]:
@@ -199,7 +199,7 @@ def evaluate_pairs(pairs: Sequence[UtterancePair], tolerance: int = 2, min_frame
             row[f"rmse_{n}"] = float(u_rmse[k])
             row[f"correlation_{n}"] = float(u_r[k])
             row[f"dynamic_range_ratio_{n}"] = float(u_drr[k])
-        ref_l, rec_l = _labels(p.reference_units), _labels(p.recognised_units)
+        ref_l, rec_l = _labels(p.reference_units), _labels(p.recognized_units)
         if ref_l is not None and rec_l is not None:
             rs = recognition_accuracy(ref_l, rec_l)
             rec_total, rec_utts = rec_total + rs, rec_utts + 1

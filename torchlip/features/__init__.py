@@ -42,7 +42,7 @@ from torchlip.features.lips import (
     resample_motion,
     window_mask,
 )
-from torchlip.features.normalise import MeanVarianceNorm, masked_moments, mean_variance_normalise
+from torchlip.features.normalize import MeanVarianceNorm, masked_moments, mean_variance_normalize
 from torchlip.features.frontend import FeatureConfig, FrontEnd, SpeechStreams, waveform_features
 
 __all__ = [
@@ -52,6 +52,6 @@ __all__ = [
     "voicing_decision_error", "yin_difference",
     "LengthMismatchError", "LipFeatureExtractor", "LipFeatures", "align_frames", "fill_gaps", "lip_features",
     "lip_geometry", "lip_opening", "lip_protrusion", "lip_width", "resample_motion", "window_mask",
-    "MeanVarianceNorm", "masked_moments", "mean_variance_normalise",
+    "MeanVarianceNorm", "masked_moments", "mean_variance_normalize",
     "FeatureConfig", "FrontEnd", "SpeechStreams", "waveform_features",
 ]

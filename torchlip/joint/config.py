@@ -14,7 +14,7 @@ from torchlip.config import Section
 __all__ = ["JointConfig", "TRANSITIONS", "MIXTURE"]
 
 TRANSITIONS = ("none", "ergodic")
-NORMALISE = ("none", "utterance")
+NORMALIZE = ("none", "utterance")
 MIXTURE = ("weighted", "em")
 REFINE_PARAMETERS = ("means", "variances", "regression")  # torchlip.joint.refine.PARAMETERS
 
@@ -25,7 +25,7 @@ class JointConfig(Section):
     context: int = 5  # +-frames stacked around each frame
     context_stride: int = 1  # frames between the stacked frames (the window spans +-context * context_stride)
     pca: int = 40  # principal components of the stacked, standardised frames (whitened)
-    normalise: str = "none"  # "utterance": each utterance's mean taken out of its cepstra, energy and log F0
+    normalize: str = "none"  # "utterance": each utterance's mean taken out of its cepstra, energy and log F0
     position: int = 0  # > 0: frames to the next / since the last voiced frame (clipped at this) as two more statics
     # the mixture on [z; y], y = lips static + delta + delta-delta (standardised)
     components: int = 32
@@ -67,7 +67,7 @@ class JointConfig(Section):
         need(self.tolerance >= 0.0, "tolerance", "must be >= 0")
         need(self.kmeans_iterations >= 1, "kmeans_iterations", "must be >= 1")
         need(self.transitions in TRANSITIONS, "transitions", f"expected one of {list(TRANSITIONS)}")
-        need(self.normalise in NORMALISE, "normalise", f"expected one of {list(NORMALISE)}")
+        need(self.normalize in NORMALIZE, "normalize", f"expected one of {list(NORMALIZE)}")
         need(self.hmm_iterations >= 0, "hmm_iterations", "must be >= 0")
         need(0.0 < self.transition_floor < 0.1, "transition_floor", "must be in (0, 0.1)")
         need(self.refine_epochs >= 0, "refine_epochs", "must be >= 0")

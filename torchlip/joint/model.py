@@ -49,13 +49,13 @@ def voicing_distances(voiced: Tensor, limit: int) -> Tensor:
     return torch.stack([nxt, prv], 1).clamp(max=limit).to(_F64) / limit
 
 
-def speech_statics(speech: Tensor, lf0: Tensor, voiced: Tensor, n_ceps: int, normalise: str = "none",
+def speech_statics(speech: Tensor, lf0: Tensor, voiced: Tensor, n_ceps: int, normalize: str = "none",
                    position: int = 0) -> Tensor:
     """The speech statics the joint model reads, ``(T, n_ceps + 3)`` float64: the ``n_ceps`` mel-cepstra and the
     energy (the static columns of the front end's ``speech`` stream), log F0 with unvoiced frames interpolated
     (:func:`~torchlip.joint.functional.interpolate_unvoiced`) and the voicing flag (0 / 1).
 
-    ``normalise = "utterance"``: the utterance's own mean is subtracted from the cepstra, the energy and the
+    ``normalize = "utterance"``: the utterance's own mean is subtracted from the cepstra, the energy and the
     log F0 (cepstral mean normalisation, with the F0 level and loudness of the utterance taken out), so that
     the mixture sees the speech relative to its speaker's and recording's level; the voicing flag is kept.
 
@@ -64,7 +64,7 @@ def speech_statics(speech: Tensor, lf0: Tensor, voiced: Tensor, n_ceps: int, nor
     v = voiced[:, 0].bool()
     x = torch.cat([speech[:, : n_ceps + 1].to(_F64), JF.interpolate_unvoiced(lf0[:, 0], v)[:, None],
                    v.to(_F64)[:, None]], dim=1)
-    if normalise == "utterance":
+    if normalize == "utterance":
         x = torch.cat([x[:, :-1] - x[:, :-1].mean(0, keepdim=True), x[:, -1:]], dim=1)
     if position > 0:
         x = torch.cat([x, voicing_distances(v, position)], dim=1)

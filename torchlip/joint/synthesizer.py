@@ -73,7 +73,7 @@ class JointLipSynthesizer(FrameSynthesizer):
             for s, f, v in zip(speech, lf0, voiced):
                 if s.shape[0] < 1:
                     raise ValueError("waveform: too short for a single feature frame")
-                x = speech_statics(s, f, v, self.feature_config.n_ceps, self.model.config.normalise,
+                x = speech_statics(s, f, v, self.feature_config.n_ceps, self.model.config.normalize,
                                    self.model.config.position)
                 out = self.model(x, global_variance=self.global_variance, transitions=self.transitions)
                 var = mlpg_variance(out.precision[None], self.model.windows)[0]

@@ -47,7 +47,7 @@ __all__ = ["train_joint", "joint_items"]
 _F64 = torch.float64
 
 
-def joint_items(feats, motion, windows, n_ceps: int, normalise: str = "none", position: int = 0) -> list:
+def joint_items(feats, motion, windows, n_ceps: int, normalize: str = "none", position: int = 0) -> list:
     """Per utterance, :func:`torchlip.corpus.frame_items` (``id``, the front end's ``speech``, ``lf0``, ``voiced``:
     what synthesis reads; ``y``, ``valid``) with ``y`` in float64, plus ``x (T, n_ceps + 3)`` the speech statics
     and ``usable (T,)`` the valid frames whose every window reads only valid frames (the mixture's training
@@ -56,7 +56,7 @@ def joint_items(feats, motion, windows, n_ceps: int, normalise: str = "none", po
     for f, it in zip(feats, frame_items(feats, motion, _F64)):
         usable = window_mask(it["valid"], windows, dim=0).all(-1) & it["valid"]
         out.append({**it, "usable": usable,
-                    "x": speech_statics(f.speech, f.lf0, f.lf0_voiced, n_ceps, normalise, position)})
+                    "x": speech_statics(f.speech, f.lf0, f.lf0_voiced, n_ceps, normalize, position)})
     return out
 
 
@@ -108,8 +108,8 @@ def train_joint(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None
     splits = splits if splits is not None else screened_splits(cfg, log)
     fc = splits.feature_config
     windows = fc.windows
-    items = joint_items(splits.train, motion, windows, fc.n_ceps, jc.normalise, jc.position)
-    test_items = joint_items(splits.test, motion, windows, fc.n_ceps, jc.normalise, jc.position)
+    items = joint_items(splits.train, motion, windows, fc.n_ceps, jc.normalize, jc.position)
+    test_items = joint_items(splits.test, motion, windows, fc.n_ceps, jc.normalize, jc.position)
     fit = [it for it in items if int(it["usable"].sum()) > 0]
     if len(fit) < max(1, cfg.corpus.min_utterances):
         raise ValueError(f"{cfg.source}: {len(fit)} of {len(items)} training utterances have frames with valid lip "

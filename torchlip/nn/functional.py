@@ -9,7 +9,7 @@ from torch import Tensor
 
 from torchlip.functional.paramgen import trajectory_log_likelihood
 
-__all__ = ["MLPG_ENGINE", "length_mask", "normalise_inputs", "head_statistics", "mge_loss", "correlation_loss",
+__all__ = ["MLPG_ENGINE", "length_mask", "normalize_inputs", "head_statistics", "mge_loss", "correlation_loss",
            "trajectory_nll"]
 
 # The banded solver engine of every MLPG call here: block cyclic reduction in plain tensor ops. The compiled
@@ -24,7 +24,7 @@ def length_mask(lengths: Tensor, T: int) -> Tensor:
     return torch.arange(T, device=lengths.device)[None, :] < lengths[:, None]
 
 
-def normalise_inputs(speech: Tensor, lf0: Tensor, voiced: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+def normalize_inputs(speech: Tensor, lf0: Tensor, voiced: Tensor, mean: Tensor, std: Tensor) -> Tensor:
     """Network input ``(B, T, S + 2F)`` from ``speech (B, T, S)``, ``lf0 (B, T, F)``, ``voiced (B, T, F)`` bool
     (``S = 39``, ``F = 3`` for the default front end).
 

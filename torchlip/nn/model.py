@@ -46,7 +46,7 @@ from torchlip.functional.paramgen import gv_statistics, mlpg, mlpg_gv
 from torchlip.nn.config import NeuralConfig
 from torchlip.nn.encoders import ConformerEncoder, RecurrentEncoder, reverse_padded  # noqa: F401
 from torchlip.nn.functional import (MLPG_ENGINE, correlation_loss, head_statistics, length_mask,  # noqa: F401
-                                    mge_loss, normalise_inputs, trajectory_nll)
+                                    mge_loss, normalize_inputs, trajectory_nll)
 from torchlip.windows import DELTA_WINDOWS, as_windows
 
 __all__ = [
@@ -118,7 +118,7 @@ class NeuralLipModel(nn.Module):
 
     def encode(self, speech: Tensor, lf0: Tensor, voiced: Tensor, lengths: Tensor) -> Tensor:
         """Raw head output ``(B, T, 2·K·D)`` (mlpg) or ``(B, T, D)`` (regression), zero beyond ``lengths``."""
-        x = normalise_inputs(speech, lf0, voiced, self.in_mean, self.in_std)
+        x = normalize_inputs(speech, lf0, voiced, self.in_mean, self.in_std)
         pad = ~length_mask(lengths.to(x.device), x.shape[1])
         x = x.masked_fill(pad[..., None], 0.0)
         h = self.head(self.drop(self.encoder(x, lengths)))

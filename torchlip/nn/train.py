@@ -38,7 +38,7 @@ from torchlip.nn.model import NeuralLipModel
 from torchlip.nn.synthesizer import NeuralLipSynthesizer
 from torchlip.runtime import torch_threads
 
-__all__ = ["train_neural", "LengthBucketSampler", "collate", "time_warp", "fit_normalisation", "checkpoint_path"]
+__all__ = ["train_neural", "LengthBucketSampler", "collate", "time_warp", "fit_normalization", "checkpoint_path"]
 # Keys of [neural] that may differ when a run is resumed (they do not change what one epoch computes).
 _RESUMABLE = ("epochs", "patience", "progress", "threads")
 
@@ -111,7 +111,7 @@ class LengthBucketSampler(torch.utils.data.Sampler):
 
 
 @torch.no_grad()
-def fit_normalisation(model: NeuralLipModel, items: List[dict]) -> None:
+def fit_normalization(model: NeuralLipModel, items: List[dict]) -> None:
     """Set the model's input/output statistics and GV statistics from training items (float64 sums).
 
     Speech: all frames; log-F0: voiced frames per dimension; lip columns: frames with valid lip data.
@@ -279,7 +279,7 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
     with torch.random.fork_rng(devices=[]), torch_threads(ncfg.threads):
         torch.manual_seed(ncfg.seed)
         model = NeuralLipModel(D, ncfg, fc.windows, fc.speech_dim, fc.lf0_dim)
-        fit_normalisation(model, fit_items)
+        fit_normalization(model, fit_items)
         opt = torch.optim.Adam(model.parameters(), lr=ncfg.learning_rate, weight_decay=ncfg.weight_decay)
         state = {"epoch": 0, "best_val": None, "best_epoch": 0, "bad_epochs": 0, "stopped": False, "history": [],
                  "fingerprint": fingerprint}

@@ -1,9 +1,9 @@
 """The recogniser interface of synthesis: speech (and optionally its transcript) → timed labels.
 
-A recogniser is anything with a ``name``, a ``phone_set`` and a ``recognise`` method (:class:`Recognizer`, a
+A recogniser is anything with a ``name``, a ``phone_set`` and a ``recognize`` method (:class:`Recognizer`, a
 ``typing.Protocol``)::
 
-    segments = recognizer.recognise(Speech(waveform, sample_rate, text="the birch canoe"))
+    segments = recognizer.recognize(Speech(waveform, sample_rate, text="the birch canoe"))
     # [Segment(start_s, end_s, label), ...], contiguous or with gaps, in time order
 
 ``phone_set`` says what the labels are: the name of a :mod:`torchlip.units` phone set (``"arpabet"`` for
@@ -66,5 +66,5 @@ class Recognizer(Protocol):
     name: str
     phone_set: Optional[str]
 
-    def recognise(self, speech: Speech) -> List[Segment]:
+    def recognize(self, speech: Speech) -> List[Segment]:
         ...

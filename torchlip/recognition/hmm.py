@@ -108,7 +108,7 @@ class HMMRecognizer:
         energy = streams["speech"][:, self.feature_config.energy_column]
         return chunk_bounds(energy, int(self.max_chunk_seconds * self.frame_rate))
 
-    def recognise_streams(self, streams: Dict[str, Tensor]) -> List[tuple]:
+    def recognize_streams(self, streams: Dict[str, Tensor]) -> List[tuple]:
         """``[(unit id, start frame, end frame), ...]`` for one chunk of speech streams ``(T, D)``."""
         from torchlip.functional.decode import unit_loop_viterbi
 
@@ -128,7 +128,7 @@ class HMMRecognizer:
             return [(system.unit_index(system.silence or system.units[-1]), 0, int(lengths[0]))]
         return [(int(u), int(a), int(b)) for u, a, b in zip(units, d.starts[0], d.ends[0])]
 
-    def recognise(self, speech: Speech) -> List[Segment]:
+    def recognize(self, speech: Speech) -> List[Segment]:
         """The model's units in ``speech``, with times in seconds."""
         if speech.text is not None:
             raise RecognizerError("the 'hmm' engine recognises the model's units and takes no transcript; "
@@ -138,5 +138,5 @@ class HMMRecognizer:
         out = []
         for a, b in self.chunks(streams):
             chunk = {s: x[a:b] for s, x in streams.items()}
-            out += [Segment((a + s) * shift, (a + e) * shift, self.system.units[u]) for u, s, e in self.recognise_streams(chunk)]
+            out += [Segment((a + s) * shift, (a + e) * shift, self.system.units[u]) for u, s, e in self.recognize_streams(chunk)]
         return out

@@ -19,7 +19,7 @@ from typing import List, Optional
 
 from torchlip.corpus.labels import Segment
 
-__all__ = ["LABELLERS", "recognised_labels"]
+__all__ = ["LABELLERS", "recognized_labels"]
 
 LABELLERS = ("pocketsphinx",)
 _RECOGNIZERS: dict = {}  # one per labeller and process: starting a pocketsphinx decoder takes half a second
@@ -35,7 +35,7 @@ def _recognizer(name: str):
     return _RECOGNIZERS[name]
 
 
-def recognised_labels(utt, labeller: str, cache_dir: Optional[os.PathLike] = None, recognizer=None) -> List[Segment]:
+def recognized_labels(utt, labeller: str, cache_dir: Optional[os.PathLike] = None, recognizer=None) -> List[Segment]:
     """ARPAbet phone segments (seconds) of ``utt``'s audio from ``labeller``, cached under
     ``cache_dir/labels-<labeller>/`` when given (key: SHA-256 of the utterance's files and the settings)."""
     from torchlip.recognition.base import Speech
@@ -52,7 +52,7 @@ def recognised_labels(utt, labeller: str, cache_dir: Optional[os.PathLike] = Non
         if path.is_file():
             return [Segment(float(a), float(b), str(c)) for a, b, c in json.loads(path.read_text())]
     audio = utt.load_audio()
-    segs = rec.recognise(Speech(audio.waveform[0], audio.sample_rate))
+    segs = rec.recognize(Speech(audio.waveform[0], audio.sample_rate))
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")

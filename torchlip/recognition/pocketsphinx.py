@@ -167,7 +167,7 @@ class PocketSphinxRecognizer:
 
     # -- the two modes ----------------------------------------------------------------------------------------
 
-    def recognise(self, speech: Speech) -> List[Segment]:
+    def recognize(self, speech: Speech) -> List[Segment]:
         """ARPAbet phone segments (seconds) of ``speech``: aligned to ``speech.text`` if it has one."""
         pcm = self.pcm(speech)
         if speech.text is not None and words_of(speech.text):
@@ -177,9 +177,9 @@ class PocketSphinxRecognizer:
             n = len(words_of(speech.text))
             warnings.warn(TranscriptNotAligned(f"pocketsphinx found no alignment of its {n} word{'s' * (n != 1)} to "
                                                f"the {speech.duration:.2f} s of speech"), stacklevel=2)
-        return self.recognise_phones(pcm)
+        return self.recognize_phones(pcm)
 
-    def recognise_phones(self, pcm: bytes) -> List[Segment]:
+    def recognize_phones(self, pcm: bytes) -> List[Segment]:
         """Phone recognition (allphone search) of 16 kHz 16-bit ``pcm``."""
         d = self.decoder
         self._decode(d, pcm)

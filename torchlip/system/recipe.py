@@ -240,10 +240,10 @@ class Trainer:
         for f in self._bar(feats, f"labels ({cfg.units.labels})") if cfg.units.labels else feats:
             files = [str(p) for p in self.train_set[f.id].files]
             if not f.labels and cfg.units.labels:
-                from torchlip.recognition.labelling import recognised_labels
+                from torchlip.recognition.labelling import recognized_labels
 
                 try:
-                    f.labels = recognised_labels(self.train_set[f.id], cfg.units.labels, cfg.features.cache)
+                    f.labels = recognized_labels(self.train_set[f.id], cfg.units.labels, cfg.features.cache)
                     if self.phone_set != "arpabet":  # the corpus's labels are another set: the nearest of its phones
                         from torchlip.units import map_phone
 

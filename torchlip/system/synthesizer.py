@@ -140,7 +140,7 @@ class HMMLipSynthesizer(LipSynthesizer):
                 return self.own_recognizer
             recognizer = make_recognizer(recognizer)
         if not isinstance(recognizer, Recognizer):
-            raise TypeError(f"recognizer: expected an engine name or an object with name, phone_set and recognise(), "
+            raise TypeError(f"recognizer: expected an engine name or an object with name, phone_set and recognize(), "
                             f"got {type(recognizer).__name__}")
         if recognizer.phone_set is not None and self.config.units.inventory == "motion":
             raise RecognizerError("this model's units are data-driven motion units, which no phone maps to; "
@@ -159,16 +159,16 @@ class HMMLipSynthesizer(LipSynthesizer):
 
     # -- steps ------------------------------------------------------------------------------------------------
 
-    def recognise(self, streams: Dict[str, Tensor]) -> List[tuple]:
+    def recognize(self, streams: Dict[str, Tensor]) -> List[tuple]:
         """``[(unit id, start frame, end frame), ...]`` for one chunk of speech streams ``(T, D)`` (engine "hmm")."""
-        return self.own_recognizer.recognise_streams(streams)
+        return self.own_recognizer.recognize_streams(streams)
 
-    def recognise_units(self, speech: Speech, n_frames: int) -> tuple:
+    def recognize_units(self, speech: Speech, n_frames: int) -> tuple:
         """Units of ``speech`` from the loaded (external) recogniser: ``(spans [(unit id, a, b)], phones)``,
         ``phones`` being the recogniser's own segments when they are phones (else ``[]``)."""
         from torchlip.recognition import phones_to_units, unit_spans
 
-        segs = self.recognizer.recognise(speech)
+        segs = self.recognizer.recognize(speech)
         phone_set = self.recognizer.phone_set
         meta = self.system.meta
         if phone_set is None:
@@ -185,7 +185,7 @@ class HMMLipSynthesizer(LipSynthesizer):
     def align(self, streams: Dict[str, Tensor], rec: Sequence[tuple], block: int = 12) -> Tensor:
         """State alignment ``(T,)`` (lip-pool ids) of the context-dependent models of the recognised units.
 
-        ``rec``: ``[(unit id, start, end), ...]`` from :meth:`recognise`. The triphone sequence is aligned to
+        ``rec``: ``[(unit id, start, end), ...]`` from :meth:`recognize`. The triphone sequence is aligned to
         the speech (speech streams only) in blocks of ``block`` units between the recogniser's unit boundaries,
         so the cost is ``O(T x block x states)`` instead of growing with the utterance's unit count; a block
         that cannot be traversed keeps the recogniser's spans with states spread evenly.
@@ -233,7 +233,7 @@ class HMMLipSynthesizer(LipSynthesizer):
             for a, b in self.own_recognizer.chunks(streams):
                 chunk = {s: x[a:b] for s, x in streams.items()}
                 t0 = clock()
-                rec = self.recognise(chunk)
+                rec = self.recognize(chunk)
                 t1 = clock()
                 ids = self.align(chunk, rec)
                 times["recognition"] += t1 - t0
@@ -242,7 +242,7 @@ class HMMLipSynthesizer(LipSynthesizer):
                 segments += [Segment((a + s) * shift, (a + e) * shift, self.system.units[u]) for u, s, e in rec]
         else:
             t0 = clock()
-            rec, phones = self.recognise_units(Speech(waveform, rate, text, features=streams), T)
+            rec, phones = self.recognize_units(Speech(waveform, rate, text, features=streams), T)
             t1 = clock()
             mode = self.recognition.realign
             realign = mode == "always" or (mode == "transcript" and text is not None)

@@ -61,7 +61,7 @@ def _map(source: str, target: str, name: str) -> str:
     src, tgt = get_phone_set(source), get_phone_set(target)
     table = PHONE_MAPS.get((src.name, tgt.name), {})
     if name in table:
-        return tgt.normalise(table[name])
+        return tgt.normalize(table[name])
     if src.name == tgt.name:
         return name
     p = src.phones[name]
@@ -76,4 +76,4 @@ def map_phone(label: str, source: Union[str, PhoneSet], target: Union[str, Phone
     """The phone of ``target`` for ``label`` of ``source`` (canonical names; unknown labels raise
     :class:`~torchlip.units.UnknownPhoneError`)."""
     src, tgt = get_phone_set(source), get_phone_set(target)
-    return _map(src.name, tgt.name, src.normalise(label))
+    return _map(src.name, tgt.name, src.normalize(label))

@@ -95,7 +95,7 @@ class PhoneSet:
     def __getitem__(self, label: str) -> Phone:
         return self.lookup(label)
 
-    def normalise(self, label: str) -> str:
+    def normalize(self, label: str) -> str:
         """Canonical phone name for ``label`` (stress digits stripped, aliases resolved)."""
         s = label.strip()
         if self.strip_stress:
@@ -108,7 +108,7 @@ class PhoneSet:
         return s
 
     def lookup(self, label: str) -> Phone:
-        return self.phones[self.normalise(label)]
+        return self.phones[self.normalize(label)]
 
     def names(self, kind: Optional[str] = None) -> list[str]:
         return [p.name for p in self.phones.values() if kind is None or p.kind == kind]

@@ -10,7 +10,7 @@ from typing import Optional
 
 import torch
 
-__all__ = ["masked_moments", "mean_variance_normalise", "MeanVarianceNorm"]
+__all__ = ["masked_moments", "mean_variance_normalize", "MeanVarianceNorm"]
 
 
 def masked_moments(x: torch.Tensor, mask: Optional[torch.Tensor] = None, dim: int = -2) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -31,7 +31,7 @@ def masked_moments(x: torch.Tensor, mask: Optional[torch.Tensor] = None, dim: in
     return n.movedim(-2, dim), mean.movedim(-2, dim), var.movedim(-2, dim)
 
 
-def mean_variance_normalise(x: torch.Tensor, mask: Optional[torch.Tensor] = None, dim: int = -2, eps: float = 1e-8) -> torch.Tensor:
+def mean_variance_normalize(x: torch.Tensor, mask: Optional[torch.Tensor] = None, dim: int = -2, eps: float = 1e-8) -> torch.Tensor:
     """Per-sequence normalisation ``(x - mean) / max(std, eps)`` of ``x`` ``(..., T, D)`` over ``dim``.
 
     Statistics come from the frames where ``mask`` ``(..., T)`` is True; all frames are transformed.
@@ -43,7 +43,7 @@ def mean_variance_normalise(x: torch.Tensor, mask: Optional[torch.Tensor] = None
 class MeanVarianceNorm(torch.nn.Module):
     """Feature normalisation with fitted (e.g. per-speaker) or per-utterance statistics.
 
-    * ``per_utterance=True``: ``forward(x, mask)`` is :func:`mean_variance_normalise`.
+    * ``per_utterance=True``: ``forward(x, mask)`` is :func:`mean_variance_normalize`.
     * otherwise call :meth:`fit` on one or more ``(..., T, D)`` batches (statistics accumulate across calls,
       so a whole speaker can be streamed), then ``forward(x) = (x - mean) / std`` with the buffers
       ``count``, ``mean``, ``std`` (saved in the state dict).  :meth:`inverse` undoes it.
@@ -79,7 +79,7 @@ class MeanVarianceNorm(torch.nn.Module):
 
     def forward(self, x: torch.Tensor, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
         if self.per_utterance:
-            return mean_variance_normalise(x, mask, -2, self.eps)
+            return mean_variance_normalize(x, mask, -2, self.eps)
         if self.count == 0:
             raise RuntimeError("MeanVarianceNorm: call fit() first (or use per_utterance=True)")
         return (x - self.mean.to(x)) / self.std.to(x)

@@ -1,6 +1,6 @@
 import torch
 
-from torchlip.features import MeanVarianceNorm, masked_moments, mean_variance_normalise
+from torchlip.features import MeanVarianceNorm, masked_moments, mean_variance_normalize
 
 
 def test_per_utterance_uses_only_valid_frames():
@@ -9,7 +9,7 @@ def test_per_utterance_uses_only_valid_frames():
     mask = torch.ones(2, 50, dtype=torch.bool)
     mask[:, 40:] = False
     x[:, 40:] = 1e6  # junk in masked frames must not move the statistics
-    y = mean_variance_normalise(x, mask)
+    y = mean_variance_normalize(x, mask)
     yv = y[:, :40]
     assert torch.allclose(yv.mean(1), torch.zeros(2, 3, dtype=torch.float64), atol=1e-10)
     assert torch.allclose(yv.std(1, unbiased=False), torch.ones(2, 3, dtype=torch.float64), atol=1e-10)
@@ -17,7 +17,7 @@ def test_per_utterance_uses_only_valid_frames():
 
 def test_constant_dimension_gives_zero_not_nan():
     x = torch.ones(10, 2)
-    y = mean_variance_normalise(x)
+    y = mean_variance_normalize(x)
     assert torch.isfinite(y).all() and (y == 0).all()
 
 
