@@ -3,8 +3,8 @@
 import pytest
 import torch
 
+import torchlip.hmm
 from torchlip import distributed
-from torchlip.hmm import training
 
 
 def test_all_reduce_needs_an_initialised_group():
@@ -12,6 +12,5 @@ def test_all_reduce_needs_an_initialised_group():
         distributed.all_reduce([torch.zeros(2)])
 
 
-def test_hmm_training_names_the_same_hook():
-    assert training.all_reduce is distributed.all_reduce
-    assert training.Reduce is distributed.Reduce
+def test_the_hmm_package_names_the_same_hook():
+    assert torchlip.hmm.all_reduce is distributed.all_reduce

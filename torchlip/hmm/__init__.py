@@ -25,9 +25,9 @@ from torchlip.hmm.topology import Composite, HMMSet
 from torchlip.hmm.multistream import MultiStreamHMM
 from torchlip.hmm.tree import ClusterStats, Question, Tree, articulatory_questions, build_tree
 from torchlip.hmm.stats import HMMStats, StreamStats, accumulate, accumulate_alignment, zero_stats
+from torchlip.distributed import all_reduce
 from torchlip.hmm.training import (
     Reestimation,
-    all_reduce,
     clone_statistics,
     flat_start,
     global_statistics,

@@ -5,8 +5,7 @@ A *batch* is a mapping with ``features`` (``name -> (B, T, D_s)``), ``units (B, 
 
 Distributed training (HERest ``-p``: parallel accumulators): each process passes its share of the batches
 and a ``reduce`` hook, ``reduce(tensors)``, that sums a list of tensors in place over the processes
-(:func:`torchlip.distributed.all_reduce` for ``torch.distributed``; it and :data:`Reduce` are re-exported
-here). Every function here applies it to its accumulators before they are used, so every process ends
+(:func:`torchlip.distributed.all_reduce` for ``torch.distributed``). Every function here applies it to its accumulators before they are used, so every process ends
 with the same model; a process without batches contributes zeros.
 
 One re-estimation (:func:`reestimate`) is the M-step of HInit, HRest and HERest alike:
@@ -31,8 +30,6 @@ from torchlip.hmm.stats import HMMStats, StreamStats, accumulate, accumulate_ali
 from torchlip.hmm.tree import ClusterStats
 
 __all__ = [
-    "Reduce",
-    "all_reduce",
     "Reestimation",
     "stream_log_likelihoods",
     "tie_transitions",

@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from torchlip.functional.paramgen import trajectory_log_likelihood
+from torchlip.functional.trajectory import trajectory_log_likelihood
 
 __all__ = ["MLPG_ENGINE", "length_mask", "normalize_inputs", "head_statistics", "mge_loss", "correlation_loss",
            "trajectory_nll"]

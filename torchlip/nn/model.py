@@ -42,7 +42,8 @@ from typing import List, NamedTuple, Optional, Sequence
 import torch
 from torch import Tensor, nn
 
-from torchlip.functional.paramgen import gv_statistics, mlpg, mlpg_gv
+from torchlip.functional.gv import gv_statistics, mlpg_gv
+from torchlip.functional.paramgen import mlpg
 from torchlip.nn.config import NeuralConfig
 from torchlip.nn.encoders import ConformerEncoder, RecurrentEncoder, reverse_padded  # noqa: F401
 from torchlip.nn.functional import (MLPG_ENGINE, correlation_loss, head_statistics, length_mask,  # noqa: F401

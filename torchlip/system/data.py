@@ -18,14 +18,11 @@ from typing import Dict, List, Sequence
 import torch
 from torch import Tensor
 
-from torchlip.corpus.labels import Segment, merge_segments, unit_frames
-from torchlip.features.lips import motion_columns
-from torchlip.features.streams import MSD_STREAMS, SPEECH_STREAMS, STREAMS, make_streams, stream_dims
+from torchlip.corpus.labels import Segment, merge_segments
+from torchlip.features.streams import STREAMS
 from torchlip.units import get_inventory, get_phone_set
 
-# the streams, unit_frames and motion_columns (the recipe's column selection) are re-exported for the recipe
-__all__ = ["STREAMS", "SPEECH_STREAMS", "MSD_STREAMS", "Item", "stream_dims", "make_streams", "motion_columns",
-           "corpus_phone_set", "phone_units", "contexts", "context_label", "make_batches", "unit_frames"]
+__all__ = ["Item", "corpus_phone_set", "phone_units", "contexts", "context_label", "make_batches", "unit_names"]
 
 
 @dataclass

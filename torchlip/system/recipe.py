@@ -24,7 +24,7 @@ checkpoints.
 
 Distributed: under ``torchrun --nproc_per_node=N`` every process reads the same corpus and config, takes
 every N-th training utterance for its E-steps, and the statistics are summed by the library's ``reduce``
-hook (:func:`~torchlip.hmm.training.all_reduce`, gloo) before each M-step, so every process holds the same
+hook (:func:`~torchlip.distributed.all_reduce`, gloo) before each M-step, so every process holds the same
 model; process 0 writes checkpoints and the model.
 
 Resume: the checkpoint folder ``.<model dir name>.checkpoint`` beside the model directory holds the system
@@ -49,15 +49,17 @@ from torchlip.config import Config
 from torchlip.corpus.screen import screen_features
 from torchlip.hmm import HMMSet, MultiStreamHMM
 from torchlip.hmm.stats import StreamStats
-from torchlip.hmm.training import (Reduce, Reestimation, all_reduce, clone_statistics, flat_start, herest, hinit,
-                                   split_mixtures, update_pool)
+from torchlip.distributed import Reduce, all_reduce
+from torchlip.hmm.training import (Reestimation, clone_statistics, flat_start, herest, hinit, split_mixtures,
+                                   update_pool)
 from torchlip.io import atomic_dir, checkpoint_dir
 from torchlip.lm import BigramLM
 from torchlip.modeldir import model_meta
 from torchlip.features.lips import lip_calibration, motion_columns
-from torchlip.functional.paramgen import gv_statistics
-from torchlip.system.data import (MSD_STREAMS, STREAMS, Item, contexts, corpus_phone_set, make_batches, make_streams,
-                                  phone_units, stream_dims, unit_frames, unit_names)
+from torchlip.corpus.labels import unit_frames
+from torchlip.features.streams import MSD_STREAMS, STREAMS, make_streams, stream_dims
+from torchlip.functional.gv import gv_statistics
+from torchlip.system.data import Item, contexts, corpus_phone_set, make_batches, phone_units, unit_names
 from torchlip.system.hmm_system import HMMSystem, make_pool
 from torchlip.system.refine import lip_alignment, refine
 

@@ -25,8 +25,8 @@ from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 import torch
 from torch import Tensor
 
-from torchlip.hmm.training import Reduce
-from torchlip.system.data import SPEECH_STREAMS
+from torchlip.distributed import Reduce
+from torchlip.features.streams import SPEECH_STREAMS
 
 __all__ = ["lip_alignment", "refinement_objective", "refine"]
 

@@ -47,7 +47,8 @@ from torchlip.config import model_config
 from torchlip.corpus.labels import Segment
 from torchlip.recognition import HMMRecognizer, Recognizer, RecognizerError, Speech, chunk_bounds
 from torchlip.synthesis import LipSynthesizer, Synthesis
-from torchlip.system.data import SPEECH_STREAMS, contexts, make_streams
+from torchlip.features.streams import SPEECH_STREAMS, make_streams
+from torchlip.system.data import contexts
 from torchlip.system.hmm_system import HMMSystem
 
 __all__ = ["HMMLipSynthesizer", "chunk_bounds", "generate_lips"]
