@@ -16,7 +16,7 @@ from torchlip.ensemble import EnsembleConfig, EnsembleLipSynthesizer, fuse_traje
 from torchlip.ensemble.train import member_configs, train_ensemble
 from torchlip.synthesis import LipSynthesizer, ModelFormatError
 
-from fixture_models import REPO
+from fixture_models import REPO, train_py
 
 F64 = torch.float64
 
@@ -192,18 +192,13 @@ progress = false
 """
 
 
-def _train_py(args, cwd, timeout=600):
-    return subprocess.run([sys.executable, str(REPO / "train.py"), *args], capture_output=True, text=True, cwd=cwd,
-                          timeout=timeout, env=dict(os.environ, OMP_NUM_THREADS="1"))
-
-
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """Two models per kind, trained two at a time in worker processes."""
     tmp = tmp_path_factory.mktemp("ensemble")
     toml = tmp / "tiny.toml"
     toml.write_text(TINY.format(seeds=2, workers=2, cache=tmp / "cache"))
-    r = _train_py(["--config", str(toml), "--out", str(tmp / "model")], tmp)
+    r = train_py(["--config", str(toml), "--out", str(tmp / "model")], tmp)
     assert r.returncode == 0, r.stderr[-3000:]
     return tmp / "model", r.stdout, tmp
 
@@ -304,7 +299,7 @@ def test_a_failing_member_in_a_worker_fails_the_run_cleanly(tmp_path):
     toml = tmp_path / "bad.toml"
     toml.write_text(TINY.format(seeds=1, workers=2, cache=tmp_path / "cache")
                     .replace("components = 4", "components = 5000"))
-    r = _train_py(["--config", str(toml), "--out", str(tmp_path / "model"), "--set", "corpus.max_utterances=2"],
+    r = train_py(["--config", str(toml), "--out", str(tmp_path / "model"), "--set", "corpus.max_utterances=2"],
                   tmp_path)
     assert r.returncode == 2 and "5000-component mixture" in r.stderr, r.stderr[-2000:]
     assert not (tmp_path / "model").exists()
