@@ -318,16 +318,22 @@ def test_end_to_end_hmm_model(hmm_model, tmp_path):
 
 
 def test_reference_units_follow_the_system_mapping():
-    from torchlip.evaluation.data import recognized_units, reference_units
-    from torchlip.system.data import phone_units
+    from torchlip.corpus.labels import phone_units
+    from torchlip.evaluation.data import recognized_units
+    from torchlip.units import get_phone_set, to_units
 
     labels = open_corpus("demo")["vtl0131"].load_labels()
+    ps = get_phone_set("sampa-de")
     for inv in ("eVis", "2vis", "phone"):
-        ours = reference_units(labels, inv, "sampa-de", "sil")
-        assert ours == phone_units(labels, inv, "sampa-de", "sil")
+        ours = phone_units(labels, inv, "sampa-de", "sil")
         assert all(a.label != b.label and a.end == b.start for a, b in zip(ours, ours[1:]))  # merged, contiguous
-    assert reference_units(labels, "2vis", "sampa-de", "sil")[0].label == "sil"
-    assert reference_units(labels, "2vis", "sampa-de", "")[0].label == "closed"  # the inventory's own silence
+        units = to_units([s.label for s in labels], inv, "sampa-de")  # the inventory's map, phone by phone
+        at = lambda t: next(u.label for u in ours if u.start <= t < u.end)  # noqa: E731
+        for s, u in zip(labels, units):
+            if s.end > s.start:
+                assert at((s.start + s.end) / 2) == ("sil" if ps.lookup(s.label).is_silence else u), s
+    assert phone_units(labels, "2vis", "sampa-de", "sil")[0].label == "sil"
+    assert phone_units(labels, "2vis", "sampa-de", "")[0].label == "closed"  # the inventory's own silence
     segs = [Segment(0, 0.1, "sil"), Segment(0.1, 0.2, "sil-C_bilabial+V_open"), Segment(0.2, 0.3, "C_bilabial"),
             Segment(0.3, 0.4, "V_open")]
     assert recognized_units(segs) == [Segment(0, 0.1, "sil"), Segment(0.1, 0.3, "C_bilabial"), Segment(0.3, 0.4, "V_open")]

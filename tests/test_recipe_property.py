@@ -21,7 +21,8 @@ from torchlip.config import config_from_dict  # noqa: E402
 from torchlip.corpus import Corpus, Segment, UtteranceFeatures, Utterance  # noqa: E402
 from torchlip.system import HMMSystem, Trainer, TrainingError  # noqa: E402
 from torchlip.features.streams import make_streams  # noqa: E402
-from torchlip.system.data import Item, make_batches, phone_units  # noqa: E402
+from torchlip.corpus.labels import phone_units  # noqa: E402
+from torchlip.system.data import Item, make_batches  # noqa: E402
 from torchlip.windows import DELTA_WINDOWS, apply_windows  # noqa: E402
 
 PHONES = ["sil", "p", "m", "aa", "iy", "uw", "s", "f", "t"]

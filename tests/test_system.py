@@ -20,7 +20,8 @@ from torchlip.config import ConfigError, config_from_dict
 from torchlip.corpus import DEMO_CORPUS, FeatureCache, open_demo_corpus
 from torchlip.synthesis import ModelFormatError
 from torchlip.system import HMMSystem, Trainer, TrainingError, checkpoint_dir, chunk_bounds
-from torchlip.system.data import contexts, phone_units
+from torchlip.corpus.labels import phone_units
+from torchlip.system.data import contexts
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN_PY = ROOT / "train.py"

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import NamedTuple, Optional, Sequence
+from typing import List, NamedTuple, Optional, Sequence
 
 import torch
 from torchlip.io import atomic_path, atomic_write_text
@@ -26,6 +26,7 @@ __all__ = [
     "frame_labels",
     "segments_from_frames",
     "merge_segments",
+    "phone_units",
     "unit_frames",
     "HTK_UNITS_PER_SECOND",
 ]
@@ -200,3 +201,25 @@ def unit_frames(segments: Sequence[Segment], n_frames: int, frame_shift: float) 
         b = n_frames if i == len(segments) - 1 else int(round(s.end / frame_shift))
         spans.append((min(a, n_frames), min(max(b, a), n_frames)))
     return spans
+
+
+def phone_units(segments: Sequence[Segment], inventory: str, phone_set: str, silence: str = "sil",
+                source: str = "") -> List[Segment]:
+    """Phone segments → merged unit segments of ``inventory``: a phone of ``phone_set`` becomes its unit, a silence
+    phone ``silence`` (``""``: the inventory's own mapping); neighbours of one unit merge (:func:`merge_segments`).
+    The rule of the HMM recipe's training labels and of ``evaluate.py``'s reference units; an unknown phone
+    raises, naming ``source``."""
+    from torchlip.units.phones import UnknownPhoneError, get_phone_set
+    from torchlip.units.visemes import get_inventory
+
+    inv = get_inventory(inventory, phone_set)
+    ps = get_phone_set(phone_set)
+    out = []
+    for s in segments:
+        try:
+            p = ps.lookup(s.label)
+        except UnknownPhoneError as e:
+            raise ValueError(f"{source}: label {s.label!r} at {s.start:.3f} s is not a phone of {ps.name} ({e})") from None
+        u = silence if (silence and p.is_silence) else inv.unit(p)
+        out.append(Segment(s.start, s.end, u))
+    return merge_segments(out)

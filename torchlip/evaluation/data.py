@@ -18,10 +18,10 @@ import sys
 from pathlib import Path
 from typing import Iterator, Optional
 
-from torchlip.corpus.labels import Segment, merge_segments
+from torchlip.corpus.labels import Segment, merge_segments, phone_units
 from torchlip.evaluation.report import EvaluationError, UtterancePair, align_pair
 
-__all__ = ["model_info", "load_synthesizer", "feature_config", "screen_policy", "config_of", "test_corpus", "split_seen", "phone_set_of", "reference_units",
+__all__ = ["model_info", "load_synthesizer", "feature_config", "screen_policy", "config_of", "test_corpus", "split_seen", "phone_set_of", 
            "recognized_units", "synthesize_pairs"]
 
 
@@ -133,21 +133,6 @@ def phone_set_of(meta: dict, corpus) -> str:
     return "arpabet"
 
 
-def reference_units(labels, inventory: str, phone_set: str, silence: str = "sil") -> list:
-    """Phone segments → merged unit segments (see the module docstring)."""
-    from torchlip.units import get_phone_set, to_units
-
-    ps = get_phone_set(phone_set)
-    out = []
-    for seg in labels:
-        if silence and ps.lookup(seg.label).is_silence:
-            unit = silence
-        else:
-            unit = to_units([seg.label], inventory, phone_set)[0]
-        out.append(Segment(seg.start, seg.end, unit))
-    return merge_segments(out)
-
-
 def recognized_units(segments) -> list:
     from torchlip.units import parse_triphone
 
@@ -210,7 +195,7 @@ def synthesize_pairs(synth, meta: dict, corpus, cache_dir=None, progress: bool =
         ref_units = None
         if feats.labels and inventory and inventory != "motion":
             try:
-                ref_units = reference_units(feats.labels, inventory, phone_set, silence)
+                ref_units = phone_units(feats.labels, inventory, phone_set, silence, source=utt.id)
             except (UnknownPhoneError, KeyError, ValueError) as e:
                 if not warned:
                     print(f"evaluate.py: {utt.id}: no reference units ({e}); %Corr/%Acc left out", file=sys.stderr)

@@ -3,7 +3,7 @@
 A recogniser's phones (e.g. pocketsphinx's ARPAbet) reach a model trained on another phone set (the built-in
 corpus: German SAMPA, eVis units) in two steps: :func:`torchlip.units.crossmap.map_phone` to the model's
 phone set (lips first), then the model's unit inventory (:func:`torchlip.units.get_inventory`), silence to
-the model's silence unit — the same rule that made the training labels (:func:`torchlip.system.data.phone_units`).
+the model's silence unit — the same rule that made the training labels (:func:`torchlip.corpus.labels.phone_units`).
 Consecutive equal units merge, as they do in training. Models with data-driven motion units have no phone
 map: they can only use their own recogniser.
 """

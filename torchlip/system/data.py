@@ -22,7 +22,7 @@ from torchlip.corpus.labels import Segment, merge_segments
 from torchlip.features.streams import STREAMS
 from torchlip.units import get_inventory, get_phone_set
 
-__all__ = ["Item", "corpus_phone_set", "phone_units", "contexts", "context_label", "make_batches", "unit_names"]
+__all__ = ["Item", "corpus_phone_set", "contexts", "context_label", "make_batches", "unit_names"]
 
 
 @dataclass
@@ -48,24 +48,6 @@ def corpus_phone_set(root, configured: str = "") -> str:
         return str(meta.get("phone_set", "arpabet"))
     except (OSError, ValueError):
         return "arpabet"
-
-
-def phone_units(segments: Sequence[Segment], inventory: str, phone_set: str, silence: str = "sil",
-                source: str = "") -> List[Segment]:
-    """Phone segments → merged unit segments of ``inventory`` (unknown phones raise, naming ``source``)."""
-    from torchlip.units import UnknownPhoneError
-
-    inv = get_inventory(inventory, phone_set)
-    ps = get_phone_set(phone_set)
-    out = []
-    for s in segments:
-        try:
-            p = ps.lookup(s.label)
-        except UnknownPhoneError as e:
-            raise ValueError(f"{source}: label {s.label!r} at {s.start:.3f} s is not a phone of {ps.name} ({e})") from None
-        u = silence if (silence and p.is_silence) else inv.unit(p)
-        out.append(Segment(s.start, s.end, u))
-    return merge_segments(out)
 
 
 def unit_names(inventory: str, phone_set: str, silence: str = "sil", motion_units: int = 0) -> List[str]:

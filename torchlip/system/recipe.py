@@ -59,7 +59,8 @@ from torchlip.features.lips import lip_calibration, motion_columns
 from torchlip.corpus.labels import unit_frames
 from torchlip.features.streams import MSD_STREAMS, STREAMS, make_streams, stream_dims
 from torchlip.functional.gv import gv_statistics
-from torchlip.system.data import Item, contexts, corpus_phone_set, make_batches, phone_units, unit_names
+from torchlip.corpus.labels import phone_units
+from torchlip.system.data import Item, contexts, corpus_phone_set, make_batches, unit_names
 from torchlip.system.hmm_system import HMMSystem, make_pool
 from torchlip.system.refine import lip_alignment, refine
 
