@@ -1,4 +1,5 @@
-"""pyproject.toml declares what the package imports: every third-party import in torchlip/ names a declared
+"""pyproject.toml declares what the package imports: every third-party import in torchlip/, experiments/ and
+benchmarks/ names a declared
 distribution, and what the README's main commands run (train.py, evaluate.py with its report figures,
 synthesis) imports only core dependencies, so that ``pip install -e .`` is enough for them."""
 
@@ -14,7 +15,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 # import name -> distribution name, where they differ
 DISTRIBUTION = {"PIL": "pillow", "imageio_ffmpeg": "imageio-ffmpeg", "vocaltractlab_cython": "vocaltractlab-cython",
-                "yaml": "pyyaml", "sklearn": "scikit-learn"}
+                "yaml": "pyyaml", "sklearn": "scikit-learn", "parselmouth": "praat-parselmouth"}
 # distributions that come with a declared one (pillow: a dependency of matplotlib)
 BUNDLED = {"pillow": "matplotlib"}
 # the packages and modules that train.py, evaluate.py and LipSynthesizer run with the default settings
@@ -53,8 +54,10 @@ def _distribution(module: str) -> str:
 def test_every_third_party_import_is_declared():
     core, extras = _declared()
     missing = {}
-    for path in sorted((REPO / "torchlip").rglob("*.py")):
-        for m in _imports(path):
+    paths = [p for folder in ("torchlip", "experiments", "benchmarks") for p in sorted((REPO / folder).rglob("*.py"))]
+    scripts = {p.stem for p in paths if p.parent.name in ("experiments", "benchmarks")}  # imported beside each other
+    for path in paths:
+        for m in _imports(path) - scripts:
             d = _distribution(m)
             if d not in core | extras and BUNDLED.get(d) not in core:
                 missing.setdefault(d, []).append(str(path.relative_to(REPO)))
