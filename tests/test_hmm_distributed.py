@@ -3,11 +3,15 @@
 import datetime
 import os
 
+import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from torchlip.hmm import GaussianMixturePool, HMMSet, MSDPool, MultiStreamHMM, flat_start, herest, split_mixtures
+
+# trains in two gloo processes
+pytestmark = pytest.mark.slow
 
 D64 = torch.float64
 

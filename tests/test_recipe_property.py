@@ -25,6 +25,9 @@ from torchlip.corpus.labels import phone_units  # noqa: E402
 from torchlip.system.data import Item, make_batches  # noqa: E402
 from torchlip.windows import DELTA_WINDOWS, apply_windows  # noqa: E402
 
+# trains the whole recipe on many generated corpora
+pytestmark = pytest.mark.slow
+
 PHONES = ["sil", "p", "m", "aa", "iy", "uw", "s", "f", "t"]
 LIP_NAMES = ("opening", "protrusion", "d_opening", "d_protrusion", "dd_opening", "dd_protrusion")
 DEFECTS = ("lips_gap", "lips_lost", "constant_lip", "unvoiced", "unknown_phone", "no_labels", "tiny", "none")

@@ -23,6 +23,9 @@ from torchlip.system import HMMSystem, Trainer, TrainingError, checkpoint_dir, c
 from torchlip.corpus.labels import phone_units
 from torchlip.system.data import contexts
 
+# every test trains a tiny HMM system (the module's fixture or its own)
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN_PY = ROOT / "train.py"
 

@@ -15,6 +15,9 @@ from torchlip.animation.viewer import write_viewer
 
 from browser import needs_browser, open_page
 
+# drives a headless Chromium
+pytestmark = pytest.mark.slow
+
 
 FPS = 30.0
 CLOSED_T, OPEN_T = 0.4, 1.5
