@@ -171,12 +171,14 @@ def kit_dir(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_kit_progress_in_a_log_file_is_plain_lines(kit_dir):
     text = (kit_dir.parent / "log").read_text()
     assert "\r" not in text  # no redrawn bars
     assert re.fullmatch(r"render: 6/6 clip \(100 %\) in \d+(\.\d)? s\n", text), text
 
 
+@pytest.mark.slow
 def test_kit_files(kit_dir):
     kit = read_kit(kit_dir)
     assert {c: v["name"] for c, v in kit["conditions"].items()} == {"c1": "replay", "c2": "late", "c3": "original"}
@@ -207,6 +209,7 @@ def test_kit_files(kit_dir):
     assert "Audio: aac" in probe.stderr and "Video: h264" in probe.stderr
 
 
+@pytest.mark.slow
 def test_ab_results_cli(kit_dir, tmp_path, capsys):
     kit = read_kit(kit_dir)
     # prefer the original, then the replay, over the delayed replay
@@ -250,6 +253,7 @@ def browser(kit_dir):
 
 
 @needs_browser
+@pytest.mark.slow
 def test_page_plays_pairs_and_saves_answers(browser, kit_dir):
     kit = read_kit(kit_dir)
     browser.evaluate("document.getElementById('participant').value = 'P1'")
@@ -282,6 +286,7 @@ def test_page_plays_pairs_and_saves_answers(browser, kit_dir):
 # --- a kit of real trained models (the tiny HMM and neural fixtures of conftest) ---------------------------
 
 
+@pytest.mark.slow
 def test_kit_of_trained_models_from_the_command_line(hmm_model, neural_model, tmp_path):
     import subprocess
     import sys

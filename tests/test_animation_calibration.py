@@ -47,6 +47,7 @@ def _lip_gaps(model, audio, out):
     return np.linalg.norm(cp[:, 0] - cp[:, 1], axis=1)
 
 
+@pytest.mark.slow
 def test_a_real_speakers_model_closes_the_face(stem_model, tmp_path):
     model, root = stem_model
     meta = json.loads((model / "model.json").read_text())

@@ -52,6 +52,7 @@ def test_model_folder_that_is_not_a_model(tmp_path, capsys):
     assert not (tmp_path / "a.glb").exists()
 
 
+@pytest.mark.slow
 def test_npz_and_csv_exports_round_trip(tmp_path, traj_csv, face):
     mesh, spec, rig = face
     path, values = traj_csv
@@ -73,6 +74,7 @@ def test_npz_and_csv_exports_round_trip(tmp_path, traj_csv, face):
     assert header[:3] == ["time", "opening", "width"] and header[-1] == "right_corner_z" and len(header) == 15
 
 
+@pytest.mark.slow
 def test_obj_folder_holds_every_deformed_frame(tmp_path, traj_csv, face):
     mesh, spec, rig = face
     path, values = traj_csv
@@ -144,6 +146,7 @@ def test_bad_input_is_named(tmp_path, monkeypatch, capsys, args, message):
     assert not list(tmp_path.glob("a.*"))
 
 
+@pytest.mark.slow
 def test_gif_preview(tmp_path, face):
     from PIL import Image
 
@@ -163,6 +166,7 @@ def test_gif_preview(tmp_path, face):
     assert dark[1] > dark[0] + 0.01, dark
 
 
+@pytest.mark.slow
 def test_mp4_preview_muxes_the_audio(tmp_path):
     imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
     pytest.importorskip("matplotlib")
@@ -194,6 +198,7 @@ def test_mp4_without_imageio_ffmpeg_says_what_to_install(tmp_path, monkeypatch, 
 # --- with a model: the files hold the model's own features -----------------------------------------------------
 
 
+@pytest.mark.slow
 def test_csv_from_a_model_holds_its_own_lip_features(tmp_path, feature_cache, references, face):
     """A model of opening + protrusion (the replaying fixture, with a lip calibration): the CSV holds exactly
     those two features under the model's names, as they are animated (mapped onto the mesh), not the rig's
@@ -234,6 +239,7 @@ def test_csv_from_a_model_holds_its_own_lip_features(tmp_path, feature_cache, re
         np.testing.assert_allclose(z["control_points"].reshape(len(tracks), -1), table[:, 3:], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_help_describes_auto_as_the_recogniser_does():
     """``auto`` is chosen per utterance (torchlip.system.synthesizer): the model's own recogniser where the speech
     fits its training voice, pocketsphinx otherwise and whenever a transcript is given; hmm without
@@ -246,6 +252,7 @@ def test_help_describes_auto_as_the_recogniser_does():
     assert "without pocketsphinx (or for a model of motion units) ``auto`` is ``hmm``" in text
 
 
+@pytest.mark.slow
 def test_console_script_module_runs():
     r = subprocess.run([sys.executable, "-m", "torchlip.cli", "animate", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "--trajectory" in r.stdout and "rhubarb-json" in r.stdout

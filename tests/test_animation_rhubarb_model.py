@@ -83,6 +83,7 @@ def demo_wav(tmp_path_factory):
 @needs_ref
 @pytest.mark.parametrize("fmt, ext, golden", [("rhubarb-tsv", "tsv", "out.tsv"), ("rhubarb-json", "json", "out.json"),
                                               ("rhubarb-xml", "xml", "out.xml"), ("moho-dat", "dat", "out.dat")])
+@pytest.mark.slow
 def test_model_cues_have_rhubarbs_format(hmm_model, demo_wav, tmp_path, capsys, fmt, ext, golden):
     out = tmp_path / f"cues.{ext}"
     assert main(["animate", "--model", str(hmm_model), "--audio", str(demo_wav), "--out", str(out), "--format", fmt]) == 0
@@ -112,6 +113,7 @@ def test_model_cues_have_rhubarbs_format(hmm_model, demo_wav, tmp_path, capsys, 
         assert format_rhubarb(cues, int(duration * 100), ext, sound_file=str(demo_wav.resolve())) == text
 
 
+@pytest.mark.slow
 def test_model_cues_without_extended_shapes(hmm_model, demo_wav, tmp_path):
     out = tmp_path / "cues.tsv"
     assert main(["animate", "--model", str(hmm_model), "--audio", str(demo_wav), "--out", str(out),
@@ -120,6 +122,7 @@ def test_model_cues_without_extended_shapes(hmm_model, demo_wav, tmp_path):
     assert {u[2] for u in units} <= set("ABCDEF") and out.read_text().splitlines()[-1].endswith("\tA")
 
 
+@pytest.mark.slow
 def test_model_cues_need_audio_and_a_model(hmm_model, tmp_path, capsys):
     assert main(["animate", "--model", str(hmm_model), "--out", str(tmp_path / "c.tsv")]) == 2
     assert "--audio is required" in capsys.readouterr().err
@@ -127,6 +130,7 @@ def test_model_cues_need_audio_and_a_model(hmm_model, tmp_path, capsys):
     assert "no trained model" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_transcript_needs_a_recogniser_that_aligns(hmm_model, demo_wav, tmp_path, capsys):
     text = tmp_path / "dialog.txt"
     text.write_text("hello")
@@ -137,6 +141,7 @@ def test_a_transcript_needs_a_recogniser_that_aligns(hmm_model, demo_wav, tmp_pa
 
 @needs_ps
 @pytest.mark.parametrize("fmt", ["rhubarb-json", "csv"])
+@pytest.mark.slow
 def test_a_transcript_that_cannot_be_aligned_is_one_line(hmm_model, demo_wav, tmp_path, capsys, fmt):
     """96 words for 1.5 s of speech: pocketsphinx finds no alignment and recognises the phones instead; the
     command says so in one line naming the transcript (no UserWarning with its source line) and still writes."""
@@ -163,6 +168,7 @@ def test_a_transcript_that_cannot_be_aligned_is_one_line(hmm_model, demo_wav, tm
 @needs_ps
 @needs_haskins
 @pytest.mark.parametrize("with_text", [False, True])
+@pytest.mark.slow
 def test_pocketsphinx_cues_close_over_real_bilabials(hmm_model, tmp_path, capsys, with_text):
     from torchlip.corpus import open_corpus
 

@@ -28,6 +28,7 @@ def to_band(A, p):
 
 @pytest.mark.parametrize("engine", ["sweep", "cr"])
 @pytest.mark.parametrize("T,p", [(1, 2), (2, 2), (3, 2), (7, 2), (10, 1), (13, 3), (33, 4), (64, 2), (5, 0), (100, 6)])
+@pytest.mark.slow
 def test_solve_logdet_and_inverse_band_match_dense(T, p, engine):
     A, band = random_banded(2, T, p, 3, seed=T * 10 + p)
     fac = BandedSPD(band, engine=engine)

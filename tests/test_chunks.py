@@ -81,6 +81,7 @@ def test_stitching_holds_and_interpolates_outside_the_chunks():
         stitch_chunks([a], [(0, 2)], 3)
 
 
+@pytest.mark.slow
 def test_frame_synthesis_is_unchanged_by_a_long_silence_around_the_speech(neural_model):
     from torchlip.corpus import open_demo_corpus
     from torchlip.corpus.cache import waveform_features

@@ -121,6 +121,7 @@ def test_bad_override_syntax():
         apply_overrides({}, ["states=3"])
 
 
+@pytest.mark.slow
 def test_a_trained_models_config_round_trips(hmm_model, neural_model):
     import json
 

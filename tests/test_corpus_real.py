@@ -41,6 +41,7 @@ def test_stem_layout_split_and_durations(shared_data):
         assert abs(info.duration - m.duration) <= 0.1, u.id
 
 
+@pytest.mark.slow
 def test_stem_features_and_opening_energy_correlation(shared_data):
     c = _corpus(shared_data, "stem-e2va")
     o_all, e_all = [], []
@@ -78,6 +79,7 @@ def test_mocha_protrusion_labels_and_short_ema(shared_data):
     assert torch.isfinite(f.lips).all()
 
 
+@pytest.mark.slow
 def test_haskins_structs(shared_data):
     c = _corpus(shared_data, "haskins-ieee")
     assert len(c) == 2
@@ -94,6 +96,7 @@ def test_haskins_structs(shared_data):
         assert f.lips_valid.float().mean() > 0.95
 
 
+@pytest.mark.slow
 def test_xrmb_dropouts(shared_data):
     c = _corpus(shared_data, "xrmb")
     u = c["jw11_tp005"]

@@ -92,6 +92,7 @@ def _clip(path: Path, fraction: float) -> None:
     sf.write(path, np.clip(x * gain, -1.0, 1.0), sr, subtype="PCM_16")
 
 
+@pytest.mark.slow
 def test_screen_features_decides_per_utterance(tmp_path):
     ids = [f"vtl000{k}" for k in range(8)]
     root = _demo_copy(tmp_path, ids)
@@ -176,6 +177,7 @@ def defective_stem(tmp_path_factory):
     return tmp, root, defects
 
 
+@pytest.mark.slow
 def test_train_py_trains_on_the_rest_and_records_what_it_left_out(defective_stem):
     tmp, root, d = defective_stem
     out = tmp / "model"
@@ -211,6 +213,7 @@ def test_train_py_trains_on_the_rest_and_records_what_it_left_out(defective_stem
     assert "## Data screening" in md and f"| {d['test_truncated']} | not scored |" in md
 
 
+@pytest.mark.slow
 def test_train_py_strict_names_every_defect_at_once(defective_stem):
     tmp, root, d = defective_stem
     out = tmp / "strict"
@@ -224,6 +227,7 @@ def test_train_py_strict_names_every_defect_at_once(defective_stem):
 
 
 @pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.slow
 def test_an_ensemble_reports_its_screening_once(defective_stem, workers):
     """The ensemble screens the corpus once; its members (in this process or in worker processes) do not log
     the same findings again."""

@@ -34,6 +34,7 @@ def test_demo_corpus_layout_and_size(demo):
         assert abs(m.duration - info.duration) < 0.01
 
 
+@pytest.mark.slow
 def test_demo_lips_follow_the_phones(demo):
     """Exact labels as oracle: lips are closed in bilabial closures and open in open vowels."""
     closed, open_ = [], []
@@ -54,6 +55,7 @@ def test_demo_lips_follow_the_phones(demo):
     assert np.median(closed) < 2.0 < np.median(open_) - 5.0  # mm
 
 
+@pytest.mark.slow
 def test_demo_f0_tracker_against_the_imposed_contour(demo):
     errs, n = 0, 0
     for u in demo.utterances[:20]:

@@ -154,6 +154,7 @@ def check_consistent(d: Decoded, b, L, T):
 
 @pytest.mark.parametrize("entry_width", [1, 2])
 @pytest.mark.parametrize("lm_scale,insertion_penalty", [(1.0, 0.0), (2.5, -1.5), (0.5, 3.0), (0.0, -0.7)])
+@pytest.mark.slow
 def test_matches_brute_force(entry_width, lm_scale, insertion_penalty):
     gen = torch.Generator().manual_seed(entry_width * 1000 + int(lm_scale * 10) + int(insertion_penalty * 7))
     T = 7 if entry_width == 1 else 6  # entry_width 2 has many more hypotheses
@@ -330,6 +331,7 @@ def test_insertion_penalty_never_adds_units():
         assert counts[0] > 12 > counts[-1]
 
 
+@pytest.mark.slow
 def test_ragged_batch_equals_one_by_one():
     gen = torch.Generator().manual_seed(11)
     hs = random_set(gen, [2, 3, 4, 3, 5, 2], max_skip=1, entry_width=2)

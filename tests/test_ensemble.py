@@ -203,6 +203,7 @@ def trained(tmp_path_factory):
     return tmp / "model", r.stdout, tmp
 
 
+@pytest.mark.slow
 def test_train_py_writes_one_directory_with_every_member(trained):
     model, stdout, tmp = trained
     assert "4 member models, 2 at a time" in stdout and "held-out (2 utterances)" in stdout
@@ -222,6 +223,7 @@ def test_train_py_writes_one_directory_with_every_member(trained):
     assert j0 != (model / "members/joint-1/model.safetensors").read_bytes()  # another seed, another model
 
 
+@pytest.mark.slow
 def test_synthesis_is_the_fusion_of_the_members(trained):
     from torchlip.corpus import open_demo_corpus
 
@@ -258,6 +260,7 @@ def test_synthesis_is_the_fusion_of_the_members(trained):
         EnsembleLipSynthesizer(members, weights, "training")
 
 
+@pytest.mark.slow
 def test_evaluate_py_scores_the_ensemble(trained, tmp_path):
     model, _, _ = trained
     r = subprocess.run([sys.executable, str(REPO / "evaluate.py"), "--model", str(model), "--out", str(tmp_path / "rep"),
@@ -268,6 +271,7 @@ def test_evaluate_py_scores_the_ensemble(trained, tmp_path):
     assert rep["n_utterances"] == 2 and 0.0 <= rep["closure_f1"] <= 1.0
 
 
+@pytest.mark.slow
 def test_resume_keeps_finished_members_and_retrains_changed_ones(trained, tmp_path):
     """An interrupted run leaves its finished members in .OUT.checkpoint/members; --resume keeps those trained
     with the same config and trains the others."""
@@ -293,6 +297,7 @@ def test_resume_keeps_finished_members_and_retrains_changed_ones(trained, tmp_pa
         ["members/joint-0", "members/neural-0"]
 
 
+@pytest.mark.slow
 def test_a_failing_member_in_a_worker_fails_the_run_cleanly(tmp_path):
     """A member's error, raised in its worker process, is train.py's error (exit 2, the reason named), and no
     model directory is written."""
@@ -305,6 +310,7 @@ def test_a_failing_member_in_a_worker_fails_the_run_cleanly(tmp_path):
     assert not (tmp_path / "model").exists()
 
 
+@pytest.mark.slow
 def test_a_broken_ensemble_directory_is_refused(trained, tmp_path):
     model, _, _ = trained
     bad = tmp_path / "bad"

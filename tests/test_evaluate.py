@@ -133,6 +133,7 @@ def test_a_failed_report_leaves_the_old_one(tmp_path, monkeypatch):
 # --- the --model path ------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_replayed_motion_scores_perfectly(tmp_path, feature_cache, references):
     model = make_model(tmp_path / "replay", feature_cache)
     out = tmp_path / "report"
@@ -255,6 +256,7 @@ def test_errors_exit_2_and_write_nothing(tmp_path, feature_cache, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad", "empty", "foreign", "replay", "silent"]
 
 
+@pytest.mark.slow
 def test_subprocess_refuses_a_missing_model(tmp_path):
     r = subprocess.run([sys.executable, str(REPO / "evaluate.py"), "--model", str(tmp_path / "none"),
                         "--out", str(tmp_path / "rep")], capture_output=True, text=True, cwd=tmp_path)
@@ -288,6 +290,7 @@ def test_compare_side_by_side(tmp_path, capsys):
     assert head == f"| measure | good ({tmp_path / 'good'}) | good ({tmp_path / 'again'}) |"
 
 
+@pytest.mark.slow
 def test_end_to_end_hmm_model(hmm_model, tmp_path):
     out = tmp_path / "report"
     r = subprocess.run([sys.executable, str(REPO / "evaluate.py"), "--model", str(hmm_model), "--out", str(out),
@@ -339,6 +342,7 @@ def test_reference_units_follow_the_system_mapping():
     assert recognized_units(segs) == [Segment(0, 0.1, "sil"), Segment(0.1, 0.3, "C_bilabial"), Segment(0.3, 0.4, "V_open")]
 
 
+@pytest.mark.slow
 def test_a_damaged_model_directory_exits_2(hmm_model, tmp_path, capsys):
     broken = tmp_path / "broken"
     shutil.copytree(hmm_model, broken)
@@ -350,6 +354,7 @@ def test_a_damaged_model_directory_exits_2(hmm_model, tmp_path, capsys):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_end_to_end_neural_model_and_comparison(neural_model, hmm_model, tmp_path):
     out = tmp_path / "neural-report"
     r = subprocess.run([sys.executable, str(REPO / "evaluate.py"), "--model", str(neural_model), "--out", str(out),

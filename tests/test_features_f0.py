@@ -48,6 +48,7 @@ def test_sine_440_has_no_octave_error():
 
 
 @pytest.mark.parametrize("f0", [80.0, 150.0, 250.0, 400.0])
+@pytest.mark.slow
 def test_constant_harmonic_f0(f0):
     x, _ = _pulses(lambda t: torch.full_like(t, f0), 16000, 0.5)
     p = track_pitch(x, 16000)
@@ -159,6 +160,7 @@ def _praat_reference(wav, sr, n_frames, parselmouth):
     ],
     ids=["stem", "mocha", "xrmb", "haskins"],
 )
+@pytest.mark.slow
 def test_against_praat_on_real_speech(shared_data, files):
     parselmouth = pytest.importorskip("parselmouth", reason="praat-parselmouth (dev dependency) not installed")
     gpe, vde, n, nb = 0.0, 0.0, 0, 0

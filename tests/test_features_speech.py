@@ -90,6 +90,7 @@ def test_batched_equals_single():
 
 
 @pytest.mark.parametrize("rate", [16000, 22050, 44100, 48000])
+@pytest.mark.slow
 def test_any_input_rate_gives_the_model_rate_features(rate):
     # mel bands below the resampler's transition band (a 16 kHz file has nothing above it either)
     ref = SpeechFeatures(16000, f_max=7000)(_signal(16000, 1.0))

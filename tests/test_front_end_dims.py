@@ -30,6 +30,7 @@ def _synthesise(model_dir):
     return synth, out
 
 
+@pytest.mark.slow
 def test_hmm_system_with_other_cepstral_order(tmp_path, cache):
     from torchlip.system import Trainer
 
@@ -47,6 +48,7 @@ def test_hmm_system_with_other_cepstral_order(tmp_path, cache):
     assert res.units  # recognised from 27-dimensional speech features
 
 
+@pytest.mark.slow
 def test_neural_model_with_other_cepstral_order(tmp_path, cache):
     from torchlip.nn.train import train_neural
 

@@ -18,6 +18,7 @@ def problem(B, T, D, K, seed):
 
 @pytest.mark.parametrize("windows,D", [(DELTA_WINDOWS, 2), (DELTA_WINDOWS, 5), (WIDE, 3)])
 @pytest.mark.parametrize("ragged", [False, True])
+@pytest.mark.slow
 def test_compiled_equals_tensor_recursion(windows, D, ragged):
     B, T = 3, 120
     mean, prec = problem(B, T, D, len(windows), seed=D + 7 * ragged)

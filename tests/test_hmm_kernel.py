@@ -219,6 +219,7 @@ def test_viterbi_compiled_equals_tensor(banded, dtype, B):
     assert bool((a.paths[~ok] == -1).all())
 
 
+@pytest.mark.slow
 def test_viterbi_wide_dense():
     """More than 127 predecessors per state: the one-sequence-at-a-time kernel (int32 backpointers)."""
     g = torch.Generator().manual_seed(9)
@@ -236,6 +237,7 @@ def test_viterbi_wide_dense():
     assert_fb_close(f, r, 1e-10)
 
 
+@pytest.mark.slow
 def test_threads_give_the_same_results(monkeypatch):
     em, A, init, final, lengths = problem(13, 25, 6, 4, banded=True)
     kw = dict(log_final=final, banded=True)
@@ -371,6 +373,7 @@ def left_to_right_dense(S, skip, g, dtype=torch.float64):
 
 @pytest.mark.parametrize("skip", [False, True])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.slow
 def test_viterbi_dense_with_zeros_matches_tensor_and_brute_force(skip, dtype):
     """Dense transitions that are mostly zero (left-to-right): the compiled kernel visits only the finite
     predecessors (two per state, the branch-free step; three with skips); paths, scores and ties against the

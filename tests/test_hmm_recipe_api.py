@@ -65,6 +65,7 @@ def test_reduce_hook_sees_every_accumulator_and_a_process_without_data_contribut
         herest(alone, [], 1)
 
 
+@pytest.mark.slow
 def test_hinit_one_round_at_a_time_equals_hinit():
     g = torch.Generator().manual_seed(0)
     segs = []
@@ -159,6 +160,7 @@ def test_clone_statistics_sum_over_the_clones_of_a_unit_to_its_statistics():
         clone_statistics(m, [batch], 4)
 
 
+@pytest.mark.slow
 def test_refinement_steps_one_at_a_time_equal_one_call_and_lower_the_error():
     from types import SimpleNamespace
 

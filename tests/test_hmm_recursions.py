@@ -227,6 +227,7 @@ def test_bad_input():
         forward_backward(em, A, init, method="magic")
 
 
+@pytest.mark.slow
 def test_float32_long_sequences_match_float64():
     em, W, init, final, lengths = long_chain(4, 1000, 120, [1000, 900, 700, 400])
     r64 = forward_backward(em, W, init, lengths, log_final=final, banded=True)

@@ -50,6 +50,7 @@ def make_model(num_units=3, E=2, M=1, D=2, f0=False, max_skip=1):
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10_000), M=st.integers(1, 3), f0=st.booleans())
+@pytest.mark.slow
 def test_em_log_likelihood_non_decreasing(seed, M, f0):
     batches = [make_data(seed, f0=f0), make_data(seed + 1, f0=f0)]
     model = make_model(M=1, f0=f0)

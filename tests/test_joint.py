@@ -80,6 +80,7 @@ def test_m_step_and_densities_against_per_component_formulas():
     torch.testing.assert_close(ll, ref, atol=1e-7, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_em_log_likelihood_is_non_decreasing(known):
     x = known[3]
     for floor in (1e-12, 1e-3):
@@ -329,6 +330,7 @@ def trained(tmp_path_factory):
     return tmp / "model", r.stdout
 
 
+@pytest.mark.slow
 def test_train_py_end_to_end(trained):
     from torchlip.corpus import open_corpus
     from torchlip.features import load_audio
@@ -364,6 +366,7 @@ def test_train_py_end_to_end(trained):
         LipSynthesizer.load(model_dir, recognizer="pocketsphinx")
 
 
+@pytest.mark.slow
 def test_damaged_model_dirs_are_refused(tmp_path, trained):
     model_dir, _ = trained
 
@@ -388,6 +391,7 @@ def test_damaged_model_dirs_are_refused(tmp_path, trained):
         LipSynthesizer.load(d)
 
 
+@pytest.mark.slow
 def test_no_usable_utterances_is_a_clear_error(tmp_path):
     from torchlip.corpus import open_corpus
 
@@ -405,6 +409,7 @@ def test_no_usable_utterances_is_a_clear_error(tmp_path):
     assert "Traceback" not in r.stderr and not (tmp_path / "m").exists()
 
 
+@pytest.mark.slow
 def test_too_few_frames_for_the_mixture_is_a_clear_error(tmp_path):
     toml = tmp_path / "tiny.toml"
     toml.write_text(TINY_JOINT.format(cache=tmp_path / "cache", transitions="none").replace("components = 4",
@@ -420,6 +425,7 @@ STEM = REPO.parent / "shared" / "data" / "stem-e2va"
 
 
 @pytest.mark.skipif(not (STEM / "wavfiles").is_dir(), reason="../shared/data/stem-e2va is not here")
+@pytest.mark.slow
 def test_stem_speaker_tiny(tmp_path):
     """Texts 01-03 of speaker CXY, text 14 held out: the model trains on EMA lips with dropouts masked, and its
     held-out opening follows the recorded one (r > 0)."""
@@ -460,6 +466,7 @@ def test_utterance_normalisation_of_the_speech_statics():
         load_config("configs/stem-e2va.toml", overrides=['joint.normalize="speaker"'])
 
 
+@pytest.mark.slow
 def test_generic_config_trains_an_unlabelled_corpus(tmp_path):
     """configs/generic.toml is the recipe for any corpus without labels: a generic-layout folder with audio and
     motion only trains its ensemble (joint + BiLSTM members); `--set model.kind="hmm"` on the same folder asks
@@ -505,6 +512,7 @@ def test_voicing_distances_against_brute_force():
                 assert got[t].tolist() == pytest.approx([min(nxt, limit), min(prv, limit)], abs=1e-9), (T, p, limit, t)
 
 
+@pytest.mark.slow
 def test_position_statics_are_appended_and_read_at_synthesis(tmp_path):
     """joint.position > 0 adds the two voicing distances to the statics; the model trains and synthesises with
     them (its input has two more columns), and 0 leaves the statics as they were."""

@@ -151,6 +151,7 @@ def test_refinement_lowers_the_error_and_keeps_frozen_parameters():
         refine_conditional(cond, zs, ps, ys, [v & False for v in vs], DELTA_WINDOWS, epochs=1)
 
 
+@pytest.mark.slow
 def test_train_py_with_refinement(tmp_path):
     toml = tmp_path / "tiny.toml"
     toml.write_text(TINY_JOINT.format(cache=tmp_path / "cache", transitions="none")

@@ -78,6 +78,7 @@ def test_config_checks():
 
 
 @needs_ps
+@pytest.mark.slow
 def test_unlabelled_corpus_trains_on_recognised_phones(tmp_path):
     from torchlip import LipSynthesizer
     from torchlip.system import Trainer

@@ -101,6 +101,7 @@ def max_matching_brute_force(r, s, tol):
 
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.integers(0, 60), max_size=12), st.lists(st.integers(0, 60), max_size=12), st.integers(0, 8))
+@pytest.mark.slow
 def test_greedy_matching_is_maximum(r, s, tol):
     assert match_events(torch.tensor(r, dtype=torch.int64), torch.tensor(s, dtype=torch.int64), tol) == \
         max_matching_brute_force(r, s, tol)

@@ -69,6 +69,7 @@ def test_batched_equals_per_sequence_and_unbatched(engine):
 
 
 @pytest.mark.parametrize("D", [2, 5])
+@pytest.mark.slow
 def test_engines_agree_on_long_sequences(D):
     # Several assembly/factorisation blocks, with sequence ends and excluded frames on block boundaries.
     mean, prec = random_problem(2, 1500, 3, D, seed=3)
@@ -104,6 +105,7 @@ def test_global_precision_equals_broadcast_per_frame(engine):
 
 
 @pytest.mark.parametrize("name", list(WINDOW_SETS))
+@pytest.mark.slow
 def test_unit_precision_is_the_least_squares_projection(name):
     windows = WINDOW_SETS[name]
     K = len(windows)
@@ -166,6 +168,7 @@ def test_zero_precision_rows_carry_no_information():
 
 
 @pytest.mark.parametrize("engine", ENGINES)
+@pytest.mark.slow
 def test_gradcheck_mean_and_precision_on_a_ragged_batch(engine):
     mean, prec = random_problem(2, 9, 3, 2, seed=4)
     mean.requires_grad_(True)
@@ -268,6 +271,7 @@ def mixture_problem(B=2, T=40, M=3, D=2, seed=0):
 
 
 @pytest.mark.parametrize("seed", range(6))
+@pytest.mark.slow
 def test_mlpg_em_likelihood_never_decreases(seed):
     logw, means, precs = mixture_problem(seed=seed)
     c, hist = mlpg_em(logw, means, precs, lengths=torch.tensor([40, 27]), max_iterations=30)
@@ -482,6 +486,7 @@ def test_concurrent_calls_from_python_threads_are_safe():
         torch.testing.assert_close(got, exp, atol=0, rtol=0)
 
 
+@pytest.mark.slow
 def test_serial_and_parallel_kernels_agree(monkeypatch):
     from torchlip.functional import _ldl_sweep
 

@@ -68,6 +68,7 @@ def values_and_gradients(mean, prec, windows, weights, **kw):
 @pytest.mark.parametrize("name", list(THREE_TAP))
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("B,T,D", [(1, 1, 1), (1, 2, 2), (1, 40, 2), (6, 37, 2), (9, 300, 3), (3, 61, 7)])
+@pytest.mark.slow
 def test_streaming_kernel_matches_band_kernel_tensor_path_and_dense(name, dtype, B, T, D, kernel_calls, monkeypatch):
     windows = THREE_TAP[name]
     K = len(windows)
@@ -91,6 +92,7 @@ def test_streaming_kernel_matches_band_kernel_tensor_path_and_dense(name, dtype,
 
 
 @pytest.mark.parametrize("name", ["seed", "asymmetric", "smoothing-first"])
+@pytest.mark.slow
 def test_streaming_gradcheck_ragged_masked_broadcast_and_unbatched(name):
     windows = THREE_TAP[name]
     K = len(windows)
@@ -125,6 +127,7 @@ def test_streaming_gradients_equal_autograd_through_a_dense_solve():
         torch.testing.assert_close(gp[0, :, d::D], p.grad, atol=1e-12, rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_broadcast_upstream_gradient_equals_an_explicit_one():
     mean, prec = random_problem(4, 50, 3, 2, seed=6)
     lengths, mask = ragged(4, 50, seed=2)
@@ -230,6 +233,7 @@ def general_path(mean, prec, windows, w):
 
 @pytest.mark.parametrize("name", list(THREE_TAP))
 @pytest.mark.parametrize("B,T,D", [(1, 1, 1), (1, 2, 2), (3, 3, 1), (2, 40, 3), (5, 33, 2), (2, 17, 7)])
+@pytest.mark.slow
 def test_paired_systems_equal_the_general_path_bit_for_bit(name, B, T, D):
     # Complete systems go through the kernel two at a time (assembly, then factor and solve side by side);
     # the arithmetic is the same as the one-system path's, so the results are identical, not just close.
@@ -242,6 +246,7 @@ def test_paired_systems_equal_the_general_path_bit_for_bit(name, B, T, D):
 
 
 @pytest.mark.parametrize("name", ["seed", "asymmetric", "static"])
+@pytest.mark.slow
 def test_paired_and_single_systems_mixed_match_dense_and_gradcheck(name, monkeypatch):
     # B D = 9 systems: pairs of complete ones, a pair with an incomplete one (one system at a time) and a
     # last system on its own; a global precision (stride 0) and a float64 gradcheck.

@@ -76,6 +76,7 @@ def _weights(model_dir):
 
 @pytest.mark.parametrize("encoder", ["bilstm", "bigru", "conformer"])
 @pytest.mark.parametrize("head", ["mlpg", "regression"])
+@pytest.mark.slow
 def test_shapes_and_padding(encoder, head):
     m = _model(encoder=encoder, head=head).eval()
     sp, f0, vo, L = _batch()
@@ -103,6 +104,7 @@ def test_reverse_padded_is_its_own_inverse():
     assert torch.equal(reverse_padded(r, L), x)
 
 
+@pytest.mark.slow
 def test_mlpg_head_output_is_mlpg_of_its_statistics():
     m = _model()
     sp, f0, vo, L = _batch()
@@ -123,6 +125,7 @@ def test_mlpg_head_output_is_mlpg_of_its_statistics():
 
 
 @pytest.mark.parametrize("head,loss", [("mlpg", "mge"), ("mlpg", "trajectory"), ("regression", "mge")])
+@pytest.mark.slow
 def test_gradient_reaches_the_encoder(head, loss):
     m = _model(head=head, loss=loss, encoder="bilstm")
     sp, f0, vo, L = _batch()
@@ -248,6 +251,7 @@ def test_shipped_configs():
 # ------------------------------------------------------------------------------------------------- training
 
 
+@pytest.mark.slow
 def test_same_seed_same_weights(tmp_path, cache, trained):
     out = tmp_path / "again"
     train_neural(_cfg(cache), out, log=lambda s: None)
@@ -266,6 +270,7 @@ class _Crash(Exception):
 
 
 @pytest.mark.parametrize("warp", [0.0, 0.2])
+@pytest.mark.slow
 def test_resume_gives_the_uninterrupted_model(tmp_path, cache, warp):
     cfg = _cfg(cache, epochs=3, time_warp=warp)
     full = tmp_path / "full"
@@ -324,6 +329,7 @@ def test_time_warp_resamples_every_stream():
         config_from_dict({"model": {"kind": "neural"}, "neural": {"time_warp": 0.7}}, "<t>")
 
 
+@pytest.mark.slow
 def test_training_learns(tmp_path, cache):
     """Loss goes down and the opening synthesised for training utterances follows the reference."""
     from torchlip.corpus import FeatureCache, open_corpus
@@ -349,6 +355,7 @@ def test_training_learns(tmp_path, cache):
 # ------------------------------------------------------------------------------------------------- model dirs
 
 
+@pytest.mark.slow
 def test_model_dir_contents(trained):
     meta = json.loads((trained / "model.json").read_text())
     assert meta["format"] == "torchlip.model" and meta["version"] == 1 and meta["kind"] == "neural"
@@ -364,6 +371,7 @@ def test_model_dir_contents(trained):
     assert {"closure_score", "closure_f1", "correlation", "per_utterance_mean"} <= set(test)
 
 
+@pytest.mark.slow
 def test_load_and_synth_a_demo_waveform(trained):
     from torchlip.corpus import open_corpus
     from torchlip.features import load_audio
@@ -392,6 +400,7 @@ def test_load_and_synth_a_demo_waveform(trained):
 
 
 @pytest.mark.parametrize("head", ["mlpg", "regression"])
+@pytest.mark.slow
 def test_save_load_identical(tmp_path, trained, head):
     meta = json.loads((trained / "model.json").read_text())
     meta["config"]["neural"].update(head=head, hidden=8, layers=2, dropout=0.0, encoder="bigru")
@@ -409,6 +418,7 @@ def test_save_load_identical(tmp_path, trained, head):
     assert (res.variance is None) == (head == "regression")
 
 
+@pytest.mark.slow
 def test_bad_model_dirs_are_refused(tmp_path, trained):
     def copy(name):
         d = tmp_path / name
@@ -457,6 +467,7 @@ def test_bad_model_dirs_are_refused(tmp_path, trained):
         LipSynthesizer.load(d)
 
 
+@pytest.mark.slow
 def test_train_py_quiet_silences_the_epoch_bars(tmp_path):
     import subprocess
     import sys

@@ -225,6 +225,7 @@ def test_evaluate_compare_and_ab_results_outputs(tmp_path, blocked, disk_full, c
     assert everything(tmp_path) == before
 
 
+@pytest.mark.slow
 def test_evaluate_subprocess_exit_status_and_one_line(tmp_path, blocked):
     r = subprocess.run([sys.executable, str(REPO / "evaluate.py"), "--model", str(tmp_path / "none"),
                         "--out", str(blocked / "rep")], capture_output=True, text=True, cwd=tmp_path)

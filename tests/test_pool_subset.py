@@ -120,6 +120,7 @@ def test_float32_per_sequence_scores_agree_with_the_pool_kernel():
     assert err < 1e-5, err
 
 
+@pytest.mark.slow
 def test_emissions_log_likelihood_and_alignment_equal_full_scoring():
     model = tied_model()
     feats, units, lengths, ul = batch()
@@ -196,6 +197,7 @@ def test_statistics_per_composite_state_equal_full_scoring_and_an_oracle():
         torch.testing.assert_close(post[n], expect, rtol=1e-11, atol=1e-12, msg=n)
 
 
+@pytest.mark.slow
 def test_alignment_statistics_equal_full_scoring():
     model = tied_model()
     feats, units, lengths, ul = batch()

@@ -104,6 +104,7 @@ def test_engines_by_name():
 
 @needs_ps
 @needs_haskins
+@pytest.mark.slow
 def test_pocketsphinx_aligns_a_transcript_and_recognises_phones():
     from torchlip.corpus import open_corpus
 
@@ -131,6 +132,7 @@ def test_pocketsphinx_aligns_a_transcript_and_recognises_phones():
 
 
 @needs_ps
+@pytest.mark.slow
 def test_decoder_options_reach_pocketsphinx():
     from torchlip.recognition.pocketsphinx import RHUBARB_PHONETIC
 
@@ -181,6 +183,7 @@ def synth_streams(synth, audio):
     return make_streams(sp.speech, sp.lf0, sp.lf0_voiced)
 
 
+@pytest.mark.slow
 def test_a_recogniser_drives_the_models_lip_gaussians(hmm_model):
     from torchlip import LipSynthesizer
     from torchlip.corpus import open_corpus
@@ -220,6 +223,7 @@ def test_a_recogniser_drives_the_models_lip_gaussians(hmm_model):
         LipSynthesizer.load(hmm_model, recognizer=42)
 
 
+@pytest.mark.slow
 def test_the_hmm_engine_is_todays_synthesis(hmm_model):
     from torchlip import LipSynthesizer
     from torchlip.corpus import open_corpus
@@ -236,6 +240,7 @@ def test_the_hmm_engine_is_todays_synthesis(hmm_model):
 
 @needs_ps
 @needs_haskins
+@pytest.mark.slow
 def test_pocketsphinx_engine_closes_the_models_lips_at_real_bilabials(hmm_model):
     from torchlip import LipSynthesizer
     from torchlip.corpus import open_corpus
@@ -250,6 +255,7 @@ def test_pocketsphinx_engine_closes_the_models_lips_at_real_bilabials(hmm_model)
     assert [s.label for s in out.phones if s.label in ("B", "M", "P")] == ["B", "M", "P"]
 
 
+@pytest.mark.slow
 def test_auto_keeps_the_own_recogniser_for_the_training_voice(hmm_model, monkeypatch):
     from torchlip import LipSynthesizer
     from torchlip.corpus import open_corpus
@@ -275,6 +281,7 @@ def test_auto_keeps_the_own_recogniser_for_the_training_voice(hmm_model, monkeyp
 
 @needs_ps
 @needs_haskins
+@pytest.mark.slow
 def test_auto_takes_pocketsphinx_for_an_unheard_speaker(hmm_model):
     from torchlip import LipSynthesizer
     from torchlip.corpus import open_corpus

@@ -118,6 +118,7 @@ def _global_mean(items, stream):
     return x[~torch.isnan(x).all(-1)].mean(0)
 
 
+@pytest.mark.slow
 def test_units_never_seen_keep_the_flat_start_and_synthesis_is_finite(dropout_system):
     from torchlip import LipSynthesizer
     from torchlip.corpus import open_demo_corpus
@@ -154,6 +155,7 @@ def test_units_never_seen_keep_the_flat_start_and_synthesis_is_finite(dropout_sy
     assert all(math.isfinite(system.lm.log10_prob("<s>", u)) for u in unseen)
 
 
+@pytest.mark.slow
 def test_lip_dropouts_are_marginalised_and_empty_leaves_back_off(dropout_system):
     from torchlip.system import HMMSystem
 
@@ -212,6 +214,7 @@ def _path(tree, context):
     return out
 
 
+@pytest.mark.slow
 def test_no_unit_segment_long_enough_for_hinit_starts_embedded_training_from_the_flat_start(tmp_path):
     """Every phone lasts 3 frames, fewer than the 5 states: HInit has no segment at all (the old recipe raised
     "init:0: no utterance could be aligned to its units (all 0 rejected)"); embedded training, which may skip

@@ -117,6 +117,7 @@ def data():
 # ------------------------------------------------------------------------------------------------- gains
 
 
+@pytest.mark.slow
 def test_gains_equal_brute_force_over_every_question(data, questions):
     contexts, x, st = data
     stats = stats_of(x, st, len(contexts))
@@ -260,6 +261,7 @@ def check_greedy(tree, stats, contexts, stop, min_occupancy=0.0, floor=0.05):
         assert math.isclose(n.occupancy, stats.occupancy[reach[i]].sum().item(), rel_tol=1e-12)
 
 
+@pytest.mark.slow
 def test_recovers_planted_partition_and_stops(questions):
     rng = np.random.default_rng(3)
     contexts = random_contexts(rng, 400, left=sorted(BILABIAL))
@@ -276,6 +278,7 @@ def test_recovers_planted_partition_and_stops(questions):
     check_greedy(tree, stats, contexts, stop=0.5 * 6 * math.log(stats.occupancy.sum().item()))
 
 
+@pytest.mark.slow
 def test_pure_noise_is_not_split(questions):
     rng = np.random.default_rng(4)
     contexts = random_contexts(rng, 300)
@@ -289,6 +292,7 @@ def test_pure_noise_is_not_split(questions):
                       variance_floor=0.05).num_leaves > 10
 
 
+@pytest.mark.slow
 def test_threshold_criterion_and_min_occupancy(data, questions):
     contexts, x, st = data
     stats = stats_of(x, st, len(contexts))
@@ -306,6 +310,7 @@ def test_threshold_criterion_and_min_occupancy(data, questions):
                       variance_floor=0.05).num_leaves < free.num_leaves
 
 
+@pytest.mark.slow
 def test_leaf_stats_pool_the_states(data, questions):
     contexts, x, st = data
     stats = stats_of(x, st, len(contexts))
@@ -319,6 +324,7 @@ def test_leaf_stats_pool_the_states(data, questions):
         assert pooled.occupancy[l].item() == len(frames)
 
 
+@pytest.mark.slow
 def test_deterministic_and_leaf_lookup(data, questions):
     contexts, x, st = data
     stats = stats_of(x, st, len(contexts))
@@ -330,6 +336,7 @@ def test_deterministic_and_leaf_lookup(data, questions):
     assert a.leaves(contexts).dtype == torch.long
 
 
+@pytest.mark.slow
 def test_unseen_and_unknown_contexts(data, questions):
     contexts, x, st = data
     stats = stats_of(x, st, len(contexts))
@@ -349,6 +356,7 @@ def test_unseen_and_unknown_contexts(data, questions):
     assert 0 <= tree.leaf(odd) < tree.num_leaves
 
 
+@pytest.mark.slow
 def test_dict_round_trip(data, questions):
     contexts, x, st = data
     stats = stats_of(x, st, len(contexts))

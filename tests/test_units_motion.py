@@ -85,6 +85,7 @@ def test_masked_frames_carry_no_evidence():
 
 
 @pytest.mark.parametrize("K", [2, 6])
+@pytest.mark.slow
 def test_real_stem_units(shared_data, K):
     from torchlip.corpus import open_corpus
 

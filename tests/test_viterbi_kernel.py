@@ -66,6 +66,7 @@ def integer_problem(kind, B, T, S, seed, dtype, shared):
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("shared", [True, False])
 @pytest.mark.parametrize("lanes", [64, 3])
+@pytest.mark.slow
 def test_lanes_match_enumeration_with_exact_ties(kind, dtype, shared, lanes, monkeypatch):
     """Scores and paths, ties included, equal to enumeration of every path; groups of 3 lanes put groups at
     offsets 3, 6, ... and a last partial group."""
@@ -89,6 +90,7 @@ def test_lanes_match_enumeration_with_exact_ties(kind, dtype, shared, lanes, mon
 
 
 @pytest.mark.parametrize("banded", [False, True])
+@pytest.mark.slow
 def test_left_to_right_many_lanes_match_the_tensor_recursion(banded):
     """The benchmark's model (5 states, self-loop + next, dense or banded) on more than one group of lanes,
     ragged, real-valued: the branch-free one- and two-predecessor steps against the tensor recursion."""
@@ -134,6 +136,7 @@ def test_low_precision_scores_are_the_float64_scores_rounded():
         assert torch.equal(low.best_log_likelihood, wide.best_log_likelihood.to(dtype))
 
 
+@pytest.mark.slow
 def test_remembered_model_follows_the_values():
     """The model arrays are remembered by value: equal values in new tensors decode alike, changed values (in
     place too) are seen, non-contiguous views and per-sequence entry weights are keyed by their values, and
