@@ -91,3 +91,14 @@ def stem_model(tmp_path_factory):
                        env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert r.returncode == 0, r.stderr[-2000:]
     return tmp / "model", root
+
+
+# --- the slow marker: a test that trains a model through one of these fixtures is marked slow ----------------
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    from slow_marker import message, unmarked_model_fixtures
+
+    names = unmarked_model_fixtures(item)
+    if names:
+        pytest.fail(message(item, names), pytrace=False)
