@@ -221,10 +221,19 @@ def test_every_kind_trains_saves_loads_synthesises_evaluates_and_resumes(kind, h
         assert all(torch.equal(tensors[k], _tensors(resumed)[name][k]) for k in tensors), name
 
 
-def test_kinds_that_cannot_run_under_torchrun_say_so(monkeypatch, tmp_path):
+def test_kinds_that_cannot_run_under_torchrun_say_so(monkeypatch, tmp_path, capsys):
+    from torchlip.training import main
+
     monkeypatch.setenv("WORLD_SIZE", "2")
     with pytest.raises(ValueError, match=r"kind = 'neural' does not train under torchrun"):
         torchlip.train("neural", out=tmp_path / "m")
+    # train.py under torchrun: one line from rank 0, none from the others, before any process group or training
+    for rank, lines in (("0", 1), ("1", 0)):
+        monkeypatch.setenv("RANK", rank)
+        assert main(["--config", "stem-e2va", "--out", str(tmp_path / "e")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == lines and all("kind = 'ensemble' does not train under torchrun" in e for e in err)
+    assert not list(tmp_path.iterdir())
 
 
 def test_fit_on_tensors_gives_the_model_train_gives_on_the_corpus(hmm_model, tmp_path):

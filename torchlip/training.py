@@ -209,6 +209,14 @@ def main(argv=None, default_config: str = "default") -> int:
     except (ConfigError, OutputError) as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 2
+    from torchlip.kinds import get_kind
+
+    if _world_size() > 1 and not get_kind(cfg.model.kind).distributed:
+        if os.environ.get("RANK", "0") == "0":  # one message for the job, before any process group exists
+            print(f"{PROG}: [model] kind = {cfg.model.kind!r} does not train under torchrun (only "
+                  f"{[k.name for k in _distributed_kinds()]} split their work over processes); run it in one process",
+                  file=sys.stderr)
+        return 2
     dist, rank = None, 0
     t0 = time.perf_counter()
     try:
