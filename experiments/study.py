@@ -225,7 +225,7 @@ def table(experiments: Path = EXPERIMENTS) -> str:
              "edit by hand. Each cell is the mean [min, max] over the seeds; closure F1, recall and precision "
              "(%) at +-2 frames with thresholds from the whole scored set; r of the opening (mean per utterance, "
              "and pooled); range ratio = std(synthesis) / std(original) of the opening. Every variant stays in the "
-             "table, the ones that lost included.", ""]
+             "table, the ones that lost included. How to run a study or add a question: `experiments/README.md`.", ""]
     for path in sorted(experiments.glob("*/study.toml")):
         with open(path, "rb") as f:
             st = tomllib.load(f)
@@ -235,7 +235,8 @@ def table(experiments: Path = EXPERIMENTS) -> str:
             r = json.loads(rp.read_text())
             runs.setdefault((r["variant"], r["split"]), []).append(r)
         lines += [f"## {q}", "", f"**{st['question']}**", "",
-                  f"Corpus `{st['corpus']}`; configs in [`{q}/configs/`]({q}/configs/); "
+                  f"Corpus `{st['corpus']}`; frozen configs in `experiments/{q}/configs/`, results in "
+                  f"`experiments/{q}/results/`; "
                   f"baseline `{st.get('baseline', '-')}`, shipped `{st.get('shipped', '-')}`.", ""]
         splits = list(st.get("splits", {}))
         for split in splits:
