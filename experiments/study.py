@@ -107,11 +107,21 @@ def split_corpus(st: dict, split: str) -> tuple[Path, List[str]]:
     return data, globs
 
 
+_COMMIT: list = []
+
+
 def _git_commit() -> str:
+    """HEAD when this process first asked (+dirty when torchlip/ or this file differs from it): the code the runs loaded."""
+    if not _COMMIT:
+        _COMMIT.append(_read_commit())
+    return _COMMIT[0]
+
+
+def _read_commit() -> str:
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                               check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "torchlip"], cwd=ROOT, capture_output=True,
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "torchlip", "experiments/study.py"], cwd=ROOT, capture_output=True,
                                text=True).stdout.strip()
         return head + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
@@ -182,6 +192,7 @@ def run_one(st: dict, variant: str, split: str, seed: int, *, results: Path, mod
 
 def cmd_run(args) -> int:
     st = load_study(args.question)
+    _git_commit()
     if args.smoke:
         variant = args.variants.split(",")[0] if args.variants else st.get("smallest", next(iter(st["variants"])))
         seed = int(args.seeds.split(",")[0]) if args.seeds else int(st["seeds"][0])
