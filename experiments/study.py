@@ -111,7 +111,8 @@ _COMMIT: list = []
 
 
 def _git_commit() -> str:
-    """HEAD when this process first asked (+dirty when torchlip/ or this file differs from it): the code the runs loaded."""
+    """HEAD when this process first asked (+dirty when torchlip/ or this file differ from it): the code the runs
+    loaded."""
     if not _COMMIT:
         _COMMIT.append(_read_commit())
     return _COMMIT[0]
@@ -121,8 +122,8 @@ def _read_commit() -> str:
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                               check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "torchlip", "experiments/study.py"], cwd=ROOT, capture_output=True,
-                               text=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "torchlip", "experiments/study.py"], cwd=ROOT,
+                               capture_output=True, text=True).stdout.strip()
         return head + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
@@ -153,7 +154,7 @@ def run_one(st: dict, variant: str, split: str, seed: int, *, results: Path, mod
     if out_json.exists() and not force:
         old = json.loads(out_json.read_text())
         if old.get("config_hash") == chash:
-            log(f"{st['name']}/{tag}: done ({out_json.relative_to(ROOT) if out_json.is_relative_to(ROOT) else out_json})")
+            log(f"{st['name']}/{tag}: done ({out_json}, same config hash; --force reruns it)")
             return out_json
     cfg = torchlip.load_config(cpath)
     overrides = [f"{st.get('seed_key', 'joint.seed')}={int(seed)}"]
