@@ -24,6 +24,7 @@ nav:
   - Animation and exports: animation.md
   - Evaluation: evaluation.md
   - Results: results.md
+  - Study results: studies.md
   - The tensor library: library.md
   - Distributed training: distributed.md
   - Benchmarks: benchmarks.md
