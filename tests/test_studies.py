@@ -112,3 +112,9 @@ def test_table_mean_min_max(tmp_path):
 def test_summarise():
     study = _study_module()
     assert study.summarise([1.0, 4.0, 2.5]) == (2.5, 1.0, 4.0)
+
+
+def test_results_table_is_up_to_date():
+    study = _study_module()
+    assert (EXPERIMENTS / "RESULTS.md").read_text() == study.table(EXPERIMENTS), (
+        "experiments/RESULTS.md differs from the results JSON: run python experiments/study.py table")
