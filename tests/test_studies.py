@@ -3,6 +3,7 @@ variant on the demo corpus, and the results table's mean [min, max] on hand-writ
 
 import importlib.util
 import json
+import math
 import subprocess
 import sys
 import tomllib
@@ -50,6 +51,50 @@ def test_study_configs_are_frozen(path):
         assert cfg.model.kind in raw, f"{cfg_path}: the model kind's own section [{cfg.model.kind}] is missing"
 
 
+def _get(d, dotted):
+    for k in dotted.split("."):
+        d = d[k]
+    return d
+
+
+def _set(d, dotted, value):
+    *head, last = dotted.split(".")
+    for k in head:
+        d = d[k]
+    d[last] = value
+
+
+@pytest.mark.parametrize("path", STUDIES, ids=[p.parent.name for p in STUDIES])
+def test_variants_differ_only_in_the_keys_study_toml_names(path):
+    """``differ_in`` (optional) lists the dotted keys the question is about: the variants' frozen configs differ in
+    those keys, each key in at least two variants, and in nothing else."""
+    with open(path, "rb") as f:
+        st = tomllib.load(f)
+    if "differ_in" not in st:
+        pytest.skip(f"{path}: no differ_in")
+    keys = list(st["differ_in"])
+    assert keys, f"{path}: differ_in is empty"
+    d = {v: torchlip.load_config(path.parent / spec["config"]).to_dict() for v, spec in st["variants"].items()}
+    for key in keys:
+        assert len({repr(_get(c, key)) for c in d.values()}) > 1, f"{path}: no two variants differ in {key}"
+    first = next(iter(d.values()))
+    for key in keys:
+        for c in d.values():
+            _set(c, key, _get(first, key))
+    for v, c in d.items():
+        assert c == first, f"{path}: variant {v!r} differs in more than {keys}"
+
+
+def test_neural_head_variants():
+    d = {v: torchlip.load_config(EXPERIMENTS / "neural-head" / "configs" / f"{v}.toml").to_dict()
+         for v in ("regression", "mlpg")}
+    assert d["regression"]["neural"]["head"] == "regression" and d["mlpg"]["neural"]["head"] == "mlpg"
+    for c in d.values():
+        assert c["model"]["kind"] == "neural" and c["features"]["motion"] == ["opening", "width"]
+        n = c["neural"]
+        assert (n["encoder"], n["hidden"], n["layers"], n["threads"], n["loss"]) == ("bilstm", 64, 2, 1, "mge")
+
+
 def test_joint_transitions_variants_differ_only_in_transitions():
     d = {}
     for v in ("gmm", "ergodic"):
@@ -75,7 +120,11 @@ def test_smoke_run(path, tmp_path):
     assert r["variant"] == st.get("smallest", next(iter(st["variants"]))) and r["smoke"] is True
     f = r["figures"]
     assert f["n_utterances"] > 0 and f["closure_thresholds"] == "set"
-    for k in ("closure_f1", "closure_recall", "closure_precision"):
+    if math.isnan(f["closure_precision"]):  # a tiny smoke model that marks no closure: precision undefined (0/0)
+        assert f["closure_recall"] == 0.0 and f["closure_f1"] == 0.0, f
+    else:
+        assert 0.0 <= f["closure_precision"] <= 1.0
+    for k in ("closure_f1", "closure_recall"):
         assert 0.0 <= f[k] <= 1.0
     assert -1.0 <= f["r_utterance"] <= 1.0 and -1.0 <= f["r_pooled"] <= 1.0 and f["range_ratio"] > 0
     assert r["config_hash"].startswith("sha256:") and r["train_seconds"] >= 0 and r["torchlip_version"]
