@@ -446,8 +446,9 @@ def test_bad_model_dirs_are_refused(tmp_path, trained):
     meta = json.loads((d / "model.json").read_text())
     meta["config"]["neural"]["encoder"] = "rnn"
     (d / "model.json").write_text(json.dumps(meta))
-    with pytest.raises(ModelFormatError, match="encoder"):
+    with pytest.raises(ModelFormatError, match="encoder") as e:
         LipSynthesizer.load(d)
+    assert str(e.value).count(str(d / "model.json")) == 1  # the file named once
 
     d = copy("mismatch")
     meta = json.loads((d / "model.json").read_text())

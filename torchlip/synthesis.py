@@ -83,6 +83,7 @@ def load_module_files(model_dir: Union[str, os.PathLike], meta: dict, kind: str,
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
+    from torchlip.config import ConfigError
     from torchlip.features.frontend import FeatureConfig
 
     model_dir = Path(model_dir)
@@ -96,8 +97,10 @@ def load_module_files(model_dir: Union[str, os.PathLike], meta: dict, kind: str,
     if not names or not all(isinstance(n, str) for n in names):
         raise ModelFormatError(f"{js}: 'lip_names' must be a non-empty list of names")
     try:
-        sec = get_kind(kind).config_class().from_dict(sec_d, f"{js}: config.{section}")
+        sec = get_kind(kind).config_class().from_dict(sec_d, f"{js}: config.{section}")  # errors name the file
         fc = FeatureConfig.from_dict(feats)
+    except ConfigError as e:
+        raise ModelFormatError(str(e)) from None
     except (TypeError, ValueError) as e:
         raise ModelFormatError(f"{js}: {e}") from None
     wpath = model_dir / "model.safetensors"
