@@ -271,3 +271,12 @@ def test_fit_on_tensors_gives_the_model_train_gives_on_the_corpus(hmm_model, tmp
         torchlip.fit(cfg, audio[:2], [lips[0][:5], lips[1]], sample_rate=a.sample_rate, lip_names=("opening", "protrusion"))
     with pytest.raises(ValueError, match="learns from labelled utterances"):
         torchlip.fit("default", audio, lips, sample_rate=a.sample_rate, lip_names=("opening", "protrusion"))
+
+
+def test_train_py_help_is_plain_text_and_names_the_recipes(capsys):
+    from torchlip.training import main
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    assert ":func:" not in out and "``" not in out and "stem-e2va" in out

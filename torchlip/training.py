@@ -168,9 +168,16 @@ def _distributed_kinds():
     return [k for k in kinds() if k.distributed]
 
 
+_DESCRIPTION = """Train a torchlip model from a recipe (a shipped recipe's name or a TOML file) and score it on its
+held-out split.
+
+    python train.py                                   # the default recipe on the built-in demo corpus
+    python train.py --config NAME|FILE.toml [--data DIR] [--out MODEL_DIR] [--resume] [--strict]
+    torchrun --nproc_per_node=2 train.py --config ...  # the hmm kind: EM statistics all-reduced (gloo)"""
+
+
 def build_parser(default_config: str = "default") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0].replace("``", ""),
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog=PROG, description=_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default=str(default_config),
                    help="a shipped recipe's name (default, stem-e2va, generic, neural, ...) or a TOML file "
                         "(default: %(default)s)")
