@@ -52,6 +52,8 @@ class Synthesis:
     ``phones``: the recogniser's phones with times, of phone set ``phone_set`` (``"arpabet"`` for pocketsphinx),
     when its labels are phones rather than the model's units (empty and ``None`` otherwise); ``recognizer``:
     the name of the recogniser that gave the units (``"hmm"``, ``"pocketsphinx"``; empty for models without).
+    ``lip_calibration``: the model speaker's ``{feature: {"closed", "rest", "open"}}`` (mm; ``model.json``'s, set
+    by :meth:`LipSynthesizer.synth`), which :meth:`blendshapes` and :meth:`visemes` scale the trajectory by.
     """
 
     trajectory: Tensor
@@ -64,10 +66,26 @@ class Synthesis:
     phones: List[Segment] = field(default_factory=list)
     phone_set: Optional[str] = None
     recognizer: str = ""
+    lip_calibration: Optional[dict] = None
 
     @property
     def feature_names(self) -> tuple:
         return self.lip_names
+
+    def blendshapes(self, kind: str = "arkit", fps: Optional[float] = None):
+        """``(values (T, K), names, fps)``: ARKit's 52 blendshape weights (``kind="arkit"``; ``"azure"``: Azure's
+        55) of this trajectory at ``fps`` (default: ``frame_rate``); see :mod:`torchlip.animation.blendshapes`."""
+        from torchlip.animation.visemes import synthesis_weights
+
+        return synthesis_weights(self, kind, fps)
+
+    def visemes(self, kind: str = "ovr", fps: Optional[float] = None):
+        """``(values (T, K), names, fps)``: viseme weights (``"ovr"``: the 15 of OVR / OpenXR, ``"rpm"``: under
+        Ready Player Me's morph names, ``"vrm"`` / ``"vrm0"``: VRM 1.0 / 0.x's five) from the trajectory and the
+        recognised ARPAbet ``phones`` where there are any; see :mod:`torchlip.animation.visemes`."""
+        from torchlip.animation.visemes import synthesis_weights
+
+        return synthesis_weights(self, kind, fps)
 
     @property
     def n_frames(self) -> int:
@@ -147,6 +165,7 @@ class LipSynthesizer:
     lip_names: tuple = ()
     frame_rate: float = 100.0
     accepts_text: bool = False
+    lip_calibration: Optional[dict] = None  # model.json's "lip_calibration"; set on every Synthesis of synth()
 
     @classmethod
     def load(cls, model_dir: Union[str, os.PathLike], **kwargs) -> "LipSynthesizer":
@@ -154,7 +173,10 @@ class LipSynthesizer:
         target = get_kind(meta["kind"]).synthesizer_class()
         if cls is not LipSynthesizer and not issubclass(target, cls):
             raise ModelFormatError(f"{model_dir}: a {meta['kind']!r} model, not a {cls.__name__}")
-        return target._load(Path(model_dir), meta, **kwargs)
+        synth = target._load(Path(model_dir), meta, **kwargs)
+        if synth.lip_calibration is None and isinstance(meta.get("lip_calibration"), dict):
+            synth.lip_calibration = meta["lip_calibration"]
+        return synth
 
     @classmethod
     def _load(cls, model_dir: Path, meta: dict, **kwargs) -> "LipSynthesizer":  # pragma: no cover - abstract
@@ -190,6 +212,9 @@ class LipSynthesizer:
             if not self.accepts_text:
                 raise ValueError(f"text: a {self.kind!r} model does not use a transcript")
             out = self._synth_batch(waves, sample_rate, texts=texts)
+        for r in out:
+            if r.lip_calibration is None:
+                r.lip_calibration = self.lip_calibration
         return out[0] if single else out
 
     def synth_file(self, path: Union[str, os.PathLike], text: Optional[str] = None) -> Synthesis:
