@@ -6,12 +6,21 @@
     torchlip animate --audio speech.wav --out talk.json --format rhubarb-json [--text dialog.txt]
     torchlip animate --audio speech.wav --out talk.glb --recognizer pocketsphinx    # real English speech
     torchlip animate --units speech.lab --audio speech.wav --out talk.json --format rhubarb-json
+    torchlip animate --audio speech.wav --out talk.json --format arkit-json   # weights for engines (see below)
+    torchlip animate --audio-dir clips/ --out-dir out/ --format livelink-csv [-j 2] [--shard 0/4] [--resume]
     torchlip view talk.glb --audio speech.wav [--out talk.html]
+    torchlip serve --model M [--host 127.0.0.1] [--port 8765]          # live: WebSocket server + web page
+    torchlip live --audio speech.wav [--model M]                       # a file in simulated real time; --mic
 
 Output formats (by extension, or ``--format``): ``.glb``/``.gltf`` (skinned, animated glTF 2.0), a folder
 of ``.obj`` frames (``--format obj`` or a name ending in ``/`` or ``.obj``), ``.npz``/``.csv`` (trajectory and
 control-point tracks), ``.mp4``/``.gif`` (rendered preview), and Rhubarb Lip Sync's ``rhubarb-tsv``,
-``rhubarb-json``, ``rhubarb-xml``, ``moho-dat``.
+``rhubarb-json``, ``rhubarb-xml``, ``moho-dat``; weights for engines (``--format``, at ``--fps``, 30 by default):
+``arkit-json`` (Audio2Face's blendshape JSON), ``arkit-csv``, ``livelink-csv`` (Unreal Live Link Face take),
+``azure-json`` (Azure TTS viseme events with 55 blend shapes at 60 fps), ``visemes-json``/``visemes-csv`` (OVR's
+15), ``vrm-json`` (VRM's aa ih ou ee oh; ``--vrm 0.x``: A I U E O) (:mod:`torchlip.animation.engine_formats`).
+``--audio-dir`` animates every audio file of a folder into ``--out-dir`` with a manifest
+(:mod:`torchlip.animation.batch`: ``--text-dir``, ``-j``, ``--shard K/N``, ``--resume``; exit status 1 if any failed).
 
 With a model, ``--recognizer`` picks the recogniser (default: the model's ``[recognition] engine``): ``hmm``
 (the model's own), ``pocketsphinx`` (speaker-independent English; ``pip install 'torchlip[english]'``) or
@@ -38,7 +47,9 @@ from pathlib import Path
 from torchlip.io import OutputError, check_writable, writing
 
 DEFAULT_MODEL = Path("models/default")
-FORMATS = ("glb", "gltf", "obj", "npz", "csv", "mp4", "gif", "rhubarb-tsv", "rhubarb-json", "rhubarb-xml", "moho-dat")
+ENGINE_FORMATS = ("arkit-json", "arkit-csv", "livelink-csv", "azure-json", "visemes-json", "visemes-csv", "vrm-json")
+FORMATS = ("glb", "gltf", "obj", "npz", "csv", "mp4", "gif", "rhubarb-tsv", "rhubarb-json", "rhubarb-xml",
+           "moho-dat") + ENGINE_FORMATS
 _RHUBARB_EXT = {".tsv": "rhubarb-tsv", ".json": "rhubarb-json", ".xml": "rhubarb-xml", ".dat": "moho-dat"}
 
 
@@ -86,22 +97,19 @@ def _read_text(path: str | None) -> str | None:
     return text
 
 
-def _synthesise(model_dir: Path, audio: str | None, recognizer: str | None = None, text_file: str | None = None):
-    """``(synthesizer, Synthesis)`` of a trained model (``LipSynthesizer.load(dir, recognizer=...)``) on the audio."""
+def _load_synth(model_dir: Path, recognizer: str | None = None):
+    """``LipSynthesizer.load(dir, recognizer=...)``, once per folder and recogniser (a batch animates many files)."""
     if not model_dir.is_dir():
         raise CLIError(
             f"no trained model at {model_dir}; run python train.py (or pass --trajectory FILE.csv|npz, "
             "or --units FILE for the Rhubarb formats)"
         )
-    from torchlip.features.audio import AudioError
     from torchlip.synthesis import LipSynthesizer, ModelFormatError
 
-    if audio is None:
-        raise CLIError("--audio is required to animate with a model")
-    text = _read_text(text_file)
+    key = (str(model_dir.resolve()), recognizer)
+    if key in _SYNTHS:
+        return _SYNTHS[key]
     kwargs = {} if recognizer is None else {"recognizer": recognizer}
-    from torchlip.recognition import TranscriptNotAligned
-
     try:
         synth = LipSynthesizer.load(model_dir, **kwargs)
     except (ModelFormatError, FileNotFoundError) as e:
@@ -110,6 +118,22 @@ def _synthesise(model_dir: Path, audio: str | None, recognizer: str | None = Non
         raise CLIError(f"{model_dir}: --recognizer does not apply to this model ({e})") from None
     except ValueError as e:  # RecognizerError: e.g. pocketsphinx not installed, motion units
         raise CLIError(str(e)) from None
+    _SYNTHS[key] = synth
+    return synth
+
+
+_SYNTHS: dict = {}  # loaded models by (folder, recogniser)
+
+
+def _synthesise(model_dir: Path, audio: str | None, recognizer: str | None = None, text_file: str | None = None):
+    """``(synthesizer, Synthesis)`` of a trained model (``LipSynthesizer.load(dir, recognizer=...)``) on the audio."""
+    synth = _load_synth(model_dir, recognizer)
+    from torchlip.features.audio import AudioError
+    from torchlip.recognition import TranscriptNotAligned
+
+    if audio is None:
+        raise CLIError("--audio is required to animate with a model")
+    text = _read_text(text_file)
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", TranscriptNotAligned)
@@ -148,8 +172,17 @@ def _face(args):
 
 
 def animate(args) -> int:
+    if getattr(args, "audio_dir", None) is not None:
+        return _animate_batch(args)
+    if args.out is None:
+        raise CLIError("--out is required (or --audio-dir with --out-dir)")
     fmt = _format_of(args.out, args.format)
+    if fmt == "azure-json" and args.fps not in (None, 60.0):
+        raise CLIError("azure-json is 60 fps (Azure's blend-shape frames): leave --fps out or pass 60")
+    args.fps = (60.0 if fmt == "azure-json" else 30.0) if args.fps is None else args.fps
     check_writable(args.out, folder=fmt == "obj")  # before the work: an unwritable --out fails at once
+    if fmt in ENGINE_FORMATS:
+        return _animate_engine(args, fmt)
     if fmt.startswith(("rhubarb", "moho")):
         return _animate_rhubarb(args, fmt)
 
@@ -221,6 +254,77 @@ def _write_animation(args, fmt, out, mesh, rig, spec, feats, tracks, own, own_na
             raise CLIError(str(e)) from None
     else:  # pragma: no cover - _format_of only returns known formats
         raise CLIError(f"unknown format {fmt}")
+
+
+def _animate_engine(args, fmt: str) -> int:
+    """Blendshape / viseme weights for engines (:mod:`torchlip.animation.engine_formats`)."""
+    from torchlip.animation.engine_formats import write_engine
+    from torchlip.animation.export import read_trajectory
+
+    phones, calibration, duration = None, None, _audio_duration(args.audio)
+    if args.trajectory is not None:
+        try:
+            t = read_trajectory(args.trajectory, fps=args.trajectory_fps, columns=args.columns)
+        except (FileNotFoundError, ValueError) as e:
+            raise CLIError(str(e)) from None
+        values, names, rate = t.values, t.names, t.fps
+    else:
+        _, result = _synthesise(Path(args.model), args.audio, args.recognizer, args.text)
+        values, names, rate = result.trajectory, result.lip_names, result.frame_rate
+        calibration = result.lip_calibration
+        phones = result.phones if result.phones and result.phone_set == "arpabet" else None
+    sound = str(Path(args.audio).resolve()) if args.audio else ""
+    try:
+        with writing(args.out):
+            frames = write_engine(args.out, fmt, values, names, rate, args.fps, calibration, phones, sound_file=sound,
+                                  duration=duration, vrm=args.vrm)
+    except ValueError as e:
+        raise CLIError(f"{args.trajectory or args.audio}: {e}") from None
+    source = "the recognised phones and the trajectory" if phones else "the trajectory"
+    print(f"wrote {args.out} ({fmt}, {frames} frames at {60.0 if fmt == 'azure-json' else args.fps:g} fps, from {source})")
+    return 0
+
+
+def _animate_batch(args) -> int:
+    """``--audio-dir``: every audio file once (:mod:`torchlip.animation.batch`)."""
+    import copy
+
+    from torchlip.animation.batch import BatchError, parse_shard, plan, run_batch, summary
+
+    if args.out_dir is None or args.format is None:
+        raise CLIError("--audio-dir needs --out-dir and --format")
+    if args.out is not None or args.audio is not None or args.trajectory is not None:
+        raise CLIError("--audio-dir takes no --out, --audio or --trajectory (each file is one --audio)")
+    if args.format == "obj":
+        raise CLIError("--audio-dir does not write OBJ frame folders; pick a file format")
+    ext = {"rhubarb-tsv": ".tsv", "rhubarb-json": ".json", "rhubarb-xml": ".xml", "moho-dat": ".dat",
+           "arkit-json": ".json", "azure-json": ".json", "visemes-json": ".json", "vrm-json": ".json",
+           "arkit-csv": ".csv", "livelink-csv": ".csv", "visemes-csv": ".csv"}.get(args.format, "." + args.format)
+    try:
+        k, n = parse_shard(args.shard)
+        jobs = plan(args.audio_dir, args.out_dir, ext, args.text_dir, k, n)
+    except BatchError as e:
+        raise CLIError(str(e)) from None
+    check_writable(Path(args.out_dir) / "manifest.jsonl")
+    if not (args.format.startswith(("rhubarb", "moho")) and args.units):  # load the model once, before the workers
+        synth = _load_synth(Path(args.model), args.recognizer)
+        if args.jobs != 1:  # warm up before the workers fork: what the first synthesis compiles, they inherit
+            import torch
+
+            t = torch.arange(8000) / 16000.0
+            try:
+                synth.synth(0.3 * torch.sin(2 * torch.pi * 140.0 * t) * torch.sin(torch.pi * t / 0.5), 16000)
+            except Exception:  # noqa: BLE001 - only a warm-up: the files themselves report their errors
+                pass
+
+    def make_args(job):
+        a = copy.copy(args)
+        a.audio_dir, a.audio, a.out, a.text = None, job.audio, job.out, job.text
+        return a
+
+    result = run_batch(jobs, animate, make_args, args.out_dir, workers=args.jobs, resume=args.resume, k=k, n=n)
+    print(summary(result, len(jobs), args.out_dir, args.shard))
+    return 1 if result["failed"] else 0
 
 
 def _animate_rhubarb(args, fmt: str) -> int:
@@ -299,6 +403,24 @@ def view(args) -> int:
     return 0
 
 
+def serve(args) -> int:
+    from torchlip.serve.commands import CommandError, serve_command
+
+    try:
+        return serve_command(args)
+    except CommandError as e:
+        raise CLIError(str(e)) from None
+
+
+def live(args) -> int:
+    from torchlip.serve.commands import CommandError, live_command
+
+    try:
+        return live_command(args)
+    except CommandError as e:
+        raise CLIError(str(e)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="torchlip", description="torchlip: speech-driven lip animation")
     sub = p.add_subparsers(dest="command", required=True)
@@ -315,11 +437,19 @@ def build_parser() -> argparse.ArgumentParser:
                         "pocketsphinx: English, any speaker; auto: the model's own where the speech sounds like its "
                         "training voice, pocketsphinx otherwise and with --text (hmm when pocketsphinx is not installed)")
     a.add_argument("--text", help="transcript of --audio (plain text; like Rhubarb's --dialogFile): aligned by pocketsphinx")
-    a.add_argument("--out", required=True, help="output file (format from the extension) or folder for --format obj")
+    a.add_argument("--out", help="output file (format from the extension) or folder for --format obj")
     a.add_argument("--format", choices=FORMATS)
     a.add_argument("--mesh", help="face mesh (.obj/.ply/.glb); with --rig")
     a.add_argument("--rig", help="rig JSON: control points of --mesh (see torchlip.animation.rig)")
-    a.add_argument("--fps", type=float, default=30.0, help="output frame rate (default %(default)s)")
+    a.add_argument("--fps", type=float, default=None, help="output frame rate (default 30; azure-json: 60)")
+    a.add_argument("--vrm", choices=("1.0", "0.x"), default="1.0", help="vrm-json: VRM 1.0 (aa ih ou ee oh) or 0.x (A I U E O) names")
+    b = a.add_argument_group("batch (torchlip.animation.batch)")
+    b.add_argument("--audio-dir", help="animate every audio file under this folder (with --out-dir and --format)")
+    b.add_argument("--out-dir", help="folder of the outputs and manifest.jsonl")
+    b.add_argument("--text-dir", help="transcripts: DIR/a/b.wav's is TEXT_DIR/a/b.txt where it exists")
+    b.add_argument("-j", "--jobs", type=int, default=1, help="worker processes (default 1; 0: one per CPU)")
+    b.add_argument("--shard", help="K/N: only the files whose index in sorted order is K modulo N (0 <= K < N)")
+    b.add_argument("--resume", action="store_true", help="skip files the manifest records as done")
     a.add_argument("--shape-map", help="JSON object label → Rhubarb shape (A-H, X)")
     a.add_argument("--phone-set", default="arpabet", help="phone set of --units labels (torchlip.units; default %(default)s)")
     a.add_argument("--extended-shapes", default="GHX", help="Rhubarb extended shapes to use (default %(default)s; '' for A-F)")
@@ -331,12 +461,34 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--audio", help="speech .wav to play in sync")
     v.add_argument("--out", help="HTML file (default: the .glb's name with .html)")
     v.set_defaults(func=view)
+    s = sub.add_parser("serve", help="live lip sync: a WebSocket server and its web page (docs/serving.md)")
+    s.add_argument("--model", default=str(DEFAULT_MODEL), help="trained model folder of a streaming kind (default: %(default)s)")
+    s.add_argument("--host", default="127.0.0.1", help="address to bind (default %(default)s: this machine only; "
+                   "any other needs --token)")
+    s.add_argument("--port", type=int, default=8765, help="port of the page and the streams (default %(default)s)")
+    s.add_argument("--token", help="a secret every client sends in its hello (or set TORCHLIP_TOKEN)")
+    s.add_argument("--lookahead", type=float, default=0.1, help="seconds of future audio a frame may wait for (default %(default)s)")
+    s.add_argument("--max-streams", type=int, help="concurrent streams; more are refused (default: 4 per core)")
+    s.add_argument("--workers", type=int, help="synthesis threads (default: the usable cores)")
+    s.add_argument("--allow-origin", action="append", help="an origin (https://host:port) of another page that may open streams")
+    s.set_defaults(func=serve)
+    lv = sub.add_parser("live", help="stream a file in simulated real time (or the microphone); print the latency")
+    lv.add_argument("--model", default=str(DEFAULT_MODEL), help="trained model folder of a streaming kind (default: %(default)s)")
+    lv.add_argument("--audio", help="speech file to replay in real time, in --block blocks")
+    lv.add_argument("--mic", action="store_true", help="the microphone instead (pip install 'torchlip[mic]')")
+    lv.add_argument("--seconds", type=float, help="with --mic: stop after this long (default: Ctrl-C)")
+    lv.add_argument("--device", help="with --mic: the input device (a sounddevice name or number)")
+    lv.add_argument("--lookahead", type=float, default=0.1, help="seconds of future audio a frame may wait for (default %(default)s)")
+    lv.add_argument("--block", type=float, default=0.01, help="seconds of audio per block (default %(default)s)")
+    lv.add_argument("--fast", action="store_true", help="do not wait for real time (delays on a virtual clock)")
+    lv.add_argument("--out", help="write the trajectory to a .csv or .npz")
+    lv.set_defaults(func=live)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if getattr(args, "fps", 1.0) <= 0:
+    if getattr(args, "fps", None) is not None and args.fps <= 0:
         print("torchlip: --fps must be > 0", file=sys.stderr)
         return 2
     try:
