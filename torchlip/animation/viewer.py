@@ -1,10 +1,14 @@
-"""``torchlip view``: a self-contained HTML page that plays a skinned glTF animation with its audio.
+"""``torchlip view``: a self-contained HTML page that plays a glTF animation with its audio: the skinned face
+``torchlip animate`` writes, or a user's avatar with a morph-target (``weights``) animation added by
+``torchlip animate --avatar`` (the clip named ``torchlip``, else the file's first).
 
 The page inlines three.js (a vendored, minified bundle of three 0.187.0 and its GLTFLoader:
 ``assets/three-bundle.min.js``, MIT licence in ``assets/three.LICENSE``; rebuilt from
 ``assets/three-bundle.entry.js``), the ``.glb`` and the audio as base64, so it opens from disk with no
 server. The audio's clock drives the animation; play/pause and a scrubber control both.
-``window.torchlipViewer`` exposes ``ready``, ``duration``, ``time()``, ``seek(t)``, ``play()``, ``pause()``.
+``window.torchlipViewer`` exposes ``ready``, ``duration``, ``clip`` (the playing clip's name), ``morphTargets``
+(``{mesh: [target names]}`` as three.js read them), ``time()``,
+``seek(t)``, ``play()``, ``pause()`` and ``project(x, y, z)`` (a world point's page pixels).
 """
 
 from __future__ import annotations
