@@ -30,7 +30,8 @@ def test_the_wheel_installed_elsewhere_trains_a_recipe_by_name_and_animates(tmp_
     with zipfile.ZipFile(wheel) as z:
         names = z.namelist()
     assert {"torchlip/recipes/default.toml", "torchlip/recipes/stem-e2va.toml",
-            "torchlip/recipes/neural.toml"} <= set(names)
+            "torchlip/recipes/neural.toml", "torchlip/serve/static/index.html", "torchlip/serve/static/live.js",
+            "torchlip/serve/static/pcm-worklet.js"} <= set(names)
     assert not any(n.startswith(("tests/", "experiments/", "benchmarks/", "configs/")) for n in names)
     site = tmp_path / "site"
     _run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)], tmp_path,
