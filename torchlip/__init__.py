@@ -56,3 +56,24 @@ from torchlip import nn
 from torchlip.nn import NeuralLipModel
 
 __all__ += ["nn", "NeuralLipModel"]
+
+_STREAMING = ("LipStream", "StreamFrames", "StreamLags", "NotStreamableError")
+
+
+def stream(model, sample_rate: int = 16000, lookahead=0.1, **kwargs):
+    """A streaming synthesizer of ``model`` (a loaded synthesizer or a model folder): ``push(samples)`` and
+    ``flush()`` give lip frames with a fixed latency (:func:`torchlip.streaming.stream`)."""
+    from torchlip.streaming import stream as _stream
+
+    return _stream(model, sample_rate, lookahead, **kwargs)
+
+
+def __getattr__(name):  # the streaming classes, imported when first used
+    if name in _STREAMING:
+        import torchlip.streaming as _s
+
+        return getattr(_s, name)
+    raise AttributeError(f"module 'torchlip' has no attribute {name!r}")
+
+
+__all__ += ["stream", *_STREAMING]

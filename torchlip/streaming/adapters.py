@@ -1,0 +1,317 @@
+r"""Per-kind streaming: what each model kind does with the front end's frames, frame by frame.
+
+:func:`adapter_for` maps a loaded synthesizer to its adapter, or raises :class:`NotStreamableError` saying why
+the kind (or this model's configuration) cannot stream. An adapter has ``push(StaticFrames) → (m, D)``
+float64 lip frames, ``flush()``, and ``lag_frames`` (the frames of lookahead its stages use beyond the front
+end's). Every stage is frame-deterministic: frame ``t``'s value depends only on the frames up to ``t`` plus
+the stage's lag (or on the end of the input, at the flush), never on how the audio was cut into blocks.
+
+* ``joint`` (:class:`JointAdapter`): the speech statics of :func:`torchlip.joint.model.speech_statics` (log F0
+  over unvoiced frames interpolated when the next voiced frame is within ``interp`` frames, else held at the
+  last voiced value, or at the training mean before the first one), ``±context`` stacked frames (past the
+  ``context`` lag, the last frame in is repeated, as at the end of an utterance), PCA, the component
+  posteriors (per frame, or fixed-lag forward-backward for the ergodic HMM:
+  :mod:`~torchlip.streaming.posteriors`), the conditional statistics and sliding-window MLPG with running
+  global variance (:mod:`~torchlip.streaming.mlpg`).
+* ``ensemble`` (:class:`EnsembleAdapter`): every member adapter on the same frames, fused per frame with the
+  ensemble's weights; ``spread = "gv"`` / ``"members"`` rescale the fused mean with running statistics
+  (:class:`~torchlip.streaming.mlpg.RunningScale`), ``fuse_trajectories`` itself when the whole utterance
+  is in view before the first frame. An ensemble streams when all its members do.
+* ``neural`` members are bidirectional recurrent or conformer networks, whose every output reads the whole
+  input; ``hmm`` recognises units over the whole utterance: both raise :class:`NotStreamableError`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import List, Optional
+
+import numpy as np
+import torch
+from torchlip.streaming.frontend import StaticFrames
+from torchlip.streaming.mlpg import RunningScale, SlidingMLPG
+from torchlip.streaming.posteriors import FixedLagPosteriors
+
+__all__ = ["NotStreamableError", "StageLags", "JointAdapter", "EnsembleAdapter", "adapter_for"]
+
+_F64 = torch.float64
+
+
+class NotStreamableError(ValueError):
+    """A model (kind or configuration) that cannot be run as a stream; the message says why."""
+
+
+@dataclass(frozen=True)
+class StageLags:
+    """Frames of lookahead per stage after the front end (see :func:`torchlip.streaming.stream.allocate_lags`)."""
+
+    interp: int = 0
+    context: int = 0
+    smoothing: int = 0
+    mlpg: int = 0
+
+    @property
+    def total(self) -> int:
+        return self.interp + self.context + self.smoothing + self.mlpg
+
+
+class JointAdapter:
+    """The ``joint`` kind frame by frame (module docstring). NumPy float64 inside: the per-frame arrays are small,
+    so the cost of a tensor operation would be its call, not its arithmetic."""
+
+    kind = "joint"
+
+    @staticmethod
+    def check(synth) -> None:
+        cfg = synth.model.config
+        if cfg.normalize != "none":
+            raise NotStreamableError(f"a joint model with [joint] normalize = {cfg.normalize!r} cannot stream: it "
+                                     "subtracts each utterance's mean, which needs the whole utterance")
+        if cfg.position > 0:
+            raise NotStreamableError("a joint model with [joint] position > 0 cannot stream: the frames to the next "
+                                     "voiced frame reach up to `position` frames into the future")
+        if cfg.mixture != "weighted":
+            raise NotStreamableError(f"a joint model with [joint] mixture = {cfg.mixture!r} cannot stream: its EM "
+                                     "over the mixture is solved over the whole utterance")
+
+    def __init__(self, synth, lags: StageLags):
+        import math
+
+        self.check(synth)
+        self.synth, self.model, self.lags = synth, synth.model, lags
+        m, cfg = self.model, self.model.config
+        npy = lambda t: np.asarray(t.detach().to(_F64)).copy()  # noqa: E731
+        self.nc = synth.feature_config.n_ceps
+        self.D = m.n_static
+        self.C, self.stride = cfg.context, cfg.context_stride
+        self.reach = self.C * self.stride
+        self.ctx_lag = min(lags.context, self.reach)
+        self.in_mean, self.in_std = npy(m.in_mean), npy(m.in_std)
+        self.pca_mean, self.pca_t, self.pca_scale = npy(m.pca_mean), npy(m.pca_components).T.copy(), npy(m.pca_scale)
+        c = m.conditional
+        self.z_means, self.U = npy(c.z_means), npy(c.z_precision_cholesky)
+        self.log_norm = np.log(np.diagonal(self.U, axis1=-2, axis2=-1)).sum(-1) - 0.5 * cfg.pca * math.log(2 * math.pi)
+        self.A, self.y_means = npy(c.regression), npy(c.y_means)
+        self.var_diag = np.diagonal(npy(c.covariances), axis1=-2, axis2=-1) * npy(m.out_std) ** 2  # (M, K*D)
+        self.prec = 1.0 / self.var_diag
+        self.out_mean, self.out_std = npy(m.out_mean), npy(m.out_std)
+        self.log_weights = npy(m.log_weights)
+        self.lf0_fallback = float(self.in_mean[self.nc + 1])
+        # statics stage
+        self._pend: List[tuple] = []  # (frame, ceps, lf0 or None)
+        self._n_in = 0
+        self._prev_voiced = None  # (frame, lf0) of the last voiced frame before the pending ones
+        # context stage: standardised statics from frame _xs_start
+        self._xs = np.zeros((0, m.n_inputs))
+        self._xs_start = 0
+        self._n_x = 0
+        self._n_z = 0
+        self._fb = FixedLagPosteriors(m.log_transitions, m.log_initial, lags.smoothing) if synth.transitions == "ergodic" else None
+        self._z = np.zeros((0, cfg.pca))  # z of the frames whose posteriors are pending
+        gv = None
+        if synth.global_variance and cfg.gv_weight > 0:
+            gv = (m.gv_mean, 1.0 / m.gv_variance, cfg.gv_weight, cfg.gv_iterations)
+        self._mlpg = SlidingMLPG(self.D, m.windows, lags.mlpg, gv)
+
+    @property
+    def lag_frames(self) -> int:
+        return self.lags.interp + self.ctx_lag + (self.lags.smoothing if self._fb is not None else 0) + self.lags.mlpg
+
+    # ------------------------------------------------------------------------------------------------ statics
+
+    def _statics(self, f: StaticFrames, final: bool) -> np.ndarray:
+        voiced = f.voiced.tolist()
+        lf0 = np.log(np.maximum(np.where(f.voiced, f.f0, np.float32(1.0)), np.float32(1e-6))).tolist()  # float32, as the MSD
+        ceps = f.ceps.astype(np.float64)
+        for k in range(len(f)):
+            self._pend.append((self._n_in, ceps[k], lf0[k] if voiced[k] else None))
+            self._n_in += 1
+        out = []
+        while self._pend:
+            t, cep, val = self._pend[0]
+            if not final and t + self.lags.interp >= self._n_in:
+                break
+            if val is None:  # unvoiced: log F0 interpolated as interpolate_unvoiced does, within the lag
+                nxt = next(((u, w) for u, _, w in self._pend[1:] if w is not None and u <= t + self.lags.interp), None)
+                prv = self._prev_voiced
+                if prv is not None and nxt is not None:
+                    t0, f0, t1, f1 = float(prv[0]), prv[1], float(nxt[0]), nxt[1]
+                    v = f0 + (f1 - f0) * min(max((float(t) - t0) / (t1 - t0), 0.0), 1.0)
+                elif prv is not None:
+                    v = prv[1]
+                elif nxt is not None:
+                    v = nxt[1]
+                else:  # nothing voiced yet: the training mean (offline: 0 when nothing in the utterance is voiced)
+                    v = 0.0 if final else self.lf0_fallback
+                flag = 0.0
+            else:
+                v = val
+                self._prev_voiced = (t, val)
+                flag = 1.0
+            out.append(np.concatenate([cep[: self.nc + 1], [v, flag]]))
+            self._pend.pop(0)
+        return np.stack(out) if out else np.zeros((0, self.nc + 3))
+
+    # ------------------------------------------------------------------------------------------------ context
+
+    def _context(self, x: np.ndarray, final: bool) -> np.ndarray:
+        self._xs = np.concatenate([self._xs, (x - self.in_mean) / self.in_std])
+        self._n_x += x.shape[0]
+        n = self._n_x
+        t1 = n if final else max(self._n_z, n - self.ctx_lag)
+        if t1 <= self._n_z:
+            return np.zeros((0, self.pca_t.shape[1]))
+        t = np.arange(self._n_z, t1)
+        offs = np.arange(-self.C, self.C + 1) * self.stride
+        hi = np.minimum(t + self.ctx_lag, n - 1)[:, None]  # past the lag, the last frame in is repeated
+        idx = np.minimum(np.maximum(t[:, None] + offs[None, :], 0), hi) - self._xs_start
+        stacked = self._xs[idx.reshape(-1)].reshape(len(t), -1)
+        z = ((stacked - self.pca_mean) @ self.pca_t) / self.pca_scale
+        self._n_z = t1
+        drop = max(0, t1 - self.reach) - self._xs_start
+        if drop > 256:
+            self._xs = self._xs[drop:]
+            self._xs_start += drop
+        return z
+
+    # ------------------------------------------------------------------------------------------------ model
+
+    def _log_densities(self, z: np.ndarray) -> np.ndarray:
+        """``log N(z_t; μ_m, Σ_m)`` ``(n, M)``: ``-½ ||U_mᵀ (z - μ_m)||² + Σ log U_m,ii - ½ P log 2π``."""
+        d = z[:, None, :] - self.z_means[None]
+        y = np.einsum("nmp,mpq->nmq", d, self.U)
+        return -0.5 * (y * y).sum(-1) + self.log_norm
+
+    def _posteriors(self, z: np.ndarray, final: bool):
+        le = self._log_densities(z) if len(z) else np.zeros((0, self.z_means.shape[0]))
+        if self._fb is None:
+            lp = le + self.log_weights
+            e = np.exp(lp - lp.max(-1, keepdims=True)) if len(lp) else lp
+            return (e / e.sum(-1, keepdims=True) if len(lp) else lp), z
+        self._z = np.concatenate([self._z, z])
+        post = self._fb.push(le)
+        if final:
+            post = np.concatenate([post, self._fb.flush()])
+        zz, self._z = self._z[: len(post)], self._z[len(post):]
+        return post, zz
+
+    def _statistics(self, post: np.ndarray, z: np.ndarray):
+        """The posterior-weighted MLPG statistics (:func:`torchlip.joint.functional.mixture_statistics` of the
+        conditional means and variances, in the data's units)."""
+        d = z[:, None, :] - self.z_means[None]
+        means = (self.y_means[None] + np.einsum("mqp,tmp->tmq", self.A, d)) * self.out_std + self.out_mean
+        pbar = post @ self.prec
+        mbar = np.einsum("tm,mq,tmq->tq", post, self.prec, means) / pbar
+        return mbar, pbar
+
+    def _run(self, f: StaticFrames, final: bool) -> np.ndarray:
+        x = self._statics(f, final)
+        z = self._context(x, final)
+        post, zz = self._posteriors(z, final)
+        if len(post):
+            mbar, pbar = self._statistics(post, zz)
+            c = self._mlpg.push(mbar, pbar)
+        else:
+            c = self._mlpg.push(np.zeros((0, 0)), None)
+        if final:
+            c = np.concatenate([c, self._mlpg.flush()])
+        return c
+
+    def push(self, f: StaticFrames) -> np.ndarray:
+        return self._run(f, False)
+
+    def flush(self) -> np.ndarray:
+        empty = StaticFrames(np.zeros((0, self.nc + 1), np.float32), np.zeros(0, np.float32), np.zeros(0, bool))
+        return self._run(empty, True)
+
+
+class EnsembleAdapter:
+    """The ``ensemble`` kind frame by frame (module docstring)."""
+
+    kind = "ensemble"
+
+    def __init__(self, synth, lags: StageLags):
+        self.synth = synth
+        self.members = [adapter_for(m, lags) for m in synth.members]
+        w = np.asarray(synth.weights, dtype=np.float64)
+        self.w = w / w.sum()
+        self.spread = synth.spread
+        self.D = len(synth.lip_names)
+        self._buf = [np.zeros((0, self.D)) for _ in self.members]
+        self._emitted = 0
+        if self.spread == "gv":
+            self._scale = RunningScale(synth.target_std.double() ** 2)
+        elif self.spread == "members":
+            self._member_stats = [RunningScale(np.ones(self.D), prior=0.0) for _ in self.members]
+            self._own = RunningScale(np.ones(self.D), prior=0.0)
+
+    @property
+    def lag_frames(self) -> int:
+        return max(m.lag_frames for m in self.members)
+
+    def _members_spread(self, y: np.ndarray, mean: np.ndarray) -> np.ndarray:
+        """``spread = "members"`` with running statistics: the fused mean rescaled, frame by frame, to the
+        members' weighted running standard deviation (as ``fuse_trajectories`` does over the utterance)."""
+        out = np.empty_like(mean)
+        for i in range(mean.shape[0]):
+            sds = []
+            for k, st in enumerate(self._member_stats):
+                st.update(y[k, i])
+                sds.append(np.sqrt(st.m2 / st.n))
+            target = self.w @ np.stack(sds)
+            own_st = self._own
+            own_st.update(mean[i])
+            own = np.sqrt(own_st.m2 / own_st.n)
+            moving = own > np.finfo(np.float64).eps * (1.0 + np.abs(own_st.mean))
+            scale = np.where(moving, target / np.where(moving, own, 1.0), 1.0)
+            out[i] = own_st.mean + (mean[i] - own_st.mean) * scale
+        return out
+
+    def _fuse(self, final: bool) -> np.ndarray:
+        n = min(b.shape[0] for b in self._buf)
+        y = np.stack([b[:n] for b in self._buf])  # (K, n, D)
+        if final and self._emitted == 0 and self.spread != "none":  # the whole utterance in view: the offline fusion
+            from torchlip.ensemble.functional import fuse_trajectories
+
+            spread = "target" if self.spread == "gv" else self.spread
+            out = fuse_trajectories(torch.from_numpy(y), torch.from_numpy(self.w), spread,
+                                    self.synth.target_std.double() if self.spread == "gv" else None).numpy()
+        else:
+            mean = np.einsum("k,ktd->td", self.w, y)
+            if self.spread == "gv":
+                out = self._scale.push(mean)
+            elif self.spread == "members":
+                out = self._members_spread(y, mean)
+            else:
+                out = mean
+        self._buf = [b[n:] for b in self._buf]
+        self._emitted += n
+        return out
+
+    def push(self, f: StaticFrames) -> np.ndarray:
+        for k, m in enumerate(self.members):
+            self._buf[k] = np.concatenate([self._buf[k], m.push(f)])
+        return self._fuse(False)
+
+    def flush(self) -> np.ndarray:
+        for k, m in enumerate(self.members):
+            self._buf[k] = np.concatenate([self._buf[k], m.flush()])
+        return self._fuse(True)
+
+
+def adapter_for(synth, lags: StageLags):
+    """The adapter of a loaded synthesizer (module docstring); :class:`NotStreamableError` where it cannot stream."""
+    kind = getattr(synth, "kind", "")
+    if kind == "joint":
+        return JointAdapter(synth, lags)
+    if kind == "ensemble":
+        return EnsembleAdapter(synth, lags)
+    if kind == "neural":
+        enc = getattr(getattr(getattr(synth, "model", None), "config", None), "encoder", "?")
+        raise NotStreamableError(f"a neural model with encoder {enc!r} cannot stream: its bidirectional (or "
+                                 "full-attention) encoder reads the whole utterance for every output frame")
+    if kind == "hmm":
+        raise NotStreamableError("the hmm kind cannot stream: it recognises the unit sequence of the whole "
+                                 "utterance before generating lip motion along it")
+    raise NotStreamableError(f"a {kind or type(synth).__name__!r} model cannot stream: only the joint kind and "
+                             "ensembles of joint members can")
