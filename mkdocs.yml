@@ -22,6 +22,7 @@ nav:
   - Model kinds: models.md
   - Real English speech: recognition.md
   - Animation and exports: animation.md
+  - Your own avatar: avatars.md
   - Evaluation: evaluation.md
   - Results: results.md
   - Study results: studies.md

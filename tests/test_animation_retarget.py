@@ -15,7 +15,7 @@ import torch
 
 from torchlip.animation.avatar import decode_accessor, encode_glb, load_avatar, read_gltf_raw
 from torchlip.animation.procedural_avatars import procedural_avatar, write_procedural_avatar
-from torchlip.animation.retarget import measure, retarget, write_retargeted
+from torchlip.animation.retargeting import measure, retarget, write_retargeted
 from torchlip.functional.retarget import box_qp, dct_basis, laplacian_apply, lsq_terms, qp_objective, retarget_weights
 
 REPO = Path(__file__).resolve().parents[1]
@@ -350,3 +350,109 @@ def test_khronos_validator_passes_the_avatar_and_its_animation(heads, tmp_path, 
     assert [m["code"] for m in res["messages"]] == [m["code"] for m in src["messages"]]  # nothing new to say
     if kind == "vrm":
         assert [m["code"] for m in src["messages"]] == ["UNSUPPORTED_EXTENSION"]  # VRMC_vrm: kept, not validated
+
+
+# --- the command line --------------------------------------------------------------------------------------------
+
+
+def test_animate_an_avatar_from_a_trajectory_file(heads, tmp_path, capsys):
+    from torchlip.animation.export import write_trajectory
+    from torchlip.cli import main
+
+    traj = speech()
+    write_trajectory(tmp_path / "t.csv", traj.numpy(), ("opening", "width"), FPS)
+    out = tmp_path / "talking.glb"
+    assert main(["animate", "--trajectory", str(tmp_path / "t.csv"), "--avatar", str(heads["arkit"]),
+                 "--out", str(out), "--fps", "30"]) == 0
+    import re
+
+    T = int(re.search(r"morph-target animation of mesh 'Head': (\d+) frames at 30 fps", capsys.readouterr().out)[1])
+    assert T in (95, 96)  # the file's times, printed to the microsecond, give its frame rate
+    a = load_avatar(heads["arkit"])
+    gltf, bufs, _ = read_gltf_raw(out)
+    (ch,) = gltf["animations"][0]["channels"]
+    W = decode_accessor(gltf, bufs, gltf["animations"][0]["samplers"][0]["output"]).reshape(T, -1)
+    g = gap(a, W)
+    # no calibration in a file: the trajectory's own range; the held closure closes
+    assert g[CLOSED].max() <= 0.05 * g.max() and ch["target"] == {"node": 1, "path": "weights"}
+    # --landmarks: the same lips given by hand give the same file
+    ids = ",".join(map(str, a.landmarks))
+    assert main(["animate", "--trajectory", str(tmp_path / "t.csv"), "--avatar", str(heads["arkit"]),
+                 "--landmarks", ids, "--out", str(tmp_path / "same.glb")]) == 0
+    assert (tmp_path / "same.glb").read_bytes() == out.read_bytes()
+
+
+def test_animate_avatar_errors_are_one_line(heads, tmp_path, capsys):
+    from torchlip.animation.export import write_trajectory
+    from torchlip.cli import main
+
+    write_trajectory(tmp_path / "t.csv", speech().numpy(), ("opening", "width"), FPS)
+    (tmp_path / "face.glb").write_text("not a model")
+    base = ["animate", "--trajectory", str(tmp_path / "t.csv")]
+    cases = [
+        (["--avatar", str(tmp_path / "face.glb"), "--out", str(tmp_path / "o.glb")], r"face\.glb: not a glTF file"),
+        (["--avatar", str(heads["rpm"]), "--out", str(tmp_path / "o.json"), "--format", "arkit-json"], "--out must be .glb or .gltf"),
+        (["--landmarks", "1,2,3,4", "--out", str(tmp_path / "o.glb")], "--landmarks goes with --avatar"),
+        (["--avatar", str(heads["rpm"]), "--landmarks", "1,2,3,99999", "--out", str(tmp_path / "o.glb")],
+         r"rpm\.glb: landmark vertex id\(s\) \[99999\] out of range"),
+        (["--avatar", str(tmp_path / "nope.glb"), "--out", str(tmp_path / "o.glb")], r"nope\.glb: avatar file not found"),
+    ]
+    import re
+
+    for extra, pattern in cases:
+        assert main(base + extra) == 2, extra
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("torchlip: ") and re.search(pattern, err[0]), (extra, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["face.glb", "t.csv"]
+
+
+HASKINS = REPO.parent / "shared" / "data" / "haskins-ieee"
+
+
+@pytest.mark.skipif(not HASKINS.is_dir(), reason="../shared/data/haskins-ieee not present")
+@pytest.mark.slow
+def test_every_closure_of_the_trajectory_is_a_closure_on_every_avatar_haskins(hmm_model, heads, tmp_path):
+    """On the Haskins sentences (never heard by the model), at each labelled bilabial (B, M, P; ±20 ms) the avatar's
+    lip gap, measured on the deformed mesh of the written file's weights, relative to its gap at the most open
+    frame, is at most the trajectory's own relative opening there + 3 %, and ≤ 15 % wherever the trajectory
+    closes (its opening within 15 % of its range of the speaker's closed value). How often the trajectory closes
+    is the model's business (docs/avatars.md: the default model closes all 6)."""
+    pytest.importorskip("pocketsphinx")
+    import soundfile as sf
+
+    from torchlip import LipSynthesizer
+    from torchlip.animation.rig import resample
+    from torchlip.cli import main
+    from torchlip.corpus import open_corpus
+
+    synth = LipSynthesizer.load(hmm_model, recognizer="pocketsphinx")
+    closures = 0
+    for utt in open_corpus(HASKINS):
+        a = utt.load_audio()
+        bil = [s for s in utt.load_labels() if s.label.rstrip("012").upper() in ("B", "M", "P")]
+        assert len(bil) == 3
+        out = synth.synth(a.waveform, a.sample_rate, text=utt.load_text())
+        cal = out.lip_calibration["opening"]
+        op = resample(out.trajectory[:, :1].double(), out.frame_rate, FPS)[:, 0].numpy()
+        rel = (op - cal["closed"]) / (op.max() - cal["closed"])
+        spans = [slice(max(int((s.start - 0.02) * FPS), 0), int(np.ceil((s.end + 0.02) * FPS)) + 1) for s in bil]
+        closures += sum(rel[sp].min() <= 0.15 for sp in spans)
+        wav = tmp_path / f"{utt.id}.wav"
+        sf.write(wav, a.waveform[0].numpy(), a.sample_rate)
+        (tmp_path / f"{utt.id}.txt").write_text(utt.load_text() + "\n")
+        for kind, head in heads.items():
+            path = tmp_path / f"{utt.id}-{kind}.glb"
+            assert main(["animate", "--model", str(hmm_model), "--audio", str(wav), "--text", str(tmp_path / f"{utt.id}.txt"),
+                         "--recognizer", "pocketsphinx", "--avatar", str(head), "--out", str(path)]) == 0
+            av = load_avatar(head)
+            gltf, bufs, _ = read_gltf_raw(path)
+            W = decode_accessor(gltf, bufs, gltf["animations"][0]["samplers"][0]["output"]).reshape(-1, len(av.target_names))
+            deformed = av.mouth_mesh.deform(W)  # glTF's morphing of the file's weights
+            g = deformed[:, av.landmarks[0], 1] - deformed[:, av.landmarks[1], 1]
+            assert len(g) == len(op)
+            for s, sp in zip(bil, spans):
+                ratio, want = g[sp].min() / g.max(), rel[sp].min()
+                assert ratio <= max(want, 0.0) + 0.03, (utt.id, kind, s, ratio, want)
+                if want <= 0.15:
+                    assert ratio <= 0.15, (utt.id, kind, s, ratio)
+    assert closures >= 3  # the test has closures to check

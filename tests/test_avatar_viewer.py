@@ -10,7 +10,7 @@ import torch
 
 from torchlip.animation.avatar import load_avatar
 from torchlip.animation.procedural_avatars import write_procedural_avatar
-from torchlip.animation.retarget import retarget, write_retargeted
+from torchlip.animation.retargeting import retarget, write_retargeted
 from torchlip.animation.viewer import write_viewer
 
 from browser import needs_browser, open_page

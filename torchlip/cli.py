@@ -5,6 +5,7 @@
     torchlip animate --trajectory traj.csv --audio speech.wav --out talk.mp4
     torchlip animate --audio speech.wav --out talk.json --format rhubarb-json [--text dialog.txt]
     torchlip animate --audio speech.wav --out talk.glb --recognizer pocketsphinx    # real English speech
+    torchlip animate --audio speech.wav --avatar my.glb --out talking.glb         # your own avatar's morph targets
     torchlip animate --units speech.lab --audio speech.wav --out talk.json --format rhubarb-json
     torchlip animate --audio speech.wav --out talk.json --format arkit-json   # weights for engines (see below)
     torchlip animate --audio-dir clips/ --out-dir out/ --format livelink-csv [-j 2] [--shard 0/4] [--resume]
@@ -15,7 +16,10 @@
 Output formats (by extension, or ``--format``): ``.glb``/``.gltf`` (skinned, animated glTF 2.0), a folder
 of ``.obj`` frames (``--format obj`` or a name ending in ``/`` or ``.obj``), ``.npz``/``.csv`` (trajectory and
 control-point tracks), ``.mp4``/``.gif`` (rendered preview), and Rhubarb Lip Sync's ``rhubarb-tsv``,
-``rhubarb-json``, ``rhubarb-xml``, ``moho-dat``; weights for engines (``--format``, at ``--fps``, 30 by default):
+``rhubarb-json``, ``rhubarb-xml``, ``moho-dat``. With ``--avatar FILE`` (a ``.glb``/``.gltf`` with morph targets:
+ARKit-named, Ready Player Me visemes, VRM expressions or any other set) the ``.glb``/``.gltf`` output is that avatar
+with a morph-target animation added (:mod:`torchlip.animation.retargeting`; ``--landmarks U,L,LEFT,RIGHT``: vertex
+ids of the lip midpoints and corners in its mouth mesh, instead of the ones found from the targets). Weights for engines (``--format``, at ``--fps``, 30 by default):
 ``arkit-json`` (Audio2Face's blendshape JSON), ``arkit-csv``, ``livelink-csv`` (Unreal Live Link Face take),
 ``azure-json`` (Azure TTS viseme events with 55 blend shapes at 60 fps), ``visemes-json``/``visemes-csv`` (OVR's
 15), ``vrm-json`` (VRM's aa ih ou ee oh; ``--vrm 0.x``: A I U E O) (:mod:`torchlip.animation.engine_formats`).
@@ -180,7 +184,13 @@ def animate(args) -> int:
     if fmt == "azure-json" and args.fps not in (None, 60.0):
         raise CLIError("azure-json is 60 fps (Azure's blend-shape frames): leave --fps out or pass 60")
     args.fps = (60.0 if fmt == "azure-json" else 30.0) if args.fps is None else args.fps
+    if getattr(args, "avatar", None) is not None and fmt not in ("glb", "gltf"):
+        raise CLIError(f"--avatar writes the avatar with its animation: --out must be .glb or .gltf, not {fmt}")
+    if getattr(args, "landmarks", None) is not None and getattr(args, "avatar", None) is None:
+        raise CLIError("--landmarks goes with --avatar (vertex ids of the avatar's lips)")
     check_writable(args.out, folder=fmt == "obj")  # before the work: an unwritable --out fails at once
+    if getattr(args, "avatar", None) is not None:
+        return _animate_avatar(args, fmt)
     if fmt in ENGINE_FORMATS:
         return _animate_engine(args, fmt)
     if fmt.startswith(("rhubarb", "moho")):
@@ -254,6 +264,51 @@ def _write_animation(args, fmt, out, mesh, rig, spec, feats, tracks, own, own_na
             raise CLIError(str(e)) from None
     else:  # pragma: no cover - _format_of only returns known formats
         raise CLIError(f"unknown format {fmt}")
+
+
+def _animate_avatar(args, fmt: str) -> int:
+    """``--avatar``: the user's own glTF with a morph-target animation added (:mod:`torchlip.animation.retargeting`)."""
+    from torchlip.animation.avatar import AvatarError, load_avatar
+    from torchlip.animation.export import read_trajectory
+    from torchlip.animation.retargeting import animate_avatar
+
+    if args.mesh is not None or args.rig is not None:
+        raise CLIError("--avatar takes the place of --mesh and --rig")
+    try:  # before the model runs: a file that cannot be driven fails at once
+        avatar = load_avatar(args.avatar, landmarks=args.landmarks)
+    except (FileNotFoundError, ValueError) as e:
+        raise CLIError(str(e)) from None
+    calibration = None
+    if args.trajectory is not None:
+        try:
+            t = read_trajectory(args.trajectory, fps=args.trajectory_fps, columns=args.columns)
+        except (FileNotFoundError, ValueError) as e:
+            raise CLIError(str(e)) from None
+        values, names, rate = t.values, t.names, t.fps
+    else:
+        _, result = _synthesise(Path(args.model), args.audio, args.recognizer, args.text)
+        values, names, rate = result.trajectory.detach().cpu().numpy(), result.lip_names, result.frame_rate
+        calibration = result.lip_calibration
+    try:
+        with writing(args.out):
+            frames = animate_avatar(avatar, values, names, rate, args.out, args.fps, calibration)
+    except AvatarError as e:
+        raise CLIError(str(e)) from None
+    except ValueError as e:
+        raise CLIError(f"{args.trajectory or args.audio}: {e}") from None
+    print(f"wrote {args.out} ({avatar.path.name} with a morph-target animation of mesh {avatar.mouth_mesh.name!r}: "
+          f"{frames} frames at {args.fps:g} fps)")
+    return 0
+
+
+def _landmark_ids(text: str) -> list[int]:
+    try:
+        ids = [int(x) for x in text.split(",")]
+    except ValueError:
+        ids = []
+    if len(ids) != 4 or min(ids) < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: four vertex ids UPPER,LOWER,LEFT,RIGHT (e.g. 812,1904,2210,377)")
+    return ids
 
 
 def _animate_engine(args, fmt: str) -> int:
@@ -441,6 +496,11 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--format", choices=FORMATS)
     a.add_argument("--mesh", help="face mesh (.obj/.ply/.glb); with --rig")
     a.add_argument("--rig", help="rig JSON: control points of --mesh (see torchlip.animation.rig)")
+    a.add_argument("--avatar", help="your avatar (.glb/.gltf with morph targets): --out .glb/.gltf is it with the lip "
+                                    "animation added (torchlip.animation.retargeting)")
+    a.add_argument("--landmarks", type=_landmark_ids, metavar="U,L,LEFT,RIGHT",
+                   help="with --avatar: vertex ids of the upper/lower lip midpoints and left/right corners in its mouth "
+                        "mesh (default: found from the morph targets)")
     a.add_argument("--fps", type=float, default=None, help="output frame rate (default 30; azure-json: 60)")
     a.add_argument("--vrm", choices=("1.0", "0.x"), default="1.0", help="vrm-json: VRM 1.0 (aa ih ou ee oh) or 0.x (A I U E O) names")
     b = a.add_argument_group("batch (torchlip.animation.batch)")

@@ -12,13 +12,17 @@ Modules: :mod:`.rig` (control points, feature → transform mapping, conventions
 :mod:`.skinning` (the ``Skinning`` Module over :func:`torchlip.functional.skin`), :mod:`.mesh` (trimesh
 I/O that keeps vertex order, the procedural face), :mod:`.gltf` (skinned, animated glTF 2.0),
 :mod:`.export` (trajectory npz/csv, OBJ frames), :mod:`.rhubarb` (Rhubarb Lip Sync formats),
-:mod:`.video` (MP4/GIF previews), :mod:`.viewer` (the HTML viewer page). ``torchlip animate`` and
-``torchlip view`` (:mod:`torchlip.cli`) drive them from the command line.
+:mod:`.video` (MP4/GIF previews), :mod:`.viewer` (the HTML viewer page), :mod:`.avatar` (a user's glTF avatar:
+morph targets, lip landmarks), :mod:`.retargeting` (trajectory → its morph-target weights, written back into
+its file: :func:`retarget`), :mod:`.procedural_avatars` (test heads with ARKit, Ready Player Me and VRM
+targets). ``torchlip animate`` and ``torchlip view`` (:mod:`torchlip.cli`) drive them from the command line.
 """
 
 from torchlip.animation.mesh import Mesh, default_face, load_face, load_mesh, save_mesh
 from torchlip.animation.rig import BONES, CONTROL_POINTS, FEATURES, LipRig, RigSpec, feature_translations, load_rig, resample
 from torchlip.animation.skinning import Skinning
+
+from torchlip.animation.retargeting import retarget
 
 __all__ = [
     "BONES",
@@ -34,5 +38,6 @@ __all__ = [
     "load_mesh",
     "load_rig",
     "resample",
+    "retarget",
     "save_mesh",
 ]

@@ -81,7 +81,7 @@ class Avatar:
 
     @property
     def target_names(self) -> list[str]:
-        """Names of the mouth mesh's targets: the columns of :func:`torchlip.animation.retarget`'s weights."""
+        """Names of the mouth mesh's targets: the columns of :func:`torchlip.animation.retargeting.retarget`'s weights."""
         return self.mouth_mesh.target_names
 
     def landmark_positions(self, weights: np.ndarray | None = None) -> np.ndarray:
