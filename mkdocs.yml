@@ -23,6 +23,7 @@ nav:
   - Real English speech: recognition.md
   - Animation and exports: animation.md
   - Your own avatar: avatars.md
+  - Weights for engines: engines.md
   - Evaluation: evaluation.md
   - Results: results.md
   - Study results: studies.md
