@@ -269,7 +269,6 @@ def _write_animation(args, fmt, out, mesh, rig, spec, feats, tracks, own, own_na
 def _animate_avatar(args, fmt: str) -> int:
     """``--avatar``: the user's own glTF with a morph-target animation added (:mod:`torchlip.animation.retargeting`)."""
     from torchlip.animation.avatar import AvatarError, load_avatar
-    from torchlip.animation.export import read_trajectory
     from torchlip.animation.retargeting import animate_avatar
 
     if args.mesh is not None or args.rig is not None:
@@ -278,17 +277,8 @@ def _animate_avatar(args, fmt: str) -> int:
         avatar = load_avatar(args.avatar, landmarks=args.landmarks)
     except (FileNotFoundError, ValueError) as e:
         raise CLIError(str(e)) from None
-    calibration = None
-    if args.trajectory is not None:
-        try:
-            t = read_trajectory(args.trajectory, fps=args.trajectory_fps, columns=args.columns)
-        except (FileNotFoundError, ValueError) as e:
-            raise CLIError(str(e)) from None
-        values, names, rate = t.values, t.names, t.fps
-    else:
-        _, result = _synthesise(Path(args.model), args.audio, args.recognizer, args.text)
-        values, names, rate = result.trajectory.detach().cpu().numpy(), result.lip_names, result.frame_rate
-        calibration = result.lip_calibration
+    values, names, rate, result = _trajectory_or_synthesis(args)
+    calibration = None if result is None else result.lip_calibration
     try:
         with writing(args.out):
             frames = animate_avatar(avatar, values, names, rate, args.out, args.fps, calibration)
@@ -311,23 +301,29 @@ def _landmark_ids(text: str) -> list[int]:
     return ids
 
 
-def _animate_engine(args, fmt: str) -> int:
-    """Blendshape / viseme weights for engines (:mod:`torchlip.animation.engine_formats`)."""
-    from torchlip.animation.engine_formats import write_engine
+def _trajectory_or_synthesis(args):
+    """``(values (T, D) array, names, frame rate, Synthesis or None)``: the ``--trajectory`` file's, else the
+    model's synthesis of ``--audio``."""
     from torchlip.animation.export import read_trajectory
 
-    phones, calibration, duration = None, None, _audio_duration(args.audio)
     if args.trajectory is not None:
         try:
             t = read_trajectory(args.trajectory, fps=args.trajectory_fps, columns=args.columns)
         except (FileNotFoundError, ValueError) as e:
             raise CLIError(str(e)) from None
-        values, names, rate = t.values, t.names, t.fps
-    else:
-        _, result = _synthesise(Path(args.model), args.audio, args.recognizer, args.text)
-        values, names, rate = result.trajectory, result.lip_names, result.frame_rate
-        calibration = result.lip_calibration
-        phones = result.phones if result.phones and result.phone_set == "arpabet" else None
+        return t.values, t.names, t.fps, None
+    _, result = _synthesise(Path(args.model), args.audio, args.recognizer, args.text)
+    return result.trajectory.detach().cpu().numpy(), result.lip_names, result.frame_rate, result
+
+
+def _animate_engine(args, fmt: str) -> int:
+    """Blendshape / viseme weights for engines (:mod:`torchlip.animation.engine_formats`)."""
+    from torchlip.animation.engine_formats import write_engine
+
+    duration = _audio_duration(args.audio)
+    values, names, rate, result = _trajectory_or_synthesis(args)
+    calibration = None if result is None else result.lip_calibration
+    phones = result.phones if result is not None and result.phones and result.phone_set == "arpabet" else None
     sound = str(Path(args.audio).resolve()) if args.audio else ""
     try:
         with writing(args.out):
