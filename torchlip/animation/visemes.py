@@ -11,10 +11,11 @@ Me's morph targets :data:`RPM_MORPHS` (``viseme_sil`` … ``viseme_U``). VRM 1.0
 :data:`VRM_NAMES` (``aa ih ou ee oh``), VRM 0.x's :data:`VRM0_NAMES` (UniVRM's ``A I U E O``; ``presetName``
 ``a i u e o`` in the file). Azure's viseme ids 0–21 (:func:`azure_viseme_ids`) follow its en-US phone table.
 
-**Phones → visemes.** :data:`ARPABET_VISEMES` maps each ARPAbet phone to OVR visemes after the OVR reference
-(PP p b m; FF f v; TH th dh; DD t d; kk k g ng; CH ch jh sh zh; SS s z; nn n l; RR r er; aa aa ae ah; E eh;
-ih ih iy y; oh ao; ou uh uw w; hh → kk); a diphthong's first half takes its onset, the second its offglide
-(ay: aa ih, aw: aa ou, ey: E ih, ow: oh ou, oy: oh ih). :data:`ARPABET_AZURE` is Azure's en-US table
+**Phones → visemes.** :data:`ARPABET_VISEMES` maps each ARPAbet phone to OVR visemes by the articulatory rule
+of :func:`torchlip.units.maps.ovr_viseme`, which follows the OVR reference (PP p b m; FF f v; TH th dh; DD t d;
+kk k g ng hh; CH ch jh sh zh; SS s z; nn n l; RR r; aa aa ae ah; E eh er; ih ih iy y; oh ao; ou uh uw w); a
+diphthong's first half takes its onset, the second its offglide (ay: aa ih, aw: aa ou, ey: E ih, ow: oh ou,
+oy: oh ih). :data:`ARPABET_AZURE` is Azure's en-US table
 (``speech-ssml-phonetic-sets``: iy 6, ey 4 6, ow 8 4, ch 19 16, p b m 21, ...), halves likewise.
 
 **Blending with the trajectory** (frame ``t``; ``o, r, s, c`` of :func:`torchlip.animation.blendshapes.lip_fractions`).
@@ -58,14 +59,17 @@ VRM_NAMES: tuple[str, ...] = ("aa", "ih", "ou", "ee", "oh")
 VRM0_NAMES: tuple[str, ...] = ("A", "I", "U", "E", "O")
 AZURE_VISEMES = 22
 
-ARPABET_VISEMES: dict = {
-    "sil": ("sil",), "P": ("PP",), "B": ("PP",), "M": ("PP",), "F": ("FF",), "V": ("FF",), "TH": ("TH",),
-    "DH": ("TH",), "T": ("DD",), "D": ("DD",), "K": ("kk",), "G": ("kk",), "NG": ("kk",), "HH": ("kk",),
-    "CH": ("CH",), "JH": ("CH",), "SH": ("CH",), "ZH": ("CH",), "S": ("SS",), "Z": ("SS",), "N": ("nn",),
-    "L": ("nn",), "R": ("RR",), "ER": ("RR",), "AA": ("aa",), "AE": ("aa",), "AH": ("aa",), "EH": ("E",),
-    "IH": ("ih",), "IY": ("ih",), "Y": ("ih",), "AO": ("oh",), "UH": ("ou",), "UW": ("ou",), "W": ("ou",),
-    "AY": ("aa", "ih"), "AW": ("aa", "ou"), "EY": ("E", "ih"), "OW": ("oh", "ou"), "OY": ("oh", "ih"),
-}
+def _arpabet_visemes() -> dict:
+    """ARPAbet phone → its OVR visemes: :func:`torchlip.units.maps.ovr_viseme` (the onset of a diphthong), then
+    the offglide's viseme for a diphthong's second half (front: ih, back: ou)."""
+    from torchlip.units import get_phone_set, ovr_viseme
+
+    glide = {"front": "ih", "back": "ou"}
+    return {p.name: (ovr_viseme(p),) + ((glide[p.offglide],) if p.offglide in glide else ())
+            for p in get_phone_set("arpabet")}
+
+
+ARPABET_VISEMES: dict = _arpabet_visemes()
 ARPABET_AZURE: dict = {  # Azure en-US: sapi phone -> viseme id(s)
     "sil": (0,), "IY": (6,), "IH": (6,), "EY": (4, 6), "EH": (4,), "AE": (1,), "AA": (2,), "AO": (3,), "UH": (4,),
     "OW": (8, 4), "UW": (7,), "AH": (1,), "AY": (11,), "AW": (9,), "OY": (10,), "ER": (5,), "W": (7,), "Y": (6,),
