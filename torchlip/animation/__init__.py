@@ -15,7 +15,9 @@ I/O that keeps vertex order, the procedural face), :mod:`.gltf` (skinned, animat
 :mod:`.video` (MP4/GIF previews), :mod:`.viewer` (the HTML viewer page), :mod:`.avatar` (a user's glTF avatar:
 morph targets, lip landmarks), :mod:`.retargeting` (trajectory → its morph-target weights, written back into
 its file: :func:`retarget`), :mod:`.procedural_avatars` (test heads with ARKit, Ready Player Me and VRM
-targets). ``torchlip animate`` and ``torchlip view`` (:mod:`torchlip.cli`) drive them from the command line.
+targets), :mod:`.blendshapes` (ARKit's 52 from a trajectory: :func:`arkit_weights`), :mod:`.visemes` (OVR's
+15, VRM's five, Azure's ids: :func:`viseme_weights`), :mod:`.engine_formats` (the engines' file layouts),
+:mod:`.batch` (a folder of audio files with a manifest). ``torchlip animate`` and ``torchlip view`` (:mod:`torchlip.cli`) drive them from the command line.
 """
 
 from torchlip.animation.mesh import Mesh, default_face, load_face, load_mesh, save_mesh
@@ -23,8 +25,11 @@ from torchlip.animation.rig import BONES, CONTROL_POINTS, FEATURES, LipRig, RigS
 from torchlip.animation.skinning import Skinning
 
 from torchlip.animation.retargeting import retarget
+from torchlip.animation.blendshapes import ARKIT_NAMES, arkit_weights
+from torchlip.animation.visemes import VISEMES, viseme_weights
 
 __all__ = [
+    "ARKIT_NAMES",
     "BONES",
     "CONTROL_POINTS",
     "FEATURES",
@@ -32,6 +37,8 @@ __all__ = [
     "Mesh",
     "RigSpec",
     "Skinning",
+    "VISEMES",
+    "arkit_weights",
     "default_face",
     "feature_translations",
     "load_face",
@@ -40,4 +47,5 @@ __all__ = [
     "resample",
     "retarget",
     "save_mesh",
+    "viseme_weights",
 ]
