@@ -175,6 +175,19 @@ def _face(args):
         raise CLIError(str(e)) from None
 
 
+_FACES: dict = {}  # (mesh, rig) -> (mesh, spec, LipRig): a batch builds the face's skinning weights once
+
+
+def _face_rig(args):
+    from torchlip.animation import LipRig
+
+    key = (args.mesh, args.rig)
+    if key not in _FACES:
+        mesh, spec = _face(args)
+        _FACES[key] = (mesh, spec, LipRig(mesh.vertices, mesh.faces, spec))
+    return _FACES[key]
+
+
 def animate(args) -> int:
     if getattr(args, "audio_dir", None) is not None:
         return _animate_batch(args)
@@ -199,7 +212,6 @@ def animate(args) -> int:
     import numpy as np
     import torch
 
-    from torchlip.animation import LipRig
     from torchlip.animation.export import align_features, read_trajectory
     from torchlip.animation.rig import resample
 
@@ -211,8 +223,7 @@ def animate(args) -> int:
             raise CLIError(str(e)) from None
     else:
         traj, calibration = _model_trajectory(Path(args.model), args.audio, args.recognizer, args.text)
-    mesh, spec = _face(args)
-    rig = LipRig(mesh.vertices, mesh.faces, spec)
+    mesh, spec, rig = _face_rig(args)
     neutral = spec.calibrated_neutral()
     if calibration:  # the speaker's closed mouth -> the mesh's closed mouth (torchlip.animation.rig.speaker_to_mesh)
         from torchlip.animation.rig import speaker_to_mesh
