@@ -38,6 +38,60 @@ def test_world_frame_and_units(heads):
     assert r.mouth_mesh.deltas[jaw, :, 1].min() == pytest.approx(-16.0, abs=0.05)  # the jaw lowers by 16 mm
 
 
+def test_a_skinned_head_is_read_at_its_skeletons_rest_pose(heads, tmp_path):
+    """The ARKit head skinned to one joint under the Avatar node (the mesh node itself at the origin, as glTF
+    ignores a skinned mesh node's transform): the same positions and displacements as the plain head."""
+    gltf, blob = procedural_avatar("arkit")
+    blob = bytearray(blob)
+    from torchlip.animation.avatar import append_accessor
+
+    prim = gltf["meshes"][0]["primitives"][0]
+    V = gltf["accessors"][prim["attributes"]["POSITION"]]["count"]
+    prim["attributes"]["JOINTS_0"] = append_accessor(gltf, blob, np.zeros((V, 4), np.uint8), 5121, "VEC4", target=34962)
+    w = np.zeros((V, 4), np.float32)
+    w[:, 0] = 1
+    prim["attributes"]["WEIGHTS_0"] = append_accessor(gltf, blob, w, 5126, "VEC4", target=34962)
+    # joint "jaw" at 0.1 m above the Avatar node; its inverse bind undoes that, so the bind pose is the plain head's
+    ibm = np.eye(4)
+    ibm[1, 3] = -0.1
+    ibm_acc = append_accessor(gltf, blob, ibm.T.reshape(1, 16), 5126, "MAT4")
+    gltf["buffers"][0]["byteLength"] = len(blob)
+    gltf["nodes"].append({"name": "jaw", "translation": [0.0, 0.1, 0.0]})
+    gltf["nodes"][0]["children"] = [2, 3]  # the skull and the joint; the skinned mesh node at the scene's root
+    gltf["scenes"][0]["nodes"] = [0, 1]
+    gltf["nodes"][1]["skin"] = 0
+    gltf["nodes"][1]["translation"] = [5.0, 5.0, 5.0]  # ignored: a skinned mesh node's transform
+    gltf["skins"] = [{"joints": [3], "inverseBindMatrices": ibm_acc, "skeleton": 3}]
+    (tmp_path / "skinned.glb").write_bytes(encode_glb(gltf, bytes(blob)))
+    s, a = load_avatar(tmp_path / "skinned.glb"), load_avatar(heads["arkit"])
+    np.testing.assert_allclose(s.mouth_mesh.positions, a.mouth_mesh.positions, atol=1e-4)
+    np.testing.assert_allclose(s.mouth_mesh.deltas, a.mouth_mesh.deltas, atol=1e-5)
+    assert s.landmarks == a.landmarks
+
+
+def test_primitives_are_counted_in_order(heads, tmp_path):
+    """A mesh of two primitives (the face twice, the second moved 0.2 m left): vertices and targets concatenate
+    in primitive order, and the landmarks are ids into that concatenation."""
+    gltf, blob = procedural_avatar("vrm")
+    blob = bytearray(blob)
+    from torchlip.animation.avatar import append_accessor
+
+    prim = gltf["meshes"][0]["primitives"][0]
+    pos = decode_accessor(gltf, [bytes(blob)], prim["attributes"]["POSITION"]) + [0.2, 0.0, 0.0]
+    second = dict(prim, attributes=dict(prim["attributes"], POSITION=append_accessor(gltf, blob, pos, 5126, "VEC3",
+                                                                                      target=34962, minmax=True)))
+    gltf["meshes"][0]["primitives"].append(second)
+    gltf["buffers"][0]["byteLength"] = len(blob)
+    (tmp_path / "two.glb").write_bytes(encode_glb(gltf, bytes(blob)))
+    two, one = load_avatar(tmp_path / "two.glb"), load_avatar(heads["vrm"])
+    V = len(one.mouth_mesh.positions)
+    np.testing.assert_allclose(two.mouth_mesh.positions[:V], one.mouth_mesh.positions)
+    np.testing.assert_allclose(two.mouth_mesh.positions[V:], one.mouth_mesh.positions + [200.0, 0.0, 0.0], atol=1e-4)
+    np.testing.assert_allclose(two.mouth_mesh.deltas, np.concatenate([one.mouth_mesh.deltas] * 2, axis=1))
+    assert len(two.mouth_mesh.faces) == 2 * len(one.mouth_mesh.faces) and two.mouth_mesh.faces.max() == 2 * V - 1
+    assert {i % V for i in two.landmarks[:2]} == set(one.landmarks[:2])  # the midpoints: one of the two mouths
+
+
 def test_sparse_targets_decode_like_dense_ones(heads):
     """The ARKit head stores sparse targets: decoded, they equal the same fields written densely."""
     gltf, buffers, _ = read_gltf_raw(heads["arkit"])

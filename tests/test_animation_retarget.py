@@ -182,9 +182,12 @@ def test_an_arbitrary_target_set_the_geometry_decides(heads, tmp_path):
 def test_a_synthesis_result_and_its_calibration(heads):
     from torchlip.synthesis import Synthesis
 
+    import torchlip.animation
+
     traj = speech().float()
     out = Synthesis(traj, ("opening", "width"), FPS, lip_calibration=CAL)
-    W = retarget(heads["rpm"], out)
+    assert torchlip.animation.retarget is retarget
+    W = torchlip.animation.retarget(heads["rpm"], out)
     assert W.dtype == torch.float32
     torch.testing.assert_close(W, retarget(heads["rpm"], traj.double(), ("opening", "width"), FPS, CAL).float())
     # without a calibration the trajectory's own percentiles are the speaker's range

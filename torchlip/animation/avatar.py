@@ -365,8 +365,9 @@ def detect_landmarks(positions: np.ndarray, deltas: np.ndarray) -> tuple[int, in
     skin stretches (two nearby skin vertices part in proportion to their distance), lips part whatever their
     distance. For vertex pairs ``(a, b)`` within ``r`` of each other (``a`` above ``b``, ``r`` = 12 % of the
     displaced region's width ``e``) the parting ``s_k = (Δ_k[a] − Δ_k[b])_y / (|p_a − p_b| + 0.01 e)``; the
-    target ``k*`` with the largest parting (at least 2: lips, not stretching skin) and its pairs with ``s ≥ ¼ max s`` trace the lip line, whose extreme
-    pairs in x are the corners (+X: the left one); half-way between them the most parted pair gives the midpoints.
+    target ``k*`` with the largest parting (at least 2: lips, not stretching skin) and its pairs with ``s ≥ ¼ max s``
+    that chain (midpoints within ``r/2``) to the most parted one trace the lip line, whose extreme pairs in x are
+    the corners (+X: the left one); half-way between them the most parted pair gives the midpoints.
 
     Args:
         positions: ``(V, 3)``; deltas: ``(K, V, 3)``. Raises ``ValueError`` when no target parts two vertices.
@@ -396,12 +397,27 @@ def detect_landmarks(positions: np.ndarray, deltas: np.ndarray) -> tuple[int, in
     s = ratio[k_best]
     if not s.max() >= 2.0:  # skin stretches (parting ~ strain < 1); lips part by more than twice their distance
         raise ValueError("no target parts the lips")
-    line = np.flatnonzero(s >= 0.25 * s.max())
+    order = np.argsort(-s, kind="stable")
+    _, first = np.unique(a[order], return_index=True)
+    line = order[first]  # each upper vertex with its most parted partner
+    line = line[s[line] >= 0.25 * s.max()]
+    # the mouth: the chain of parting pairs (midpoints within r/2 of each other) that holds the most parted one
+    from scipy.sparse.csgraph import connected_components
+
+    centre = 0.5 * (positions[a[line]] + positions[b[line]])
+    links = cKDTree(centre).query_pairs(0.5 * r, output_type="ndarray")
+    from scipy.sparse import coo_matrix
+
+    graph = coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(len(line), len(line)))
+    _, comp = connected_components(graph, directed=False)
+    line = line[comp == comp[np.argmax(s[line])]]
     xs = 0.5 * (positions[a[line], 0] + positions[b[line], 0])
     left, right = line[np.argmax(xs)], line[np.argmin(xs)]
     xc = 0.5 * (xs.max() + xs.min())
     half = 0.5 * (xs.max() - xs.min())
     near = line[np.abs(xs - xc) <= 0.15 * half + 1e-12]
+    if len(near) == 0:
+        near = line[[np.argmin(np.abs(xs - xc))]]
     mid = near[np.argmax(s[near])]
     return int(a[mid]), int(b[mid]), int(a[left]), int(a[right])
 

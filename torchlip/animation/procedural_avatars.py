@@ -14,7 +14,8 @@ No third-party avatar may ship with torchlip, so these stand in for one. Each is
 
 Every target is a displacement field written in closed form over the face (millimetres): a jaw that lowers the
 lower lip and chin, lips parting or closing, protrusion, widening, smiles, rolls, presses; the names say what
-each does, and the geometry does what the name says. ``write_procedural_avatar(path, kind)``.
+each does, and the geometry does what the name says. ``write_procedural_avatar(path, kind)``, or
+``python -m torchlip.animation.procedural_avatars FOLDER`` for all three (``FOLDER/arkit.glb`` ...).
 """
 
 from __future__ import annotations
@@ -274,3 +275,12 @@ def write_procedural_avatar(path: str | os.PathLike, kind: str) -> Path:
     gltf, blob = procedural_avatar(kind)
     atomic_write_bytes(path, encode_glb(gltf, blob))
     return path
+
+
+if __name__ == "__main__":  # python -m torchlip.animation.procedural_avatars FOLDER
+    import sys
+
+    if len(sys.argv) != 2:
+        raise SystemExit("usage: python -m torchlip.animation.procedural_avatars FOLDER")
+    for k in KINDS:
+        print(write_procedural_avatar(Path(sys.argv[1]) / f"{k}.glb", k))
