@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from torchlip.animation.visemes import (ARPABET_AZURE, ARPABET_VISEMES, RPM_MORPHS, VISEMES, VRM0_NAMES, VRM_NAMES,
-                                        azure_viseme_ids, viseme_weights, vrm_weights)
+                                        azure_viseme_ids, inventory_visemes, synthesis_phones, viseme_weights,
+                                        vrm_weights)
 from torchlip.corpus.labels import Segment
 
 # Oculus/Meta LipSync "Viseme Reference" (developers.meta.com .../audio-ovrlipsync-viseme-reference): the 15
@@ -125,6 +126,29 @@ def test_vrm_weights():
     assert torch.equal(vrm_weights(eye, "0.x"), v)
     with pytest.raises(ValueError, match="VRM version"):
         vrm_weights(eye, "2")
+
+
+def test_a_models_units_through_their_inventory():
+    table = inventory_visemes("eVis", "arpabet")
+    assert table["C_bilabial"] == ("PP",) and table["C_labiodental"] == ("FF",) and table["C_sibilant"] == ("SS",)
+    assert table["D_aI"] == ("aa", "ih") and table["V_spread"] == ("ih",) and table["sil"] == ("sil",)
+    assert inventory_visemes("eVis", "sampa-de")["C_bilabial"] == ("PP",)
+    units = [Segment(0.0, 0.04, "C_sibilant"), Segment(0.04, 0.08, "C_bilabial"), Segment(0.08, 0.12, "V_open")]
+    traj = _traj([8.0] * 4 + [0.4] * 2 + [8.0] * 2 + [0.4] * 2 + [8.0] * 2)
+    w = viseme_weights(traj, NAMES, 100.0, CAL, units, table=table)
+    # open sibilant; closed then open bilabial unit (open: not PP); a closure inside an open-vowel unit is PP
+    assert top(w) == ["SS"] * 4 + ["PP"] * 2 + ["aa"] * 2 + ["PP"] * 2 + ["aa"] * 2
+    with pytest.raises(ValueError, match="viseme table"):
+        viseme_weights(traj, NAMES, 100.0, CAL, [Segment(0.0, 0.1, "AA")], table=table)
+    # a Synthesis: ARPAbet phones first, else units with the model's table, else the trajectory alone
+    from torchlip.synthesis import Synthesis
+
+    res = Synthesis(traj, NAMES, 100.0, units=units, lip_calibration=CAL, unit_visemes=table)
+    assert synthesis_phones(res) == (units, table)
+    assert top(res.visemes().values) == top(w) and res.visemes("vrm").names == VRM_NAMES
+    res.phones, res.phone_set = [Segment(0.0, 0.12, "IY")], "arpabet"
+    assert synthesis_phones(res) == (res.phones, None)
+    assert synthesis_phones(Synthesis(traj, NAMES, 100.0, units=units)) == (None, None)
 
 
 # --- goal: PP at the real bilabials of the Haskins sentences --------------------------------------------------

@@ -334,15 +334,18 @@ def _animate_engine(args, fmt: str) -> int:
     duration = _audio_duration(args.audio)
     values, names, rate, result = _trajectory_or_synthesis(args)
     calibration = None if result is None else result.lip_calibration
-    phones = result.phones if result is not None and result.phones and result.phone_set == "arpabet" else None
+    from torchlip.animation.visemes import synthesis_phones
+
+    phones, table = (None, None) if result is None else synthesis_phones(result)
     sound = str(Path(args.audio).resolve()) if args.audio else ""
     try:
         with writing(args.out):
             frames = write_engine(args.out, fmt, values, names, rate, args.fps, calibration, phones, sound_file=sound,
-                                  duration=duration, vrm=args.vrm)
+                                  duration=duration, vrm=args.vrm, table=table)
     except ValueError as e:
         raise CLIError(f"{args.trajectory or args.audio}: {e}") from None
-    source = "the recognised phones and the trajectory" if phones else "the trajectory"
+    source = ("the trajectory" if not phones else "the recognised units and the trajectory" if table
+              else "the recognised phones and the trajectory")
     print(f"wrote {args.out} ({fmt}, {frames} frames at {60.0 if fmt == 'azure-json' else args.fps:g} fps, from {source})")
     return 0
 

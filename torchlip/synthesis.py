@@ -53,7 +53,8 @@ class Synthesis:
     when its labels are phones rather than the model's units (empty and ``None`` otherwise); ``recognizer``:
     the name of the recogniser that gave the units (``"hmm"``, ``"pocketsphinx"``; empty for models without).
     ``lip_calibration``: the model speaker's ``{feature: {"closed", "rest", "open"}}`` (mm; ``model.json``'s, set
-    by :meth:`LipSynthesizer.synth`), which :meth:`blendshapes` and :meth:`visemes` scale the trajectory by.
+    by :meth:`LipSynthesizer.synth`), which :meth:`blendshapes` and :meth:`visemes` scale the trajectory by;
+    ``unit_visemes``: ``{unit: OVR visemes}`` of a model whose units come from phones, for :meth:`visemes`.
     """
 
     trajectory: Tensor
@@ -67,6 +68,7 @@ class Synthesis:
     phone_set: Optional[str] = None
     recognizer: str = ""
     lip_calibration: Optional[dict] = None
+    unit_visemes: Optional[dict] = None
 
     @property
     def feature_names(self) -> tuple:
@@ -166,6 +168,7 @@ class LipSynthesizer:
     frame_rate: float = 100.0
     accepts_text: bool = False
     lip_calibration: Optional[dict] = None  # model.json's "lip_calibration"; set on every Synthesis of synth()
+    unit_visemes: Optional[dict] = None  # {unit: OVR visemes} of a phone-based unit inventory; likewise
 
     @classmethod
     def load(cls, model_dir: Union[str, os.PathLike], **kwargs) -> "LipSynthesizer":
@@ -176,6 +179,14 @@ class LipSynthesizer:
         synth = target._load(Path(model_dir), meta, **kwargs)
         if synth.lip_calibration is None and isinstance(meta.get("lip_calibration"), dict):
             synth.lip_calibration = meta["lip_calibration"]
+        inventory = ((meta.get("config") or {}).get("units") or {}).get("inventory")
+        if synth.unit_visemes is None and inventory not in (None, "motion") and meta.get("phone_set"):
+            from torchlip.animation.visemes import inventory_visemes
+
+            try:
+                synth.unit_visemes = inventory_visemes(inventory, meta["phone_set"], meta.get("silence") or "sil")
+            except (KeyError, ValueError):  # an inventory or phone set this version does not know: no unit visemes
+                synth.unit_visemes = None
         return synth
 
     @classmethod
@@ -215,6 +226,8 @@ class LipSynthesizer:
         for r in out:
             if r.lip_calibration is None:
                 r.lip_calibration = self.lip_calibration
+            if r.unit_visemes is None:
+                r.unit_visemes = self.unit_visemes
         return out[0] if single else out
 
     def synth_file(self, path: Union[str, os.PathLike], text: Optional[str] = None) -> Synthesis:

@@ -163,9 +163,10 @@ def format_vrm_json(weights: Tensor, fps: float, duration: float, sound_file: st
 
 def engine_text(fmt: str, trajectory: Tensor, names: Sequence[str], frame_rate: float, fps: float,
                 calibration: Optional[Mapping] = None, phones: Optional[Sequence] = None, sound_file: str = "",
-                duration: Optional[float] = None, vrm: str = "1.0") -> tuple[str, int]:
+                duration: Optional[float] = None, vrm: str = "1.0", table: Optional[Mapping] = None) -> tuple[str, int]:
     """``(text, frames)`` of format ``fmt`` (:data:`ENGINE_FORMATS`) for a lip ``trajectory (T, D)`` in mm at
-    ``frame_rate``, resampled to ``fps`` (``azure-json``: 60); ``phones``: ARPAbet Segments or ``None``."""
+    ``frame_rate``, resampled to ``fps`` (``azure-json``: 60); ``phones``: ARPAbet Segments or ``None`` (or a
+    model's units with their ``table``, :func:`torchlip.animation.visemes.inventory_visemes`)."""
     from torchlip.animation.blendshapes import arkit_weights
     from torchlip.animation.rig import resample
 
@@ -187,10 +188,10 @@ def engine_text(fmt: str, trajectory: Tensor, names: Sequence[str], frame_rate: 
             return format_arkit_csv(w, fps), T
         if fmt == "livelink-csv":
             return format_livelink_csv(w, fps), T
-        ids = azure_viseme_ids(x, names, fps, calibration, phones)
+        ids = azure_viseme_ids(x, names, fps, calibration, phones, table=table)
         w55 = torch.cat([w, w.new_zeros(T, len(AZURE_NAMES) - len(ARKIT_NAMES))], 1)
         return format_azure_json(w55, ids, fps), T
-    v = viseme_weights(x, names, fps, calibration, phones)
+    v = viseme_weights(x, names, fps, calibration, phones, table=table)
     if fmt == "visemes-json":
         return format_visemes_json(v, fps, duration, sound_file), T
     if fmt == "visemes-csv":

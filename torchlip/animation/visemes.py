@@ -16,7 +16,9 @@ of :func:`torchlip.units.maps.ovr_viseme`, which follows the OVR reference (PP p
 kk k g ng hh; CH ch jh sh zh; SS s z; nn n l; RR r; aa aa ae ah; E eh er; ih ih iy y; oh ao; ou uh uw w); a
 diphthong's first half takes its onset, the second its offglide (ay: aa ih, aw: aa ou, ey: E ih, ow: oh ou,
 oy: oh ih). :data:`ARPABET_AZURE` is Azure's en-US table
-(``speech-ssml-phonetic-sets``: iy 6, ey 4 6, ow 8 4, ch 19 16, p b m 21, ...), halves likewise.
+(``speech-ssml-phonetic-sets``: iy 6, ey 4 6, ow 8 4, ch 19 16, p b m 21, ...), halves likewise. A model's
+recognised units of a phone-based inventory take the visemes most of their phones take
+(:func:`inventory_visemes`, passed as ``table``).
 
 **Blending with the trajectory** (frame ``t``; ``o, r, s, c`` of :func:`torchlip.animation.blendshapes.lip_fractions`).
 The trajectory's own vowel shape ``V`` splits the mouth's opening among the five vowel visemes:
@@ -50,7 +52,7 @@ from torchlip.animation.blendshapes import ARKIT_NAMES, arkit_weights, lip_fract
 
 __all__ = ["VISEMES", "RPM_MORPHS", "VRM_NAMES", "VRM0_NAMES", "AZURE_VISEMES", "ARPABET_VISEMES", "ARPABET_AZURE",
            "VRM_MIX", "AZURE_NAMES", "FrameWeights", "viseme_weights", "vrm_weights", "azure_viseme_ids",
-           "phone_at_frames", "synthesis_weights"]
+           "phone_at_frames", "inventory_visemes", "synthesis_phones", "synthesis_weights"]
 
 VISEMES: tuple[str, ...] = ("sil", "PP", "FF", "TH", "DD", "kk", "CH", "SS", "nn", "RR", "aa", "E", "ih", "oh", "ou")
 RPM_MORPHS: tuple[str, ...] = tuple(f"viseme_{v}" for v in ("sil", "PP", "FF", "TH", "DD", "kk", "CH", "SS", "nn",
@@ -92,22 +94,29 @@ PP_TOLERANCE = 0.4  # in a bilabial phone the lips count as closing up to this o
 _V = {v: i for i, v in enumerate(VISEMES)}
 
 
-def phone_at_frames(phones: Sequence, n_frames: int, frame_rate: float) -> list:
+def phone_at_frames(phones: Sequence, n_frames: int, frame_rate: float, table: Optional[Mapping] = None) -> list:
     """For each frame ``t`` (at ``t / frame_rate`` s), the canonical ARPAbet name of the phone covering it and the
     half of the phone it lies in (``(name, 0|1)``; ``("sil", 0)`` where no phone covers it). ``phones``:
-    :class:`~torchlip.corpus.labels.Segment` s with ARPAbet labels (stress digits and aliases allowed)."""
+    :class:`~torchlip.corpus.labels.Segment` s with ARPAbet labels (stress digits and aliases allowed), or with
+    the labels of ``table`` (``{label: visemes}``, e.g. :func:`inventory_visemes`), which are kept as they are."""
     from torchlip.units import UnknownPhoneError, get_phone_set
 
     ps = get_phone_set("arpabet")
     spans = []
     for seg in phones:
         try:
-            name = ps.normalize(seg.label)
+            if table is not None:
+                if seg.label not in table:
+                    raise UnknownPhoneError(seg.label)
+                name = seg.label
+            else:
+                name = ps.normalize(seg.label)
         except UnknownPhoneError:
-            raise ValueError(f"phones: {seg.label!r} at {seg.start:.2f} s is not an ARPAbet phone") from None
+            what = "a label of the viseme table" if table is not None else "an ARPAbet phone"
+            raise ValueError(f"phones: {seg.label!r} at {seg.start:.2f} s is not {what}") from None
         spans.append((float(seg.start), float(seg.end), name))
     spans.sort()
-    out = [("sil", 0)] * n_frames
+    out = [(_silence_label(table), 0)] * n_frames
     for start, end, name in spans:
         a = max(0, math.ceil(start * frame_rate - 1e-9))  # the first frame at or after start
         b = min(n_frames, math.ceil(end * frame_rate - 1e-9))  # the first frame at or after end
@@ -117,15 +126,48 @@ def phone_at_frames(phones: Sequence, n_frames: int, frame_rate: float) -> list:
     return out
 
 
+def _silence_label(table: Optional[Mapping]) -> str:
+    if table is None:
+        return "sil"
+    return next((k for k, v in table.items() if tuple(v) == ("sil",)), "sil")
+
+
+def inventory_visemes(inventory: str, phone_set="arpabet", silence: str = "sil") -> dict:
+    """``{unit: OVR visemes}`` of a phone-based unit inventory (``2vis`` … ``eVis``, ``phone``;
+    :mod:`torchlip.units.visemes`): each unit takes the visemes most of its phones of ``phone_set`` take
+    (:func:`torchlip.units.maps.ovr_viseme`, a diphthong's offglide as its second half; ties: the earlier in
+    :data:`VISEMES`, the more closed); the silence unit is ``sil``. The table for :func:`viseme_weights` of
+    a model's recognised units."""
+    from collections import Counter
+
+    from torchlip.units import get_phone_set, ovr_viseme
+    from torchlip.units.visemes import get_inventory
+
+    inv = get_inventory(inventory, phone_set)
+    glide = {"front": "ih", "back": "ou"}
+    votes: dict = {}
+    for p in get_phone_set(phone_set):
+        if p.is_silence:
+            continue
+        v = (ovr_viseme(p),) + ((glide[p.offglide],) if p.offglide in glide else ())
+        votes.setdefault(inv.unit(p), Counter())[v] += 1
+    out = {u: min(c, key=lambda v: (-c[v], [_V[x] for x in v])) for u, c in votes.items()}
+    if silence:
+        out[silence] = ("sil",)
+    return out
+
+
 def _onehot(names: Sequence[str], like: Tensor) -> Tensor:
     idx = torch.tensor([_V[n] for n in names], device=like.device)
     return torch.nn.functional.one_hot(idx, len(VISEMES)).to(like.dtype)
 
 
 def viseme_weights(trajectory: Tensor, names: Sequence[str], frame_rate: float,
-                   calibration: Optional[Mapping] = None, phones: Optional[Sequence] = None) -> Tensor:
+                   calibration: Optional[Mapping] = None, phones: Optional[Sequence] = None, *,
+                   table: Optional[Mapping] = None) -> Tensor:
     """OVR viseme weights ``(T, 15)`` (columns :data:`VISEMES`, rows sum to 1) of a lip trajectory ``(T, D)`` in mm
-    at ``frame_rate``, blended with the ARPAbet ``phones`` (Segments in seconds) where given (module docstring).
+    at ``frame_rate``, blended with the ARPAbet ``phones`` (Segments in seconds) where given (module docstring);
+    ``table``: ``{label: visemes}`` of ``phones`` that are not ARPAbet (a model's units: :func:`inventory_visemes`).
     Frame-local; differentiable in the trajectory."""
     x = torch.as_tensor(trajectory)
     if x.dim() != 2:
@@ -140,10 +182,10 @@ def viseme_weights(trajectory: Tensor, names: Sequence[str], frame_rate: float,
     pp = _onehot(["PP"], o)[0]
     if phones is None:
         return c[:, None] * pp + (1 - c)[:, None] * V
-    at = phone_at_frames(phones, o.shape[0], frame_rate)
-    seq = ARPABET_VISEMES
+    at = phone_at_frames(phones, o.shape[0], frame_rate, table)
+    seq = ARPABET_VISEMES if table is None else {"sil": ("sil",), **{k: tuple(v) for k, v in table.items()}}
     X = _onehot([seq[n][min(h, len(seq[n]) - 1)] for n, h in at], o)
-    Z = _onehot(["sil" if n == "sil" else "FF" if seq[n][0] == "FF" else "PP" for n, _ in at], o)
+    Z = _onehot(["sil" if seq[n][0] == "sil" else "FF" if seq[n][0] == "FF" else "PP" for n, _ in at], o)
     bilabial = torch.tensor([seq[n][0] == "PP" for n, _ in at], device=o.device)
     c_pp = 1.0 - smoothstep(o / PP_TOLERANCE)
     other = c[:, None] * Z + (1 - c)[:, None] * (ALPHA * X + (1 - ALPHA) * V)
@@ -168,15 +210,16 @@ def vrm_weights(visemes: Tensor, version: str = "1.0") -> Tensor:
 
 
 def azure_viseme_ids(trajectory: Tensor, names: Sequence[str], frame_rate: float,
-                     calibration: Optional[Mapping] = None, phones: Optional[Sequence] = None) -> Tensor:
+                     calibration: Optional[Mapping] = None, phones: Optional[Sequence] = None, *,
+                     table: Optional[Mapping] = None) -> Tensor:
     """Azure viseme ids ``(T,)`` (0–21) per frame: the phone's id from Azure's en-US table (a diphthong's or an
     affricate's halves take its two ids), where the trajectory agrees; a frame whose top OVR viseme
     (:func:`viseme_weights`) is PP is 21, and a bilabial phone whose lips are open takes the id of its top viseme.
-    Without phones every frame takes the id of its top viseme. Frame-local."""
-    w = viseme_weights(trajectory, names, frame_rate, calibration, phones)
+    Without ARPAbet phones (none, or units with a ``table``) every frame takes the id of its top viseme. Frame-local."""
+    w = viseme_weights(trajectory, names, frame_rate, calibration, phones, table=table)
     top = [VISEMES[i] for i in w.argmax(-1).tolist()]
     ids = [_OVR_TO_AZURE[v] for v in top]
-    if phones is not None:
+    if phones is not None and table is None:
         for t, (n, h) in enumerate(phone_at_frames(phones, len(top), frame_rate)):
             own = ARPABET_AZURE[n][min(h, len(ARPABET_AZURE[n]) - 1)]
             if top[t] == "PP" or own == 21:
@@ -198,11 +241,23 @@ VISEME_KINDS = ("ovr", "rpm", "vrm", "vrm0")
 AZURE_NAMES = ARKIT_NAMES + ("headRoll", "leftEyeRoll", "rightEyeRoll")
 
 
+def synthesis_phones(result) -> tuple:
+    """``(segments, table)`` for :func:`viseme_weights` of a Synthesis: its ARPAbet ``phones`` (``table`` None),
+    else its ``units`` with the model's ``unit_visemes`` (a phone-based inventory), else ``(None, None)``."""
+    if result.phones and getattr(result, "phone_set", None) == "arpabet":
+        return result.phones, None
+    table = getattr(result, "unit_visemes", None)
+    if result.units and table and all(u.label in table for u in result.units):
+        return result.units, table
+    return None, None
+
+
 def synthesis_weights(result, kind: str, fps: Optional[float] = None) -> FrameWeights:
     """The blendshape (``arkit``: 52, ``azure``: Azure's 55, rolls 0) or viseme (``ovr``: 15, ``rpm``: the same
     under Ready Player Me's morph names, ``vrm`` / ``vrm0``: VRM 1.0 / 0.x's five) weights of a
     :class:`~torchlip.synthesis.Synthesis` at ``fps`` (default: its frame rate; the trajectory is resampled
-    linearly). Uses its ``lip_calibration`` and, for visemes, its ARPAbet phones where it has them."""
+    linearly). Uses its ``lip_calibration`` and, for visemes, its ARPAbet phones where it has them, else its
+    units where the model's units come from phones (:func:`synthesis_phones`)."""
     from torchlip.animation.rig import resample
 
     if kind not in BLENDSHAPE_KINDS + VISEME_KINDS:
@@ -220,8 +275,8 @@ def synthesis_weights(result, kind: str, fps: Optional[float] = None) -> FrameWe
         if kind == "azure":
             w = torch.cat([w, w.new_zeros(w.shape[0], 3)], 1)
         return FrameWeights(w, ARKIT_NAMES if kind == "arkit" else AZURE_NAMES, fps)
-    phones = result.phones if result.phones and getattr(result, "phone_set", None) == "arpabet" else None
-    w = viseme_weights(traj, result.lip_names, fps, cal, phones)
+    phones, table = synthesis_phones(result)
+    w = viseme_weights(traj, result.lip_names, fps, cal, phones, table=table)
     if kind in ("vrm", "vrm0"):
         return FrameWeights(vrm_weights(w), VRM_NAMES if kind == "vrm" else VRM0_NAMES, fps)
     return FrameWeights(w, VISEMES if kind == "ovr" else RPM_MORPHS, fps)
