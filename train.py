@@ -2,7 +2,7 @@
 
     python train.py                                   # the default recipe on the built-in demo corpus
     python train.py --config NAME|FILE.toml [--data DIR] [--out MODEL_DIR] [--resume] [--strict]
-    torchrun --nproc_per_node=2 train.py --config ...  # EM statistics all-reduced over the processes (gloo)
+    torchrun --nproc_per_node=2 train.py --config ...  # every kind: the work split over the processes (gloo)
 """
 
 from torchlip.training import main

@@ -221,19 +221,25 @@ def test_every_kind_trains_saves_loads_synthesises_evaluates_and_resumes(kind, h
         assert all(torch.equal(tensors[k], _tensors(resumed)[name][k]) for k in tensors), name
 
 
-def test_kinds_that_cannot_run_under_torchrun_say_so(monkeypatch, tmp_path, capsys):
+def test_kinds_that_cannot_run_under_torchrun_say_so(ridge_kind, monkeypatch, tmp_path, capsys):
+    """Every shipped kind splits its work over torchrun processes; a kind registered with distributed=False (the
+    ridge kind here) is refused with one line from rank 0, before any process group or training."""
     from torchlip.training import main
 
+    assert all(get_kind(k).distributed for k in ("hmm", "neural", "joint", "ensemble"))
+    assert not ridge_kind.distributed
     monkeypatch.setenv("WORLD_SIZE", "2")
-    with pytest.raises(ValueError, match=r"kind = 'neural' does not train under torchrun"):
-        torchlip.train("neural", out=tmp_path / "m")
-    # train.py under torchrun: one line from rank 0, none from the others, before any process group or training
+    with pytest.raises(ValueError, match=r"kind = 'ridge' does not train under torchrun \(only \['hmm', 'neural'"):
+        torchlip.train(_ridge_config(tmp_path / "cache"), out=tmp_path / "m")
+    toml = tmp_path / "ridge.toml"
+    toml.write_text('[model]\nkind = "ridge"\n[corpus]\nroot = "demo"\ntest_glob = ["vtl014[01]"]\n'
+                    f'[features]\ncache = "{tmp_path / "cache"}"\n')
     for rank, lines in (("0", 1), ("1", 0)):
         monkeypatch.setenv("RANK", rank)
-        assert main(["--config", "stem-e2va", "--out", str(tmp_path / "e")]) == 2
+        assert main(["--config", str(toml), "--out", str(tmp_path / "e")]) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == lines and all("kind = 'ensemble' does not train under torchrun" in e for e in err)
-    assert not list(tmp_path.iterdir())
+        assert len(err) == lines and all("kind = 'ridge' does not train under torchrun" in e for e in err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ridge.toml"]  # no model, no checkpoint, no cache
 
 
 def test_fit_on_tensors_gives_the_model_train_gives_on_the_corpus(hmm_model, tmp_path):

@@ -137,13 +137,16 @@ register_kind(ModelKind(
 register_kind(ModelKind(
     "neural", train="torchlip.nn.train:train_neural", synthesizer="torchlip.nn.synthesizer:NeuralLipSynthesizer",
     section="neural", config="torchlip.nn.config:NeuralConfig", frame_level=True,
+    distributed=True,
     description="a recurrent or conformer network over the speech streams with an MLPG or regression head"))
 register_kind(ModelKind(
     "joint", train="torchlip.joint.train:train_joint", synthesizer="torchlip.joint.synthesizer:JointLipSynthesizer",
     section="joint", config="torchlip.joint.config:JointConfig", frame_level=True,
+    distributed=True,
     description="a joint-density GMM / ergodic trajectory HMM over [speech context; lips], MLPG of the conditionals"))
 register_kind(ModelKind(
     "ensemble", train="torchlip.ensemble.train:train_ensemble",
     synthesizer="torchlip.ensemble.synthesizer:EnsembleLipSynthesizer", section="ensemble",
     config="torchlip.ensemble.config:EnsembleConfig", frame_level=True,
+    distributed=True,
     description="frame-level models of several kinds and seeds, their trajectories fused"))

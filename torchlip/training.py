@@ -2,7 +2,7 @@
 
     python train.py                                   # the default recipe on the built-in demo corpus
     python train.py --config NAME|FILE.toml [--data DIR] [--out MODEL_DIR] [--resume] [--strict]
-    torchrun --nproc_per_node=2 train.py --config ...  # EM statistics all-reduced over the processes (gloo)
+    torchrun --nproc_per_node=2 train.py --config ...  # every kind: the work split over the processes (gloo)
 
     import torchlip
     model_dir = torchlip.train("stem-e2va", data="path/to/corpus", out="models/mine")
@@ -14,12 +14,20 @@ whose trainer writes the model directory; the directory appears only when traini
 live beside it until then) and ``resume`` continues an interrupted run from its last checkpoint. ``train.py``
 then scores the model on its held-out split (:func:`torchlip.evaluation.heldout.held_out`). Its errors print
 ``train.py: message`` and exit with status 2.
+
+Under ``torchrun`` (``docs/distributed.md``) every process joins the gloo group from the environment
+(:func:`torchlip.distributed.init_from_env`), the features are computed once over the processes
+(:func:`torchlip.distributed.share_features`) and the kind's trainer splits its work (the kinds registered with
+``distributed=True``; another kind is refused with one message); process 0 logs, writes the checkpoints and
+the model, and scores it. A process that loses the others (one was killed) prints one line and exits 1, and
+the same command with ``--resume`` continues from the last checkpoint.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -31,10 +39,9 @@ PROG = "train.py"
 
 
 def _world_size() -> int:
-    try:
-        return int(os.environ.get("WORLD_SIZE", "1"))
-    except ValueError:
-        return 1
+    from torchlip.distributed import world
+
+    return world()
 
 
 def train(config="default", data: Union[str, os.PathLike, None] = None, out: Union[str, os.PathLike, None] = None,
@@ -72,6 +79,10 @@ def train(config="default", data: Union[str, os.PathLike, None] = None, out: Uni
                          f"{[k.name for k in _distributed_kinds()]} split their work over processes); "
                          "run it in one process")
     out = Path(out) if out is not None else Path("models") / name
+    if _world_size() > 1:
+        from torchlip.distributed import is_main, share_features
+
+        share_features(cfg, log if is_main() else (lambda s: None))
     return Path(kind.trainer()(cfg, out, resume=resume, log=log, progress=progress))
 
 
@@ -173,7 +184,7 @@ held-out split.
 
     python train.py                                   # the default recipe on the built-in demo corpus
     python train.py --config NAME|FILE.toml [--data DIR] [--out MODEL_DIR] [--resume] [--strict]
-    torchrun --nproc_per_node=2 train.py --config ...  # the hmm kind: EM statistics all-reduced (gloo)"""
+    torchrun --nproc_per_node=2 train.py --config ...  # every kind: the work split over the processes (gloo)"""
 
 
 def build_parser(default_config: str = "default") -> argparse.ArgumentParser:
@@ -195,12 +206,42 @@ def build_parser(default_config: str = "default") -> argparse.ArgumentParser:
 
 
 def _init_distributed():
-    if _world_size() > 1:
-        import torch.distributed as dist
+    from torchlip.distributed import init_from_env
 
-        dist.init_process_group("gloo")
-        return dist
-    return None
+    return init_from_env("gloo")
+
+
+def _stop(message: Optional[str], status: int):
+    """Print ``message`` (one line) and leave at once: the group is broken, and tearing it down could hang."""
+    if message:
+        sys.stderr.write(message + "\n")
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)
+
+
+_RESUME = "the same command with --resume continues from the last checkpoint"
+
+
+def _on_sigterm(rank: int, world: int):
+    """torchrun stops the other processes with SIGTERM when one fails: process 0 says so in one line."""
+    import signal
+
+    def handler(signum, frame):
+        _stop(f"{PROG}: torchrun stopped the job (another of its {world} processes failed, or it was interrupted); "
+              f"{_RESUME}"
+              if rank == 0 else None, 128 + signum)
+
+    signal.signal(signal.SIGTERM, handler)
+
+
+def _lost_peer(e: BaseException) -> bool:
+    """An error of a collective whose peer went away (gloo: a closed connection, a reset, a timeout)."""
+    import torch.distributed as dist
+
+    return isinstance(e, getattr(dist, "DistError", ())) or (
+        isinstance(e, RuntimeError) and any(w in str(e) for w in ("Connection", "connection", "Gloo", "gloo",
+                                                                  "Timed out", "timed out", "peer")))
 
 
 def main(argv=None, default_config: str = "default") -> int:
@@ -214,7 +255,8 @@ def main(argv=None, default_config: str = "default") -> int:
         out = Path(args.out) if args.out else Path("models") / Path(args.config).stem
         check_writable(out, folder=True)
     except (ConfigError, OutputError) as e:
-        print(f"{PROG}: {e}", file=sys.stderr)
+        if os.environ.get("RANK", "0") == "0":  # the same on every process: one message for the job
+            print(f"{PROG}: {e}", file=sys.stderr)
         return 2
     from torchlip.kinds import get_kind
 
@@ -224,16 +266,32 @@ def main(argv=None, default_config: str = "default") -> int:
                   f"{[k.name for k in _distributed_kinds()]} split their work over processes); run it in one process",
                   file=sys.stderr)
         return 2
-    dist, rank = None, 0
+    from torchlip.distributed import RendezvousError
+
+    dist, rank = None, int(os.environ.get("RANK", "0") or 0)
+    world = _world_size()
+    who = f"process {rank} of {world}: " if rank else ""  # process 0 speaks for the job
     t0 = time.perf_counter()
+    if world > 1:
+        _on_sigterm(rank, world)
     try:
         dist = _init_distributed()
         rank = dist.get_rank() if dist is not None else 0
         with writing(out, folder=True):  # a full disk while writing the model or its checkpoints: one line
             train(cfg, args.data, out, resume=args.resume, strict=args.strict, progress=not args.quiet)
-    except (ValueError, FileNotFoundError, OutputError) as e:
+    except RendezvousError as e:
         print(f"{PROG}: {e}", file=sys.stderr)
+        dist = None
         return 2
+    except (ValueError, FileNotFoundError, OutputError) as e:
+        print(f"{PROG}: {who}{e}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:
+        if world <= 1 or not _lost_peer(e):
+            raise
+        first = re.sub(r"^\[[^\]]*\]\s*", "", (str(e).strip().splitlines() or [type(e).__name__])[0])  # gloo's source
+        first = first.split(". ")[0][:160]
+        _stop(f"{PROG}: {who}lost contact with another process ({first}); the job stops: {_RESUME}", 1)
     finally:
         if dist is not None:
             dist.destroy_process_group()

@@ -21,6 +21,7 @@ def member_kinds() -> list:
 
 
 SPREAD = ("members", "gv", "none")
+DISTRIBUTE = ("members", "data")  # under torchrun: whole members per process, or every member data-parallel
 
 
 @dataclass
@@ -31,6 +32,9 @@ class EnsembleConfig(Section):
     spread: str = "members"  # "members": the fused trajectory's spread restored to the members'; "gv": scaled to the
     #                          training utterances' global variance (sqrt of the members' weighted GV means); "none": the mean
     workers: int = 0  # member models trained at once, each in its own process (0: one per available core; 1: in turn)
+    # under torchrun: "members": each process trains whole member models (its share of them); "data": every
+    # member is trained by all the processes together (the member kind's own distributed training)
+    distribute: str = "members"
 
     def validate(self) -> None:
         def need(cond: bool, key: str, msg: str) -> None:
@@ -48,6 +52,7 @@ class EnsembleConfig(Section):
              and (not self.weights or sum(self.weights) > 0), "weights", "must be >= 0 with a positive sum")
         need(self.spread in SPREAD, "spread", f"expected one of {list(SPREAD)}")
         need(self.workers >= 0, "workers", "must be >= 0")
+        need(self.distribute in DISTRIBUTE, "distribute", f"expected one of {list(DISTRIBUTE)}")
 
     def member_weights(self) -> list:
         """The normalised weight of every member model, kind by kind and seed by seed (``len(members) * seeds``)."""

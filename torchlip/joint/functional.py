@@ -31,9 +31,11 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor
 
+from torchlip.distributed import Reduce
+
 __all__ = ["GMM", "EMResult", "Conditional", "context_frames", "interpolate_unvoiced", "fit_pca", "apply_pca",
            "precision_cholesky", "gaussian_log_densities", "gmm_e_step", "gmm_m_step", "kmeans_plus_plus",
-           "kmeans", "fit_gmm", "condition", "conditional_statistics", "mixture_statistics",
+           "kmeans", "fit_gmm", "Shard", "sharded_moments", "sharded_pca", "condition", "conditional_statistics", "mixture_statistics",
            "baum_welch_statistics", "marginal"]
 
 _F64 = torch.float64
@@ -134,6 +136,41 @@ def apply_pca(x: Tensor, mean: Tensor, components: Tensor, scale: Tensor) -> Ten
     return ((x.to(_F64) - mean) @ components.T) / scale
 
 
+def sharded_moments(x: Tensor, reduce: Reduce) -> tuple[Tensor, Tensor, int]:
+    """``(mean (F,), std (F,), N)`` of all processes' rows, ``x (n, F)`` this process's share: the mean from the
+    summed ``Σ x`` and ``N``, then the (population) standard deviation from the summed ``Σ (x - mean)²``."""
+    x = x.to(_F64)
+    tot = torch.cat([x.sum(0), x.new_tensor([x.shape[0]])])
+    reduce([tot])
+    N = int(tot[-1])
+    mean = tot[:-1] / max(N, 1)
+    ss = ((x - mean) ** 2).sum(0)
+    reduce([ss])
+    return mean, (ss / max(N, 1)).sqrt(), N
+
+
+def sharded_pca(x: Tensor, n: int, reduce: Reduce) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`fit_pca` of all processes' rows, ``x`` this process's share: the eigenvectors of the summed
+    scatter ``Σ (x - mean)ᵀ (x - mean) = V S² Vᵀ`` (``torch.linalg.eigh``) are the right singular vectors of the
+    centred data, ``s`` the square roots of its eigenvalues; the same signs rule. Equal to :func:`fit_pca` of
+    the rows together to rounding (in float64, for the leading components kept here)."""
+    x = x.to(_F64)
+    mean, _, N = sharded_moments(x, reduce)
+    F = x.shape[1]
+    if not 1 <= n <= min(N, F):
+        raise ValueError(f"n: {n} components of data with {N} frames and {F} dimensions (at most {min(N, F)})")
+    xc = x - mean
+    scatter = xc.T @ xc
+    reduce([scatter])
+    evals, evecs = torch.linalg.eigh(0.5 * (scatter + scatter.T))
+    order = torch.argsort(evals, descending=True)[:n]
+    comp = evecs[:, order].T.contiguous()
+    sign = torch.sign(comp.gather(1, comp.abs().argmax(1, keepdim=True)))
+    comp = comp * torch.where(sign == 0, torch.ones_like(sign), sign)
+    scale = (evals[order].clamp_min(0.0).sqrt() / math.sqrt(N)).clamp_min(1e-12)
+    return mean, comp, scale
+
+
 # --------------------------------------------------------------------------------------------------- densities
 
 
@@ -208,7 +245,8 @@ def gmm_e_step(x: Tensor, gmm: GMM, prec_chol: Optional[Tensor] = None) -> tuple
     return ll, lp - ll[:, None]
 
 
-def gmm_m_step(x: Tensor, resp: Tensor, floor: float, frame_weights: Optional[Tensor] = None) -> GMM:
+def gmm_m_step(x: Tensor, resp: Tensor, floor: float, frame_weights: Optional[Tensor] = None,
+               reduce: Optional[Reduce] = None) -> GMM:
     r"""M-step: ``N_m = Σ_n γ_nm``, ``w_m = N_m / N``, ``μ_m = Σ_n γ_nm x_n / N_m``,
     ``Σ_m = Σ_n γ_nm (x_n - μ_m)(x_n - μ_m)ᵀ / N_m + floor · I`` (scikit-learn's ``reg_covar``).
 
@@ -217,15 +255,24 @@ def gmm_m_step(x: Tensor, resp: Tensor, floor: float, frame_weights: Optional[Te
     ``Σ_m = S_m / N_m - (μ_m - c)(μ_m - c)ᵀ + floor · I``.
 
     ``x (N, F)``, ``resp (N, M)`` responsibilities (not logs); ``frame_weights (N,)`` optional. A component with
-    no occupancy keeps a zero mean and a ``floor · I`` covariance (and weight ~0)."""
+    no occupancy keeps a zero mean and a ``floor · I`` covariance (and weight ~0).
+
+    ``reduce``: this process holds a share of the frames; the data mean ``c``, ``N_m`` and the moments are
+    summed over the processes (the library's ``reduce`` hook), so every process gets the GMM of all frames."""
     x = x.to(_F64)
     r = resp.to(_F64)
     if frame_weights is not None:
         r = r * frame_weights.to(_F64)[:, None]
     N, F = x.shape
     M = r.shape[1]
-    nk = r.sum(0) + 10 * torch.finfo(_F64).eps  # (M,)
-    c = x.mean(0)
+    if reduce is None:
+        nk = r.sum(0) + 10 * torch.finfo(_F64).eps  # (M,)
+        c = x.mean(0)
+    else:
+        nk, tot = r.sum(0), torch.cat([x.sum(0), x.new_tensor([N])])
+        reduce([nk, tot])
+        nk = nk + 10 * torch.finfo(_F64).eps
+        c = tot[:-1] / tot[-1].clamp_min(1.0)
     iu = torch.triu_indices(F, F, device=x.device)
     first = torch.zeros(M, F, dtype=_F64, device=x.device)
     second = torch.zeros(M, iu[0].shape[0], dtype=_F64, device=x.device)
@@ -235,6 +282,8 @@ def gmm_m_step(x: Tensor, resp: Tensor, floor: float, frame_weights: Optional[Te
         first += rc.T @ xc
         buf = _second_moments(xc, buf)
         second += (buf @ rc).T
+    if reduce is not None:
+        reduce([first, second])
     mc = first / nk[:, None]  # μ_m - c
     S = torch.zeros(M, F, F, dtype=_F64, device=x.device)
     S[:, iu[0], iu[1]] = second / nk[:, None]
@@ -247,10 +296,66 @@ def gmm_m_step(x: Tensor, resp: Tensor, floor: float, frame_weights: Optional[Te
 # --------------------------------------------------------------------------------------------------- fitting
 
 
-def kmeans_plus_plus(x: Tensor, M: int, generator: torch.Generator) -> Tensor:
+class Shard(NamedTuple):
+    """This process's rows of a data set split over ``parts`` processes in order: rows ``offset ..
+    offset + n - 1`` of ``rows``, held by part ``part`` (part 0 holds the first rows, and so on)."""
+
+    part: int
+    parts: int
+    offset: int
+    rows: int
+
+
+def _sharded_draw(x: Tensor, d2: Tensor, shard: Shard, reduce: Reduce, generator: torch.Generator) -> Tensor:
+    """One k-means++ draw over all processes' rows, the very row ``torch.multinomial(d2_all / Σ d2_all, 1)``
+    draws in one process: it samples without replacement as ``argmax_n p_n / q_n``, ``q ~ Exp(1)`` (one
+    exponential per row of all the rows, from the same generator state everywhere); each process takes the
+    best of its rows, the best of the parts wins (the first on a tie) and its row is summed over the processes."""
+    N = x.shape[0]
+    total = d2.sum().reshape(1)
+    reduce([total])
+    p = d2 / total if float(total) > 0 else torch.full_like(d2, 1.0 / shard.rows)
+    q = torch.empty(shard.rows, dtype=p.dtype).exponential_(1, generator=generator)[shard.offset: shard.offset + N]
+    best = torch.full((shard.parts,), -1.0, dtype=_F64)
+    pick = torch.zeros(shard.parts, dtype=_F64)
+    if N:
+        ratio = p / q
+        i = int(ratio.argmax())
+        best[shard.part], pick[shard.part] = ratio[i], i
+    # every part's best (-1 elsewhere, shifted to sum): the winner is known to all
+    best = best + 1.0
+    reduce([best, pick])
+    winner = int(best.argmax())
+    row = torch.zeros(x.shape[1], dtype=_F64)
+    if winner == shard.part:
+        row = x[int(pick[winner])].clone()
+    reduce([row])
+    return row
+
+
+def kmeans_plus_plus(x: Tensor, M: int, generator: torch.Generator, *, shard: Optional[Shard] = None,
+                     reduce: Optional[Reduce] = None) -> Tensor:
     """``M`` seed centres ``(M, F)`` from the rows of ``x (N, F)`` by k-means++ (Arthur & Vassilvitskii 2007):
-    each next centre drawn with probability proportional to the squared distance to the nearest one so far."""
+    each next centre drawn with probability proportional to the squared distance to the nearest one so far.
+
+    ``shard`` and ``reduce``: ``x`` is this process's share of the rows (:class:`Shard`); the draws are those of
+    one process on all the rows (:func:`_sharded_draw`), so every process gets the same centres."""
     x = x.to(_F64)
+    if shard is not None:
+        if reduce is None:
+            raise ValueError("shard: a sharded k-means++ needs the reduce hook")
+        first = int(torch.randint(shard.rows, (1,), generator=generator))
+        row = torch.zeros(x.shape[1], dtype=_F64)
+        if shard.offset <= first < shard.offset + x.shape[0]:
+            row = x[first - shard.offset].clone()
+        reduce([row])
+        centres = [row]
+        d2 = ((x - row) ** 2).sum(-1)
+        for _ in range(1, M):
+            c = _sharded_draw(x, d2, shard, reduce, generator)
+            centres.append(c)
+            d2 = torch.minimum(d2, ((x - c) ** 2).sum(-1))
+        return torch.stack(centres)
     N = x.shape[0]
     first = int(torch.randint(N, (1,), generator=generator))
     centres = [x[first]]
@@ -263,9 +368,10 @@ def kmeans_plus_plus(x: Tensor, M: int, generator: torch.Generator) -> Tensor:
     return torch.stack(centres)
 
 
-def kmeans(x: Tensor, centres: Tensor, iterations: int = 50) -> Tensor:
+def kmeans(x: Tensor, centres: Tensor, iterations: int = 50, reduce: Optional[Reduce] = None) -> Tensor:
     """Lloyd iterations from ``centres (M, F)`` on ``x (N, F)``; returns the hard assignment ``(N,)`` long
-    (stops when it no longer changes). A centre that loses all its points stays where it was."""
+    (stops when it no longer changes). A centre that loses all its points stays where it was. ``reduce``: ``x``
+    is this process's share of the rows; the counts, sums and changes are summed over the processes."""
     x = x.to(_F64)
     c = centres.to(_F64).clone()
     xx = (x * x).sum(-1, keepdim=True)
@@ -273,17 +379,23 @@ def kmeans(x: Tensor, centres: Tensor, iterations: int = 50) -> Tensor:
     for _ in range(max(1, iterations)):
         d = xx - 2.0 * x @ c.T + (c * c).sum(-1)
         new = d.argmin(-1)
-        if assign is not None and torch.equal(new, assign):
+        changed = torch.tensor([1.0 if assign is None else float((new != assign).sum())])
+        if reduce is not None:
+            reduce([changed])
+        if assign is not None and float(changed) == 0:
             break
         assign = new
         counts = torch.bincount(assign, minlength=c.shape[0]).to(_F64)
         sums = torch.zeros_like(c).index_add_(0, assign, x)
+        if reduce is not None:
+            reduce([counts, sums])
         c = torch.where(counts[:, None] > 0, sums / counts.clamp_min(1)[:, None], c)
     return assign
 
 
 def fit_gmm(x: Tensor, components: int, *, floor: float = 1e-3, iterations: int = 200, tolerance: float = 1e-3,
-            seed: int = 0, kmeans_iterations: int = 50, init: Optional[GMM] = None) -> EMResult:
+            seed: int = 0, kmeans_iterations: int = 50, init: Optional[GMM] = None,
+            shard: Optional[Shard] = None, reduce: Optional[Reduce] = None) -> EMResult:
     r"""Maximum-likelihood full-covariance GMM of ``x (N, F)`` by EM, float64.
 
     Initialisation (scikit-learn's ``init_params="kmeans"``): k-means++ seeds from a generator seeded with
@@ -294,20 +406,35 @@ def fit_gmm(x: Tensor, components: int, *, floor: float = 1e-3, iterations: int 
     M-step a slightly shrunk ML estimate, so the guarantee holds only up to a term of the order of the floor.
     Stops when the mean log-likelihood per frame gains less than ``tolerance``.
     ``history`` holds the mean log-likelihood per frame of every E-step and of the final parameters.
+
+    ``shard`` and ``reduce``: ``x`` is this process's share of the rows (:class:`Shard`); the seeding, the Lloyd
+    iterations and the E- and M-step statistics are summed over the processes by the ``reduce`` hook, and every
+    process ends with the GMM that one process fits on all the rows, to rounding (the same seeds exactly).
     """
     x = x.to(_F64)
-    N, F = x.shape
+    if (shard is None) != (reduce is None):
+        raise ValueError("shard and reduce: give both (a share of the rows) or neither")
+    N, F = x.shape if shard is None else (shard.rows, x.shape[1])
     if components < 1:
         raise ValueError(f"components: expected >= 1, got {components}")
     if N < components:
         raise ValueError(f"x: {N} frames for {components} components")
     if not bool(torch.isfinite(x).all()):
         raise ValueError("x: contains NaN or inf")
+
+    def mean_ll(ll: Tensor) -> float:
+        if reduce is None:
+            return float(ll.mean())
+        s = ll.sum().reshape(1)
+        reduce([s])
+        return float(s) / N
+
     if init is None:
         g = torch.Generator().manual_seed(int(seed))
-        assign = kmeans(x, kmeans_plus_plus(x, components, g), kmeans_iterations)
+        assign = kmeans(x, kmeans_plus_plus(x, components, g, shard=shard, reduce=reduce), kmeans_iterations,
+                        reduce=reduce)
         resp = torch.nn.functional.one_hot(assign, components).to(_F64)
-        gmm = gmm_m_step(x, resp, floor)
+        gmm = gmm_m_step(x, resp, floor, reduce=reduce)
     else:
         gmm = GMM(*(t.to(_F64) for t in init))
     history = []
@@ -315,13 +442,13 @@ def fit_gmm(x: Tensor, components: int, *, floor: float = 1e-3, iterations: int 
     it = 0
     for it in range(1, iterations + 1):
         ll, log_resp = gmm_e_step(x, gmm)
-        history.append(float(ll.mean()))
-        gmm = gmm_m_step(x, log_resp.exp(), floor)
+        history.append(mean_ll(ll))
+        gmm = gmm_m_step(x, log_resp.exp(), floor, reduce=reduce)
         if len(history) > 1 and abs(history[-1] - history[-2]) < tolerance:
             converged = True
             break
     ll, _ = gmm_e_step(x, gmm)
-    history.append(float(ll.mean()))
+    history.append(mean_ll(ll))
     return EMResult(gmm, history, converged, it)
 
 

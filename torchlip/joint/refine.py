@@ -100,7 +100,7 @@ def generation_error(regression: Tensor, y_means: Tensor, log_scales: Tensor, z_
 def refine_conditional(cond: JF.Conditional, z: Sequence[Tensor], posteriors: Sequence[Tensor],
                        targets: Sequence[Tensor], valid: Sequence[Tensor], windows, *, epochs: int,
                        lr: float = 0.01, parameters: Sequence[str] = ("means", "variances", "regression"),
-                       log: Optional[Callable[[str], None]] = None) -> RefineResult:
+                       log: Optional[Callable[[str], None]] = None, reduce=None) -> RefineResult:
     """MGE refinement of ``cond`` (module docstring) by full-batch Adam.
 
     Args:
@@ -116,6 +116,10 @@ def refine_conditional(cond: JF.Conditional, z: Sequence[Tensor], posteriors: Se
     Returns:
         :class:`RefineResult`. The error is computed with the parameters *before* each step, and once more at
         the end, so ``history[0]`` is the ML mixture's error and ``history[-1]`` the returned one's.
+
+    ``reduce`` (the library's hook, :mod:`torchlip.distributed`): the utterances are this process's share; each
+    process's error is weighted by its share of the valid frames and the errors and gradients are summed over
+    the processes before every step, so every process takes the steps of one process on all the utterances.
     """
     if epochs < 0:
         raise ValueError(f"epochs: expected >= 0, got {epochs}")
@@ -125,8 +129,13 @@ def refine_conditional(cond: JF.Conditional, z: Sequence[Tensor], posteriors: Se
     G = _pad([p.to(_F64) for p in posteriors], 1.0 / M)  # (B, T, M); uniform past the ends (finite P̄ there)
     Y = _pad([t.to(_F64) for t in targets])  # (B, T, D)
     V = _pad([v.bool() for v in valid])  # (B, T)
-    if int(V.sum()) == 0:
+    n_mine = torch.tensor([float(V.sum())], dtype=_F64)
+    n_all = n_mine.clone()
+    if reduce is not None:
+        reduce([n_all])
+    if float(n_all) == 0:
         raise ValueError("refine_conditional: no valid lip frames to refine on")
+    share = float(n_mine) / float(n_all)
     var0 = torch.diagonal(cond.covariances, dim1=-2, dim2=-1).to(_F64)  # (M, Q)
     bad = sorted(set(parameters) - set(PARAMETERS))
     if bad or not parameters:
@@ -137,19 +146,30 @@ def refine_conditional(cond: JF.Conditional, z: Sequence[Tensor], posteriors: Se
     opt = torch.optim.Adam([t for t in (A, b, s) if t.requires_grad], lr=lr)
 
     def error() -> Tensor:
-        return generation_error(A, b, s, cond.z_means, var0, Z, G, Y, V, windows, lengths)
+        if share == 0:  # a process without valid frames adds nothing
+            return (A.sum() + b.sum() + s.sum()) * 0.0
+        e = generation_error(A, b, s, cond.z_means, var0, Z, G, Y, V, windows, lengths)
+        return e if reduce is None else e * share
+
+    def total(loss: Tensor) -> float:
+        t = loss.detach().reshape(1).clone()
+        if reduce is not None:
+            reduce([t])
+        return float(t)
 
     history = []
     for e in range(epochs):
         opt.zero_grad()
         loss = error()
-        history.append(float(loss.detach()))
+        history.append(total(loss))
         loss.backward()
+        if reduce is not None:
+            reduce([t.grad for t in (A, b, s) if t.requires_grad])
         opt.step()
         if log is not None and (e + 1) % max(1, epochs // 5) == 0:
             log(f"joint: MGE epoch {e + 1}/{epochs}, generation error {history[-1]:.4f}")
     with torch.no_grad():
-        history.append(float(error()))
+        history.append(total(error()))
         S = torch.exp(s)
         Dn = S[:, :, None] * cond.covariances.to(_F64) * S[:, None, :]
     out = JF.Conditional(cond.z_means, cond.z_precision_cholesky, A.detach(), b.detach(), 0.5 * (Dn + Dn.mT))

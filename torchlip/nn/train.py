@@ -18,6 +18,16 @@ Recipe (all settings in ``[neural]``, :class:`~torchlip.nn.config.NeuralConfig`)
 
 The same seed gives the same weights (shuffling uses generators seeded from ``seed`` and the epoch; the global
 torch RNG, used by dropout and initialisation, is seeded at the start and restored for the caller).
+
+Under ``torchrun`` (:mod:`torchlip.distributed`) the model is wrapped in ``DistributedDataParallel`` (gloo) and
+every batch of the one-process sampler is dealt out to the processes (utterance ``i`` of the batch to process
+``i mod N``; ``torch.utils.data.DistributedSampler`` deals the whole data set instead, which would change the
+batches). Each process's loss is weighted by its share of the batch's valid frames, so the averaged gradient
+is the one-process batch gradient (exactly so for the frame-averaged losses: MGE, MSE, the trajectory
+likelihood; ``correlation_weight`` is averaged per process) and the processes take the steps of one process,
+to rounding. The validation sums are added over the processes; process 0 decides on the best epoch and on
+early stopping and broadcasts it, writes the checkpoints (every process's RNG state in it; a run is resumed
+with as many processes as it had) and the model.
 """
 
 from __future__ import annotations
@@ -32,6 +42,7 @@ from typing import Callable, Iterator, List, Optional, Sequence
 import torch
 from torch import Tensor, nn
 
+from torchlip import distributed as TD
 from torchlip.corpus.frames import frame_items
 from torchlip.features.lips import lip_calibration
 from torchlip.nn.model import NeuralLipModel
@@ -152,8 +163,9 @@ def _batches(items: List[dict], batch_size: int) -> Iterator[dict]:
 
 
 @torch.no_grad()
-def _validation_loss(model: NeuralLipModel, items: List[dict], batch_size: int) -> float:
-    if not items:
+def _validation_loss(model: NeuralLipModel, items: List[dict], batch_size: int, reduce=None) -> float:
+    """The validation loss per valid frame; ``reduce``: ``items`` is this process's share, the sums are added."""
+    if not items and reduce is None:
         return float("nan")
     model.eval()
     tot = n = 0.0
@@ -161,7 +173,36 @@ def _validation_loss(model: NeuralLipModel, items: List[dict], batch_size: int) 
         loss = model.loss(b["speech"], b["lf0"], b["voiced"], b["lengths"], b["y"][..., : model.n_static], b["valid"])
         w = float(b["valid"].sum())
         tot, n = tot + float(loss) * w, n + w
+    if reduce is not None:
+        t = torch.tensor([tot, n], dtype=torch.float64)
+        reduce([t])
+        tot, n = float(t[0]), float(t[1])
+        if n == 0:
+            return float("nan")
     return tot / max(n, 1.0)
+
+
+class _Loss(nn.Module):
+    """``forward`` = the model's training loss: what ``DistributedDataParallel`` wraps (it syncs the gradients
+    of what its ``forward`` computed)."""
+
+    def __init__(self, model: NeuralLipModel):
+        super().__init__()
+        self.model = model
+
+    def forward(self, *args):
+        return self.model.loss(*args)
+
+
+def _deal(batch: List[dict], part: int, parts: int):
+    """This process's utterances of a batch (every ``parts``-th from ``part``) and its loss weight: ``parts``
+    times its share of the batch's valid frames (``DistributedDataParallel`` averages over the processes). A
+    process left without an utterance computes the first one with weight 0."""
+    mine = batch[part::parts]
+    total = sum(float(it["valid"].sum()) for it in batch)
+    if not mine or total == 0:
+        return batch[:1], 0.0
+    return mine, parts * sum(float(it["valid"].sum()) for it in mine) / total
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -181,7 +222,7 @@ def _fingerprint(ncfg: NeuralConfig, fc, motion, train_ids, valid_ids) -> dict:
             "train_ids": list(train_ids), "valid_ids": list(valid_ids)}
 
 
-def _save_checkpoint(path: Path, model, opt, best_state, state: dict) -> None:
+def _save_checkpoint(path: Path, model, opt, best_state, state: dict, rngs=None) -> None:
     from safetensors.torch import save_file
 
     from torchlip.io import atomic_path
@@ -193,7 +234,10 @@ def _save_checkpoint(path: Path, model, opt, best_state, state: dict) -> None:
     for i, st in osd["state"].items():
         for k, v in st.items():
             tensors[f"optim.{i}.{k}"] = torch.as_tensor(v).detach().contiguous().clone()
-    tensors["rng.torch"] = torch.get_rng_state().clone()
+    rngs = rngs if rngs is not None else [torch.get_rng_state()]
+    tensors["rng.torch"] = rngs[0].clone()
+    for r, g in enumerate(rngs[1:], 1):  # under torchrun: every process's own RNG state
+        tensors[f"rng.torch.{r}"] = g.clone()
     tensors["epoch"] = torch.tensor(state["epoch"], dtype=torch.int64)
     meta = dict(state, param_groups=osd["param_groups"])
     with atomic_path(path) as tmp:
@@ -210,15 +254,16 @@ def _check_fingerprint(path: Path, old: dict, new: dict) -> None:
                      + (f"; [neural] {diff_n}" if diff_n else "") + "); train without resume to start again")
 
 
-def _load_checkpoint(path: Path, model, opt, fingerprint: dict):
-    """Restore model, optimiser and RNG from ``path``; returns ``(best_state or None, state)``."""
-    from safetensors import safe_open
-    from safetensors.torch import load_file
+def _load_checkpoint(path: Path, model, opt, fingerprint: dict, data: Optional[bytes] = None, part: int = 0):
+    """Restore model, optimiser and RNG (process ``part``'s) from ``path`` (or its bytes ``data``, read by
+    process 0 and broadcast); returns ``(best_state or None, state)``."""
+    from safetensors.torch import load
 
     try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = json.loads((f.metadata() or {})["state"])
-        tensors = load_file(str(path))
+        data = path.read_bytes() if data is None else data
+        n = int.from_bytes(data[:8], "little")  # the safetensors header: its length, then JSON
+        meta = json.loads((json.loads(data[8: 8 + n]).get("__metadata__") or {})["state"])
+        tensors = load(data)
     except Exception as e:  # noqa: BLE001 - any damage means the checkpoint cannot be used
         raise ValueError(f"{path}: unreadable checkpoint ({e}); train without resume to start again") from None
     _check_fingerprint(path, meta.get("fingerprint") or {}, fingerprint)
@@ -234,7 +279,7 @@ def _load_checkpoint(path: Path, model, opt, fingerprint: dict):
         if "betas" in g:
             g["betas"] = tuple(g["betas"])
     opt.load_state_dict({"state": opt_state, "param_groups": groups})
-    torch.set_rng_state(tensors["rng.torch"])
+    torch.set_rng_state(tensors["rng.torch" if part == 0 else f"rng.torch.{part}"])
     if int(tensors["epoch"]) != meta["epoch"]:
         raise ValueError(f"{path}: inconsistent checkpoint (epoch)")
     return best, meta
@@ -257,6 +302,9 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
     from torchlip.progress import progress as progress_bar
 
     out_dir = Path(out_dir)
+    reduce, part, parts = TD.reduce_hook(), TD.rank(), TD.world()
+    if part != 0:  # process 0 logs for all
+        log, progress = (lambda msg: None), False
     ncfg = cfg.kind_section("neural")
     ncfg.validate()
     motion = list(cfg.features.motion)
@@ -273,6 +321,8 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
     fit_items = [it for i, it in enumerate(items) if i not in val_set]
     val_items = [it for i, it in enumerate(items) if i in val_set]
     fingerprint = _fingerprint(ncfg, fc, motion, [it["id"] for it in fit_items], [it["id"] for it in val_items])
+    if parts > 1:
+        fingerprint["processes"] = parts  # every process's RNG state is in the checkpoint
 
     ckpt = checkpoint_path(out_dir)
     D = len(motion)
@@ -284,15 +334,22 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
         state = {"epoch": 0, "best_val": None, "best_epoch": 0, "bad_epochs": 0, "stopped": False, "history": [],
                  "fingerprint": fingerprint}
         best_state = None
-        if resume and ckpt.is_file():
-            best_state, state = _load_checkpoint(ckpt, model, opt, fingerprint)
+        found = TD.broadcast_object(resume and ckpt.is_file())  # process 0's checkpoint, for every process
+        if found:
+            data = TD.broadcast_object(ckpt.read_bytes() if part == 0 else None) if parts > 1 else None
+            best_state, state = _load_checkpoint(ckpt, model, opt, fingerprint, data, part)
             state["fingerprint"] = fingerprint
             log(f"resuming from {ckpt} after epoch {state['epoch']}")
         else:
             if resume:
                 log(f"resume: no checkpoint at {ckpt}; starting from scratch")
-            if ckpt.exists():
+            if ckpt.exists() and part == 0:
                 ckpt.unlink()
+        step = model.loss
+        if parts > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            step = DistributedDataParallel(_Loss(model))
 
         n_params = sum(p.numel() for p in model.parameters())
         log(f"model: {ncfg.encoder} x{ncfg.layers} ({ncfg.hidden}) -> {ncfg.head} head, loss "
@@ -307,7 +364,10 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
             if ncfg.time_warp > 0:
                 f = 1.0 + ncfg.time_warp * (2.0 * torch.rand(len(batch), generator=warp_gen) - 1.0)
                 batch = [time_warp(it, float(fi)) for it, fi in zip(batch, f)]
-            return collate(batch)
+            if parts == 1:
+                return collate(batch)
+            mine, weight = _deal(batch, part, parts)
+            return {**collate(mine), "weight": weight}
 
         loader = torch.utils.data.DataLoader(fit_items, batch_sampler=sampler, collate_fn=collate_warped,
                                              num_workers=0, generator=torch.Generator().manual_seed(ncfg.seed))
@@ -324,34 +384,49 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
                                unit="batch", leave=False)
             for b in bar:
                 opt.zero_grad(set_to_none=True)
-                loss = model.loss(b["speech"], b["lf0"], b["voiced"], b["lengths"], b["y"][..., :D], b["valid"])
+                loss = step(b["speech"], b["lf0"], b["voiced"], b["lengths"], b["y"][..., :D], b["valid"])
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"epoch {epoch}: the training loss is {float(loss)} "
                                              "(lower [neural] learning_rate or max_log_precision)")
-                loss.backward()
+                (loss if parts == 1 else loss * b["weight"]).backward()
                 if ncfg.grad_clip > 0:
                     nn.utils.clip_grad_norm_(params, ncfg.grad_clip)
                 opt.step()
-                w = float(b["valid"].sum())
+                w = float(b["valid"].sum()) if parts == 1 or b["weight"] else 0.0
                 tot, n = tot + float(loss.detach()) * w, n + w
                 bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+            if reduce is not None:
+                t = torch.tensor([tot, n], dtype=torch.float64)
+                reduce([t])
+                tot, n = float(t[0]), float(t[1])
             train_loss = tot / max(n, 1.0)
-            val_loss = _validation_loss(model, val_items, ncfg.batch_size)
+            val_loss = _validation_loss(model, val_items[part::parts], ncfg.batch_size, reduce) \
+                if reduce is not None and val_items else _validation_loss(model, val_items, ncfg.batch_size)
             mark = ""
-            if val_items:
+            if val_items and part == 0:  # process 0 decides; the decision is broadcast below
                 if state["best_val"] is None or val_loss < state["best_val"]:
                     state.update(best_val=val_loss, best_epoch=epoch, bad_epochs=0)
-                    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-                    mark = " *"
                 else:
                     state["bad_epochs"] += 1
                     if ncfg.patience and state["bad_epochs"] >= ncfg.patience:
                         state["stopped"] = True
+            if parts > 1:
+                state = TD.broadcast_object(state)
+            if val_items and state["best_epoch"] == epoch:
+                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                mark = " *"
             secs = time.perf_counter() - t0
             state["epoch"] = epoch
             state["history"].append({"epoch": epoch, "train": train_loss, "valid": None if math.isnan(val_loss) else val_loss,
                                      "seconds": round(secs, 3)})
-            _save_checkpoint(ckpt, model, opt, best_state, state)
+            rngs = None
+            if parts > 1:
+                import torch.distributed as dist
+
+                rngs = [None] * parts
+                dist.all_gather_object(rngs, torch.get_rng_state())
+            if part == 0:
+                _save_checkpoint(ckpt, model, opt, best_state, state, rngs)
             log(f"epoch {epoch}/{ncfg.epochs}  train {train_loss:.4f}  valid {val_loss:.4f}  {secs:.1f}s{mark}"
                 + (f"  (early stop: no improvement for {ncfg.patience} epochs)" if state["stopped"] else ""))
 
@@ -361,6 +436,9 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
         lip_names = motion
         frame_rate = 1.0 / fc.frame_shift
         synth = NeuralLipSynthesizer(model, fc, lip_names, frame_rate)
+        if part != 0:  # process 0 scores the test split and writes the model
+            TD.barrier()
+            return out_dir
         metrics = evaluate_split(synth, test_items, ncfg.batch_size)
 
     key = "opening" if "opening" in lip_names else lip_names[0]
@@ -389,4 +467,5 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
         synth.save(tmp)
     shutil.rmtree(ckpt.parent, ignore_errors=True)
     log(f"model written to {out_dir}")
+    TD.barrier()
     return out_dir
