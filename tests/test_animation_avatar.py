@@ -70,14 +70,14 @@ def test_a_skinned_head_is_read_at_its_skeletons_rest_pose(heads, tmp_path):
 
 
 def test_primitives_are_counted_in_order(heads, tmp_path):
-    """A mesh of two primitives (the face twice, the second moved 0.2 m left): vertices and targets concatenate
+    """A mesh of two primitives (the face twice, the second 0.1 m behind): vertices and targets concatenate
     in primitive order, and the landmarks are ids into that concatenation."""
     gltf, blob = procedural_avatar("vrm")
     blob = bytearray(blob)
     from torchlip.animation.avatar import append_accessor
 
     prim = gltf["meshes"][0]["primitives"][0]
-    pos = decode_accessor(gltf, [bytes(blob)], prim["attributes"]["POSITION"]) + [0.2, 0.0, 0.0]
+    pos = decode_accessor(gltf, [bytes(blob)], prim["attributes"]["POSITION"]) + [0.0, 0.0, -0.1]
     second = dict(prim, attributes=dict(prim["attributes"], POSITION=append_accessor(gltf, blob, pos, 5126, "VEC3",
                                                                                       target=34962, minmax=True)))
     gltf["meshes"][0]["primitives"].append(second)
@@ -86,7 +86,7 @@ def test_primitives_are_counted_in_order(heads, tmp_path):
     two, one = load_avatar(tmp_path / "two.glb"), load_avatar(heads["vrm"])
     V = len(one.mouth_mesh.positions)
     np.testing.assert_allclose(two.mouth_mesh.positions[:V], one.mouth_mesh.positions)
-    np.testing.assert_allclose(two.mouth_mesh.positions[V:], one.mouth_mesh.positions + [200.0, 0.0, 0.0], atol=1e-4)
+    np.testing.assert_allclose(two.mouth_mesh.positions[V:], one.mouth_mesh.positions + [0.0, 0.0, -100.0], atol=1e-4)
     np.testing.assert_allclose(two.mouth_mesh.deltas, np.concatenate([one.mouth_mesh.deltas] * 2, axis=1))
     assert len(two.mouth_mesh.faces) == 2 * len(one.mouth_mesh.faces) and two.mouth_mesh.faces.max() == 2 * V - 1
     assert {i % V for i in two.landmarks[:2]} == set(one.landmarks[:2])  # the midpoints: one of the two mouths

@@ -333,26 +333,27 @@ def _validator():
     return node if r.returncode == 0 else None
 
 
-def validate(path):
+def validate(paths):
+    """The Khronos validator's issues for each file (one node process for all)."""
     script = ("const v=require('gltf-validator');const fs=require('fs');"
-              "v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[1])))"
-              ".then(r=>console.log(JSON.stringify(r.issues))).catch(e=>{console.error(e);process.exit(1)})")
-    r = subprocess.run([_validator(), "-e", script, str(path)], capture_output=True, text=True, timeout=120, cwd=REPO,
-                       env={**os.environ})
+              "Promise.all(process.argv.slice(1).map(f=>v.validateBytes(new Uint8Array(fs.readFileSync(f)))))"
+              ".then(rs=>console.log(JSON.stringify(rs.map(r=>r.issues)))).catch(e=>{console.error(e);process.exit(1)})")
+    r = subprocess.run([_validator(), "-e", script, *map(str, paths)], capture_output=True, text=True, timeout=120,
+                       cwd=REPO, env={**os.environ})
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)
 
 
 @pytest.mark.skipif(_validator() is None, reason="Khronos gltf-validator (npm) not installed; npm install gltf-validator")
-@pytest.mark.parametrize("kind", ["arkit", "rpm", "vrm"])
-def test_khronos_validator_passes_the_avatar_and_its_animation(heads, tmp_path, kind):
-    _, _, out = written(heads, tmp_path, kind)
-    src, res = validate(heads[kind]), validate(out)
-    assert src["numErrors"] == 0 and src["numWarnings"] == 0, src["messages"]
-    assert res["numErrors"] == 0 and res["numWarnings"] == 0, res["messages"]
-    assert [m["code"] for m in res["messages"]] == [m["code"] for m in src["messages"]]  # nothing new to say
-    if kind == "vrm":
-        assert [m["code"] for m in src["messages"]] == ["UNSUPPORTED_EXTENSION"]  # VRMC_vrm: kept, not validated
+def test_khronos_validator_passes_the_avatars_and_their_animations(heads, tmp_path):
+    kinds = ["arkit", "rpm", "vrm"]
+    outs = [written(heads, tmp_path / k, k)[2] for k in kinds]
+    issues = validate([heads[k] for k in kinds] + outs)
+    for kind, src, res in zip(kinds, issues[:3], issues[3:]):
+        assert src["numErrors"] == 0 and src["numWarnings"] == 0, (kind, src["messages"])
+        assert res["numErrors"] == 0 and res["numWarnings"] == 0, (kind, res["messages"])
+        assert [m["code"] for m in res["messages"]] == [m["code"] for m in src["messages"]], kind  # nothing new
+    assert [m["code"] for m in issues[2]["messages"]] == ["UNSUPPORTED_EXTENSION"]  # VRMC_vrm: kept, not validated
 
 
 # --- the command line --------------------------------------------------------------------------------------------
