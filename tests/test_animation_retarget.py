@@ -79,6 +79,28 @@ def test_the_dct_diagonalises_the_smoothness():
     torch.testing.assert_close(laplacian_apply(W), D.T @ D @ W, atol=1e-12, rtol=0)
 
 
+@pytest.mark.parametrize("T", [1, 2, 7, 64])
+def test_the_fft_transforms_are_the_dense_basis(T):
+    from torchlip.functional.retarget import dct_fft, idct_fft
+
+    P, _ = dct_basis(T)
+    x = torch.randn(2, T, 3, dtype=torch.float64)
+    torch.testing.assert_close(dct_fft(x), P.T @ x, atol=1e-12, rtol=0)
+    torch.testing.assert_close(idct_fft(x), P @ x, atol=1e-12, rtol=0)
+
+
+def test_long_trajectories_solve_with_ffts(monkeypatch):
+    import torchlip.functional.retarget as R
+
+    g = torch.Generator().manual_seed(5)
+    A = torch.randn(3, 6, generator=g, dtype=torch.float64)
+    r = 2 * torch.randn(40, 3, generator=g, dtype=torch.float64)
+    s, ridge = torch.ones(3, dtype=torch.float64), torch.full((6,), 0.03, dtype=torch.float64)
+    dense = retarget_weights(A, r, s, ridge, 0.4)
+    monkeypatch.setattr(R, "DENSE_DCT_MAX", 8)
+    torch.testing.assert_close(retarget_weights(A, r, s, ridge, 0.4), dense, atol=1e-9, rtol=0)
+
+
 def test_implicit_gradients_match_finite_differences():
     g = torch.Generator().manual_seed(1)
     A = torch.randn(3, 5, generator=g, dtype=torch.float64).requires_grad_()

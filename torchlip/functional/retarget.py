@@ -19,7 +19,8 @@ from the rest pose, ``S = diag(s)`` the feature weights, ``ρ (K,)`` a ridge (wh
 where ``L_T`` is the path-graph Laplacian (``Dᵀ D`` of the first difference). Both factors are diagonalised in
 closed form — ``M = Q diag(μ) Qᵀ`` (``eigh``) and ``L_T = P diag(σ) Pᵀ`` with ``P`` the orthonormal DCT-II basis,
 ``σ_j = 2 − 2 cos(π j / T)`` — so ``(H + c I)^{-1}`` applied to a ``(T, K)`` array is
-``P [(Pᵀ R Q) ⊘ (λ σ_t + μ_k + c)] Qᵀ``: two small matrix products, for every frame at once.
+``P [(Pᵀ R Q) ⊘ (λ σ_t + μ_k + c)] Qᵀ``: small matrix products for every frame at once (``P`` applied as a dense
+matrix up to :data:`DENSE_DCT_MAX` frames, by FFTs beyond).
 
 :func:`box_qp` solves the box-constrained programme with ADMM on that exact solve (``w``-step), a clip
 (``z``-step) and a scaled dual, then *polishes*: on the free set of the ADMM answer it solves the
@@ -36,7 +37,7 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["dct_basis", "laplacian_apply", "lsq_terms", "qp_objective", "box_qp", "retarget_weights"]
+__all__ = ["dct_basis", "dct_fft", "idct_fft", "laplacian_apply", "lsq_terms", "qp_objective", "box_qp", "retarget_weights"]
 
 
 def dct_basis(T: int, dtype=torch.float64, device=None) -> tuple[Tensor, Tensor]:
@@ -50,6 +51,36 @@ def dct_basis(T: int, dtype=torch.float64, device=None) -> tuple[Tensor, Tensor]
     P = torch.cos(math.pi * torch.outer(t + 0.5, j) / T) * math.sqrt(2.0 / T)
     P[:, 0] = math.sqrt(1.0 / T)
     return P, 2.0 - 2.0 * torch.cos(math.pi * j / T)
+
+
+DENSE_DCT_MAX = 2048  # longer trajectories transform with FFTs (O(T log T)) instead of the dense (T, T) basis
+
+
+def _scale(N, dtype, device):
+    c = torch.full((N,), math.sqrt(2.0 / N), dtype=dtype, device=device)
+    c[0] = math.sqrt(1.0 / N)
+    return c
+
+
+def dct_fft(x: Tensor) -> Tensor:
+    """``Pᵀ x`` along dim ``-2`` (the orthonormal DCT-II) with one FFT of length ``T`` (Makhoul's reordering):
+    ``v = (x_0, x_2, …, x_3, x_1)``, ``X_k = c_k Re(e^{−iπk/2T} FFT(v)_k)``. ``(..., T, K) -> (..., T, K)``."""
+    xt = x.transpose(-1, -2)
+    N = xt.shape[-1]
+    v = torch.cat([xt[..., ::2], xt[..., 1::2].flip(-1)], dim=-1)
+    k = torch.arange(N, dtype=x.dtype, device=x.device)
+    X = (torch.fft.fft(v, dim=-1) * torch.exp(-1j * math.pi * k / (2 * N))).real * _scale(N, x.dtype, x.device)
+    return X.transpose(-1, -2)
+
+
+def idct_fft(y: Tensor) -> Tensor:
+    """``P y`` along dim ``-2`` (the orthonormal DCT-III, the inverse of :func:`dct_fft`):
+    ``x_n = Re Σ_k c_k y_k e^{iπk(2n+1)/2T}``, an inverse FFT of length ``2T``. ``(..., T, K) -> (..., T, K)``."""
+    yt = y.transpose(-1, -2)
+    N = yt.shape[-1]
+    k = torch.arange(N, dtype=y.dtype, device=y.device)
+    Y = (yt * _scale(N, y.dtype, y.device)) * torch.exp(1j * math.pi * k / (2 * N))
+    return (torch.fft.ifft(Y, n=2 * N, dim=-1)[..., :N].real * (2 * N)).transpose(-1, -2)
 
 
 def laplacian_apply(W: Tensor) -> Tensor:
@@ -114,10 +145,14 @@ def _masked_cg(M, smooth, rhs, free, x0, tol, max_iter):
 
 
 def _admm_setup(M, B):
+    """``(μ, Q, (Pᵀ·, P·), σ)``: the spectra of ``M`` and ``L_T`` and the transforms to and from ``L_T``'s basis."""
     T = B.shape[-2]
     mu, Q = torch.linalg.eigh(M)
-    P, sigma = dct_basis(T, B.dtype, B.device)
-    return mu, Q, P, sigma
+    P, sigma = dct_basis(T, B.dtype, B.device) if T <= DENSE_DCT_MAX else (None, None)
+    if P is None:
+        j = torch.arange(T, dtype=B.dtype, device=B.device)
+        return mu, Q, (dct_fft, idct_fft), 2.0 - 2.0 * torch.cos(math.pi * j / T)
+    return mu, Q, ((lambda x: P.T @ x), (lambda y: P @ y)), sigma
 
 
 def _kkt_ok(w, z, M, B, smooth, lo, hi):
@@ -131,7 +166,7 @@ def _kkt_ok(w, z, M, B, smooth, lo, hi):
 
 def _solve(M, B, smooth, lo, hi, tol, max_iter, rounds: int = 50):
     """ADMM in rounds of ``rounds`` iterations; after each, polish on the free set and stop where KKT holds."""
-    mu, Q, P, sigma = _admm_setup(M, B)
+    mu, Q, (to_basis, from_basis), sigma = _admm_setup(M, B)
     eig = smooth * sigma[:, None] + mu[None, :]  # (T, K): the spectrum of H
     top = float(eig.max())
     bottom = max(float(eig.min()), 1e-6 * top, 1e-12)
@@ -139,7 +174,7 @@ def _solve(M, B, smooth, lo, hi, tol, max_iter, rounds: int = 50):
     denom = eig + rho
 
     def solve(R):  # (H + rho I)^{-1} R
-        return P @ (((P.T @ R @ Q) / denom) @ Q.T)
+        return from_basis(((to_basis(R) @ Q) / denom) @ Q.T)
 
     z = torch.zeros_like(B).clamp(lo, hi)
     u = torch.zeros_like(B)
