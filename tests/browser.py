@@ -93,20 +93,26 @@ class DevTools:
 
 
 @contextlib.contextmanager
-def open_page(folder, page: str, ready: str, width: int = 800, height: int = 700, webgl: bool = False):
+def open_page(folder, page: str, ready: str, width: int = 800, height: int = 700, webgl: bool = False,
+              flags=(), url=None):
     """Serve ``folder`` on loopback, open ``page`` in a headless Chromium and wait until the JavaScript
-    expression ``ready`` is true; yields the :class:`DevTools` session. Everything is torn down after."""
-    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(folder))
-    handler.log_message = lambda *a: None
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
+    expression ``ready`` is true; yields the :class:`DevTools` session. Everything is torn down after.
+    ``url``: open this page instead of serving ``folder`` (a server of the test's own); ``flags``: more
+    Chromium switches (e.g. a fake microphone)."""
+    server = None
+    if url is None:
+        handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(folder))
+        handler.log_message = lambda *a: None
+        server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        url = f"http://127.0.0.1:{server.server_address[1]}/{page}"
     profile = tempfile.mkdtemp(prefix="torchlip-chromium-")
     gl = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader"] if webgl else []
     proc = subprocess.Popen(
         [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
          f"--user-data-dir={profile}", "--remote-debugging-address=127.0.0.1", "--remote-debugging-port=0",
-         *gl, "--autoplay-policy=no-user-gesture-required", f"--window-size={width},{height}", "about:blank"],
+         *gl, *flags, "--autoplay-policy=no-user-gesture-required", f"--window-size={width},{height}", "about:blank"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
     try:
@@ -122,7 +128,7 @@ def open_page(folder, page: str, ready: str, width: int = 800, height: int = 700
         for domain in ("Page", "Runtime", "Log"):
             dt.call(f"{domain}.enable")
         dt.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1, mobile=False)
-        dt.call("Page.navigate", url=f"http://127.0.0.1:{server.server_address[1]}/{page}")
+        dt.call("Page.navigate", url=url)
         dt.wait_for(ready)
         yield dt
         dt.ws.close()
@@ -132,5 +138,6 @@ def open_page(folder, page: str, ready: str, width: int = 800, height: int = 700
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
-        server.shutdown()
+        if server is not None:
+            server.shutdown()
         shutil.rmtree(profile, ignore_errors=True)

@@ -64,7 +64,8 @@ class EnvelopeStream:
 @pytest.fixture
 def server():
     srv = LipServer(lambda rate: EnvelopeStream(rate), ServeConfig(port=0, max_streams=3, workers=2,
-                                                                   hello_timeout=1.0, send_queue=0.5),
+                                                                   hello_timeout=1.0, idle_timeout=1.0,
+                                                                   send_queue=0.5),
                     outputs=("trajectory",))
     port = srv.start()
     yield srv, f"ws://127.0.0.1:{port}/ws"
@@ -191,9 +192,16 @@ def _fault_cases():
     async def no_hello(ws):
         await asyncio.sleep(1.5)
 
+    async def silent(ws):
+        await ws.send(hello())
+        await ws.recv()
+        await ws.send(float_to_pcm(tone(0.1)))
+        await asyncio.sleep(1.5)
+
     return [(malformed, Close.MALFORMED, "malformed JSON"), (oversized, Close.TOO_BIG, ""),
             (wrong_rate, Close.BAD_HELLO, "1000 Hz"), (odd_pcm, Close.MALFORMED, "even count"),
-            (pcm_first, Close.MALFORMED, "before any audio"), (no_hello, Close.NO_HELLO, "no hello")]
+            (pcm_first, Close.MALFORMED, "before any audio"), (no_hello, Close.IDLE, "no hello"),
+            (silent, Close.IDLE, "no audio for 1 s")]
 
 
 @pytest.mark.parametrize("fault,code,words", _fault_cases(), ids=lambda v: getattr(v, "__name__", None))

@@ -32,7 +32,7 @@ def _load(model: str):
 
 
 def _open(synth, model: str, rate: int, lookahead):
-    from torchlip.streaming.stream import stream
+    from torchlip.streaming import stream
 
     try:
         return stream(synth, sample_rate=rate, lookahead=lookahead)
@@ -59,7 +59,7 @@ def serve_command(args) -> int:
                              workers=args.workers, allow_origins=tuple(args.allow_origin or ()))
     except ValueError as e:
         raise CommandError(str(e)) from None
-    from torchlip.streaming.stream import stream
+    from torchlip.streaming import stream
 
     server = LipServer(lambda rate: stream(synth, sample_rate=rate, lookahead=args.lookahead), config)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)

@@ -21,6 +21,10 @@ weights in [0, 1] (``arkit_names``, :mod:`torchlip.animation.blendshapes`); ``vi
 (``viseme_names``, :mod:`torchlip.animation.visemes`). Only the outputs the hello asks for are sent; values are
 rounded to 4 decimals.
 
+The server sends no keepalive pings: a stream that sends nothing for the server's idle timeout (30 s by
+default) is closed with :attr:`Close.IDLE`; a client that sends audio faster than real time is slowed down
+by TCP (the server stops reading while synthesis catches up), so it should not rely on its own pings either.
+
 Every way a stream ends has a close code (:class:`Close`) and a reason, and the server logs one line for it.
 This module is the pure part: parsing and checking messages, encoding frames; :mod:`torchlip.serve.server`
 runs the connections.
@@ -55,7 +59,7 @@ class Close(IntEnum):
     BUSY = 1013            # "try again later": the server already runs its maximum number of streams
     MALFORMED = 4000       # not JSON, not an object, an unknown type, PCM before the hello, odd-length PCM
     BAD_HELLO = 4001       # wrong protocol, sample rate or outputs
-    NO_HELLO = 4002        # no hello within the server's hello timeout
+    IDLE = 4002            # no hello within the hello timeout, or no message within the idle timeout
     FORBIDDEN = 4003       # missing or wrong token
     TOO_SLOW = 4008        # the client does not read its frames: the bounded send queue is full
 

@@ -68,6 +68,8 @@ class ServeConfig:
     ``max_message_bytes``: the largest message accepted (a bigger one closes with 1009); ``send_queue``:
     seconds of frames queued for a client before it counts as not reading; ``input_queue``: PCM messages
     queued before the server stops reading a client; ``hello_timeout``: seconds to wait for the hello;
+    ``idle_timeout``: seconds a stream may send nothing before it counts as gone (instead of keepalive pings,
+    which a client sending faster than real time could not have answered while the server holds its audio back);
     ``socket_buffer``: the kernel send buffer of a stream's socket (bytes); ``allow_origins``: origins of pages
     besides the server's own that may open streams (a browser sends ``Origin``; other clients do not)."""
 
@@ -80,6 +82,7 @@ class ServeConfig:
     send_queue: float = 2.0
     input_queue: int = 64
     hello_timeout: float = 10.0
+    idle_timeout: float = 30.0
     socket_buffer: int = 65536
     close_timeout: float = 2.0
     allow_origins: Sequence[str] = ()
@@ -92,7 +95,7 @@ class ServeConfig:
         for name in ("max_streams", "workers", "max_message_bytes", "input_queue", "socket_buffer"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("send_queue", "hello_timeout", "close_timeout"):
+        for name in ("send_queue", "hello_timeout", "idle_timeout", "close_timeout"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
@@ -151,7 +154,7 @@ class LipServer:
         ``torchlip.stream(model, sample_rate=..., lookahead=lookahead)``. The model is loaded once and one stream
         is opened and warmed up here (:func:`warm_up`), so a model that cannot stream fails now, not at the first
         client, and the first client does not wait for the kernels to compile."""
-        from torchlip.streaming.stream import stream
+        from torchlip.streaming import stream
 
         if isinstance(model, (str, os.PathLike)):
             from torchlip.synthesis import LipSynthesizer
@@ -170,7 +173,7 @@ class LipServer:
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
         async with serve(self._handler, c.host, c.port, process_request=self._http, max_size=c.max_message_bytes,
-                         close_timeout=c.close_timeout, logger=logging.getLogger("torchlip.serve.websockets")) as srv:
+                         close_timeout=c.close_timeout, ping_interval=None, logger=logging.getLogger("torchlip.serve.websockets")) as srv:
             self.port = srv.sockets[0].getsockname()[1]
             if on_ready is not None:
                 on_ready()
@@ -279,7 +282,7 @@ class LipServer:
         try:
             first = await asyncio.wait_for(ws.recv(), c.hello_timeout)
         except TimeoutError:
-            raise ProtocolError(Close.NO_HELLO, f"no hello within {c.hello_timeout:g} s") from None
+            raise ProtocolError(Close.IDLE, f"no hello within {c.hello_timeout:g} s") from None
         hello = parse_hello(first, self.outputs, c.token, (MIN_RATE, MAX_RATE))
         try:
             stream = await loop.run_in_executor(self._pool, self.factory, hello.sample_rate)
@@ -295,7 +298,11 @@ class LipServer:
         chunk = int(hello.sample_rate * 2 * 0.25)
 
         async def receive():
-            async for msg in ws:
+            while True:
+                try:
+                    msg = await asyncio.wait_for(ws.recv(), c.idle_timeout)
+                except TimeoutError:
+                    raise ProtocolError(Close.IDLE, f"no audio for {c.idle_timeout:g} s") from None
                 if isinstance(msg, str):
                     parse_control(msg)
                     await inq.put(_END)
@@ -304,7 +311,6 @@ class LipServer:
                     raise ProtocolError(Close.MALFORMED, f"a PCM block of {len(msg)} bytes: 16-bit samples need an "
                                                          "even count")
                 await inq.put(msg)
-            return "closed"
 
         async def work():
             while True:
@@ -345,9 +351,6 @@ class LipServer:
                 for t in done:
                     if t.exception() is not None:
                         raise t.exception()
-                    if t.result() == "closed":  # a close frame before "end": the client left mid-stream
-                        code = ws.close_code or int(Close.ABNORMAL)
-                        return code, f"client closed the stream mid-stream (its code {code})"
         finally:
             for t in tasks:
                 t.cancel()
