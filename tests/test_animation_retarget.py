@@ -233,6 +233,13 @@ def test_gradient_flows_to_the_trajectory(heads):
     assert float(traj.grad[5, 0]) == pytest.approx(float(fd), rel=1e-3, abs=1e-6)
 
 
+def test_landmarks_no_target_opens(heads):
+    from torchlip.animation.avatar import AvatarError
+
+    with pytest.raises(AvatarError, match=r"rpm\.glb: no usable mouth targets.*\[0, 1, 2, 3\].*viseme_sil, viseme_PP"):
+        retarget(heads["rpm"], speech(), ("opening", "width"), FPS, CAL, landmarks=[0, 1, 2, 3])
+
+
 def test_bad_trajectories(heads):
     with pytest.raises(ValueError, match="opening"):
         retarget(heads["rpm"], torch.zeros(5, 1), ("width",), FPS)

@@ -74,11 +74,11 @@ def measure(avatar: Avatar) -> MouthGeometry:
     rest = mouth_features(m.positions[ids])
     A = (mouth_features(m.positions[ids][None] + m.deltas[:, ids]) - rest).T  # (3, K)
     opens = A[0]
-    if not opens.max() > 0.02 * max(abs(rest[1]), 1e-9):
+    moved = np.linalg.norm(m.deltas, axis=2)  # (K, V)
+    if not opens.max() > 0.05 * moved.max():  # the lips part by a twentieth of the largest displacement, at least
         raise AvatarError(f"{avatar.path}: no usable mouth targets: none of the targets of mesh {m.name!r} opens the "
                           f"lips at the landmarks {ids} (targets: {', '.join(m.target_names)})")
     closed = min(float(rest[0]), max(0.0, float(rest[0] + np.minimum(opens, 0).sum())))
-    moved = np.linalg.norm(m.deltas, axis=2)  # (K, V)
     region = moved.max(0) > 0
     cost = (moved[:, region] ** 2).mean(1)
     return MouthGeometry(rest, A, closed, float(rest[0] + opens.max()), cost, list(m.target_names))
