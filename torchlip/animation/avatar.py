@@ -363,7 +363,8 @@ def detect_landmarks(positions: np.ndarray, deltas: np.ndarray) -> tuple[int, in
 
     The lips are vertices that lie close together at rest, one above the other, and that a target pulls apart:
     skin stretches (two nearby skin vertices part in proportion to their distance), lips part whatever their
-    distance. For vertex pairs ``(a, b)`` within ``r`` of each other (``a`` above ``b``, ``r`` = 12 % of the
+    distance. For near-vertical vertex pairs ``(a, b)`` (``a`` above ``b``, within ``r`` of each other with x
+    distances counted 3 times and z distances twice, ``r`` = 8 % of the
     displaced region's width ``e``) the parting ``s_k = (Δ_k[a] − Δ_k[b])_y / (|p_a − p_b| + 0.01 e)``; the
     target ``k*`` with the largest parting (at least 2: lips, not stretching skin) and its pairs with ``s ≥ ¼ max s``
     that chain (midpoints within ``r/2``) to the most parted one trace the lip line, whose extreme pairs in x are
@@ -380,22 +381,19 @@ def detect_landmarks(positions: np.ndarray, deltas: np.ndarray) -> tuple[int, in
     cand = np.flatnonzero(mag > 0.02 * mag.max())
     P = positions[cand]
     extent = float(np.ptp(P[:, 0])) or float(np.ptp(P, axis=0).max())
-    r = 0.12 * max(extent, 1e-9)
-    pairs = cKDTree(P).query_pairs(r, output_type="ndarray")
+    r = 0.08 * max(extent, 1e-9)
+    pairs = cKDTree(P * [3.0, 1.0, 2.0]).query_pairs(r, output_type="ndarray")  # near-vertical pairs only
     if len(pairs) == 0:
         raise ValueError("no vertex pairs")
     a, b = cand[pairs[:, 0]], cand[pairs[:, 1]]
     swap = positions[a, 1] < positions[b, 1]
     a, b = np.where(swap, b, a), np.where(swap, a, b)  # a above b
-    keep = np.abs(positions[a, 0] - positions[b, 0]) < 0.5 * r
-    a, b = a[keep], b[keep]
-    sep = deltas[:, a, 1] - deltas[:, b, 1]  # (K, pairs)
-    if not sep.size or not sep.max() > 1e-6 * max(extent, 1e-9):
-        raise ValueError("no target parts the lips")
-    ratio = sep / (np.linalg.norm(positions[a] - positions[b], axis=1) + 0.01 * extent)  # parting per rest distance
-    k_best = int(np.argmax(ratio.max(1)))
-    s = ratio[k_best]
-    if not s.max() >= 2.0:  # skin stretches (parting ~ strain < 1); lips part by more than twice their distance
+    denom = np.linalg.norm(positions[a] - positions[b], axis=1) + 0.01 * extent
+    dy = np.ascontiguousarray(deltas[:, :, 1])  # (K, V)
+    best = [float(((d[a] - d[b]) / denom).max()) if len(a) else 0.0 for d in dy]
+    k_best = int(np.argmax(best))  # one target at a time: (K, pairs) would not fit for a real head
+    s = (dy[k_best][a] - dy[k_best][b]) / denom  # parting per rest distance
+    if not len(a) or not s.max() >= 2.0:  # skin stretches (parting ~ strain < 1); lips part by more than twice their distance
         raise ValueError("no target parts the lips")
     order = np.argsort(-s, kind="stable")
     _, first = np.unique(a[order], return_index=True)
