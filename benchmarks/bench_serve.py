@@ -19,7 +19,7 @@ The peer in the same run is the bare stream in this process (``torchlip.stream``
 stream), on the same audio and blocks: its frame delay on the virtual clock of ``torchlip live --fast``
 (latency plus synthesis) and its compute per block, so the served delay reads as a ratio to what synthesis
 alone gives. ``--long`` then sends one stream of that many seconds as fast as the
-server takes it (TCP backpressure paces it) and samples the server's resident memory (``/proc/PID/status``)
+server takes it (TCP backpressure paces it) and samples the server's resident memory (``/proc/PID/status``, with its worker processes)
 every 10 % of the audio: flat memory is a slope near 0 MB per audio minute.
 """
 
@@ -57,10 +57,19 @@ def speech(seconds: float, rate: int = 16000) -> np.ndarray:
 
 
 def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
+    """Resident memory of ``pid`` and its descendants (the server's worker processes), MB."""
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            for line in Path(f"/proc/{p}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1]) / 1024
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo += [int(c) for c in (task / "children").read_text().split()]
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+    return total
 
 
 def free_port() -> int:

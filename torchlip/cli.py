@@ -539,7 +539,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--token", help="a secret every client sends in its hello (or set TORCHLIP_TOKEN)")
     s.add_argument("--lookahead", type=float, default=0.1, help="seconds of future audio a frame may wait for (default %(default)s)")
     s.add_argument("--max-streams", type=int, help="concurrent streams; more are refused (default: 4 per core)")
-    s.add_argument("--workers", type=int, help="synthesis threads (default: the usable cores)")
+    s.add_argument("--workers", type=int, help="synthesis worker processes (default: the usable cores)")
     s.add_argument("--allow-origin", action="append", help="an origin (https://host:port) of another page that may open streams")
     s.set_defaults(func=serve)
     lv = sub.add_parser("live", help="stream a file in simulated real time (or the microphone); print the latency")

@@ -41,7 +41,8 @@ def _open(synth, model: str, rate: int, lookahead):
 
 
 def serve_command(args) -> int:
-    from torchlip.serve.server import LOOPBACK, LipServer, ServeConfig, warm_up
+    from torchlip.serve.backends import ProcessBackend
+    from torchlip.serve.server import LOOPBACK, LipServer, ServeConfig
 
     token = args.token or os.environ.get(TOKEN_ENV) or None
     if args.host not in LOOPBACK and token is None:
@@ -52,24 +53,27 @@ def serve_command(args) -> int:
     except ImportError:
         raise CommandError("torchlip serve needs the websockets package: pip install 'torchlip[serve]'") from None
     synth = _load(args.model)
-    first = _open(synth, args.model, 16000, args.lookahead)
-    warm_up(first)
+    first = _open(synth, args.model, 16000, args.lookahead)  # a kind that cannot stream: one line, at once
     try:
         config = ServeConfig(host=args.host, port=args.port, token=token, max_streams=args.max_streams,
                              workers=args.workers, allow_origins=tuple(args.allow_origin or ()))
     except ValueError as e:
         raise CommandError(str(e)) from None
-    from torchlip.streaming import stream
-
-    server = LipServer(lambda rate: stream(synth, sample_rate=rate, lookahead=args.lookahead), config)
+    try:
+        server = LipServer.for_model(args.model, lookahead=args.lookahead, config=config)
+    except RuntimeError as e:  # a worker process could not load the model
+        raise CommandError(str(e)) from None
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
     logging.getLogger("torchlip.serve.websockets").setLevel(logging.WARNING)
     shown = "localhost" if args.host in ("127.0.0.1", "::1") else args.host
+    where = (f"{config.workers} synthesis processes" if isinstance(server.backend, ProcessBackend)
+             else f"{config.workers} synthesis threads")
+
     def banner():
         page = f"http://{shown}:{server.port}/" + ("#token=TOKEN" if token else "")
         print(f"torchlip serve: {args.model} ({synth.kind}, latency {1000 * first.latency:.0f} ms, outputs "
               f"{', '.join(server.outputs)}) on {page} (streams: ws://{shown}:{server.port}/ws, at most "
-              f"{config.max_streams} at once, {config.workers} synthesis threads); Ctrl-C stops", flush=True)
+              f"{config.max_streams} at once, {where}); Ctrl-C stops", flush=True)
 
     try:
         server.serve_forever(banner)

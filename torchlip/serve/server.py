@@ -6,8 +6,9 @@ the streams (protocol: :mod:`torchlip.serve.protocol`). Each stream runs three t
 
 * a receiver, reading PCM blocks into a bounded queue (when synthesis falls behind, it stops reading, and TCP
   slows the client down: memory stays bounded);
-* a worker, handing the queued audio (coalesced into one block) to :meth:`LiveSession.push_pcm` in a thread
-  pool (``workers`` threads), so synthesis never runs on the loop and one stream cannot stall the others;
+* a worker, handing the queued audio (coalesced into one block) to the backend (:mod:`torchlip.serve.backends`:
+  ``workers`` worker processes for a model folder, or threads), so synthesis never runs on the loop and one
+  stream cannot stall the others;
 * a sender, writing frame messages from a bounded queue (``send_queue`` seconds of frames) into a socket
   whose kernel buffer is kept small; a client that stops reading fills it and is closed with
   :attr:`Close.TOO_SLOW` instead of growing the server's memory.
@@ -27,7 +28,6 @@ import os
 import socket
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional, Sequence
@@ -35,7 +35,7 @@ from urllib.parse import urlsplit
 
 from torchlip.serve.protocol import (MAX_RATE, MIN_RATE, Close, ProtocolError, parse_control, parse_hello,
                                      ready_message)
-from torchlip.serve.session import LiveSession, available_outputs, output_names
+from torchlip.serve.session import available_outputs, output_names
 
 __all__ = ["ServeConfig", "LipServer", "default_max_streams", "warm_up", "STATIC"]
 
@@ -64,7 +64,8 @@ class ServeConfig:
     """Settings of a :class:`LipServer` (the ``torchlip serve`` options).
 
     ``token``: a secret every hello must carry (``None``: none asked); ``max_streams``: concurrent streams
-    (``None``: :func:`default_max_streams`); ``workers``: synthesis threads (``None``: the usable cores);
+    (``None``: :func:`default_max_streams`); ``workers``: synthesis threads or worker processes (``None``: the
+    usable cores);
     ``max_message_bytes``: the largest message accepted (a bigger one closes with 1009); ``send_queue``:
     seconds of frames queued for a client before it counts as not reading; ``input_queue``: PCM messages
     queued before the server stops reading a client; ``hello_timeout``: seconds to wait for the hello;
@@ -110,7 +111,8 @@ def warm_up(stream) -> None:
 
 
 class _Stats:
-    def __init__(self):
+    def __init__(self, sid: int):
+        self.sid = sid
         self.t0 = time.monotonic()
         self.samples = 0
         self.frames = 0
@@ -130,37 +132,55 @@ class LipServer:
     """The live lip-sync server.
 
     ``stream_factory(sample_rate) -> stream``: a new streaming synthesizer for one stream (``torchlip.stream``'s
-    interface); :meth:`for_model` builds one for a model. ``outputs``: what the server computes (default
+    interface), run in ``config.workers`` threads (:class:`~torchlip.serve.backends.ThreadBackend`); or
+    ``backend``: where the streams run (:meth:`for_model` of a model folder uses worker processes,
+    :class:`~torchlip.serve.backends.ProcessBackend`). ``outputs``: what the server computes (default
     :func:`available_outputs`). Run it with :meth:`serve_forever` (the CLI) or :meth:`start` / :meth:`stop`
     (a background thread: embedding, tests)."""
 
-    def __init__(self, stream_factory: Callable, config: Optional[ServeConfig] = None,
-                 outputs: Optional[Sequence[str]] = None):
-        self.factory = stream_factory
+    def __init__(self, stream_factory: Optional[Callable] = None, config: Optional[ServeConfig] = None,
+                 outputs: Optional[Sequence[str]] = None, backend=None):
+        from torchlip.serve.backends import ThreadBackend
+
         self.config = config or ServeConfig()
+        if (stream_factory is None) == (backend is None):
+            raise ValueError("give a stream_factory or a backend")
+        self.backend = backend or ThreadBackend(stream_factory, self.config.workers)
         self.outputs = tuple(outputs) if outputs is not None else available_outputs()
         self.arkit_names, self.viseme_names = output_names()
         self.active = 0
         self.port: Optional[int] = None
         self._ids = itertools.count(1)
-        self._pool = ThreadPoolExecutor(max_workers=self.config.workers, thread_name_prefix="torchlip-serve")
         self._thread: Optional[threading.Thread] = None
         self._loop: Optional[asyncio.AbstractEventLoop] = None
         self._stop: Optional[asyncio.Event] = None
 
     @classmethod
-    def for_model(cls, model, lookahead: float = 0.1, config: Optional[ServeConfig] = None, **kw) -> "LipServer":
+    def for_model(cls, model, lookahead: float = 0.1, config: Optional[ServeConfig] = None,
+                  processes: Optional[bool] = None, **kw) -> "LipServer":
         """A server of ``model`` (a loaded synthesizer or a model folder): each stream is
-        ``torchlip.stream(model, sample_rate=..., lookahead=lookahead)``. The model is loaded once and one stream
-        is opened and warmed up here (:func:`warm_up`), so a model that cannot stream fails now, not at the first
-        client, and the first client does not wait for the kernels to compile."""
+        ``torchlip.stream(model, sample_rate=..., lookahead=lookahead)``. The model is loaded and one stream is
+        opened and warmed up here (:func:`warm_up`), so a model that cannot stream fails now, not at the first
+        client, and the first client does not wait for the kernels to compile. ``processes``: run the streams in
+        ``config.workers`` worker processes, each loading the folder (default: for a folder, when there is more
+        than one worker), else in threads of this process."""
         from torchlip.streaming import stream
 
-        if isinstance(model, (str, os.PathLike)):
+        config = config or ServeConfig()
+        folder = isinstance(model, (str, os.PathLike))
+        if folder:
             from torchlip.synthesis import LipSynthesizer
 
-            model = LipSynthesizer.load(model)
+            path, model = os.fspath(model), LipSynthesizer.load(model)
         warm_up(stream(model, sample_rate=16000, lookahead=lookahead))
+        if processes is None:
+            processes = folder and config.workers > 1
+        if processes:
+            if not folder:
+                raise ValueError("processes=True needs the model's folder (each worker loads it)")
+            from torchlip.serve.backends import ProcessBackend
+
+            return cls(config=config, backend=ProcessBackend(path, lookahead, config.workers), **kw)
         return cls(lambda rate: stream(model, sample_rate=rate, lookahead=lookahead), config, **kw)
 
     # --- running -------------------------------------------------------------------------------------------
@@ -183,7 +203,7 @@ class LipServer:
         try:
             asyncio.run(self.run(on_ready))
         finally:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+            self.backend.shutdown()
 
     def start(self, timeout: float = 30.0) -> int:
         """Run in a daemon thread; returns the bound port (``port=0`` in the config picks a free one)."""
@@ -200,7 +220,7 @@ class LipServer:
             self._loop.call_soon_threadsafe(self._stop.set)
         if self._thread is not None:
             self._thread.join(timeout=30)
-        self._pool.shutdown(wait=False, cancel_futures=True)
+        self.backend.shutdown()
 
     # --- HTTP: the page, /status, and the origin check of /ws ------------------------------------------------
 
@@ -240,7 +260,7 @@ class LipServer:
     async def _handler(self, ws) -> None:
         sid = next(self._ids)
         peer = ":".join(str(p) for p in (ws.remote_address or ("?",))[:2])
-        st = _Stats()
+        st = _Stats(sid)
         if self.active >= self.config.max_streams:
             reason = f"server full: {self.active} of {self.config.max_streams} streams running; try again later"
             self._log(sid, peer, st, int(Close.BUSY), reason)
@@ -278,21 +298,24 @@ class LipServer:
 
     async def _stream(self, ws, st: _Stats) -> tuple:
         c = self.config
-        loop = asyncio.get_running_loop()
         try:
             first = await asyncio.wait_for(ws.recv(), c.hello_timeout)
         except TimeoutError:
             raise ProtocolError(Close.IDLE, f"no hello within {c.hello_timeout:g} s") from None
         hello = parse_hello(first, self.outputs, c.token, (MIN_RATE, MAX_RATE))
+        handle, info = await self.backend.open(st.sid, hello)
         try:
-            stream = await loop.run_in_executor(self._pool, self.factory, hello.sample_rate)
-        except ValueError as e:
-            raise ProtocolError(Close.BAD_HELLO, str(e)) from None
-        session = LiveSession(stream, hello)
+            return await self._frames(ws, st, hello, handle, info)
+        finally:
+            await self.backend.close(handle)
+
+    async def _frames(self, ws, st: _Stats, hello, handle, info) -> tuple:
+        c = self.config
+        loop = asyncio.get_running_loop()
         st.rate = hello.sample_rate
-        await ws.send(ready_message(hello, session.frame_rate, stream.latency, session.names, session.calibration,
+        await ws.send(ready_message(hello, info.frame_rate, info.latency, info.names, info.calibration,
                                     self.arkit_names, self.viseme_names, c.max_message_bytes))
-        limit = max(1, int(round(c.send_queue * session.frame_rate)))
+        limit = max(1, int(round(c.send_queue * info.frame_rate)))
         inq: asyncio.Queue = asyncio.Queue(maxsize=c.input_queue)
         outq: asyncio.Queue = asyncio.Queue()
         chunk = int(hello.sample_rate * 2 * 0.25)
@@ -321,10 +344,11 @@ class LipServer:
                     size += len(items[-1]) if items[-1] is not _END else 0
                 end = items[-1] is _END
                 data = b"".join(i for i in items if i is not _END)
-                msgs = await loop.run_in_executor(self._pool, session.push_pcm, data) if data else []
+                msgs = await self.backend.push(handle, data) if data else []
                 if end:
-                    msgs += await loop.run_in_executor(self._pool, session.finish)
-                st.samples, st.frames = session.samples, session.frames
+                    msgs += await self.backend.finish(handle)
+                st.samples += len(data) // 2
+                st.frames += len(msgs) - int(end)
                 for m in msgs:
                     outq.put_nowait(m)
                 # bounded: past `limit` frames waiting, the client has `send_queue` s to read them down, else it
@@ -355,4 +379,4 @@ class LipServer:
             for t in tasks:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
-        return int(Close.NORMAL), f"stream ended: {session.frames} frames"
+        return int(Close.NORMAL), f"stream ended: {st.frames} frames"
