@@ -377,8 +377,9 @@ def validate(paths):
 def test_khronos_validator_passes_the_avatars_and_their_animations(heads, tmp_path):
     kinds = ["arkit", "rpm", "vrm"]
     outs = [written(heads, tmp_path / k, k)[2] for k in kinds]
-    issues = validate([heads[k] for k in kinds] + outs)
-    for kind, src, res in zip(kinds, issues[:3], issues[3:]):
+    as_gltf = written(heads, tmp_path / "json", "vrm", ".gltf")[2]  # the .gltf (JSON, data URIs) too
+    issues = validate([heads[k] for k in kinds] + outs + [as_gltf])
+    for kind, src, res in zip(kinds + ["vrm"], issues[:3] + issues[2:3], issues[3:]):
         assert src["numErrors"] == 0 and src["numWarnings"] == 0, (kind, src["messages"])
         assert res["numErrors"] == 0 and res["numWarnings"] == 0, (kind, res["messages"])
         assert [m["code"] for m in res["messages"]] == [m["code"] for m in src["messages"]], kind  # nothing new
