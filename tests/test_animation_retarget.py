@@ -218,6 +218,17 @@ def test_a_synthesis_result_and_its_calibration(heads):
     assert g[CLOSED].max() <= 0.05 * g.max()
 
 
+def test_a_partial_calibration_is_completed_from_the_trajectory(heads):
+    from torchlip.features.lips import lip_calibration
+
+    traj = speech()
+    own = lip_calibration([traj], ["opening", "width"])
+    partial = retarget(heads["arkit"], traj, ("opening", "width"), FPS, {"opening": CAL["opening"]})
+    full = retarget(heads["arkit"], traj, ("opening", "width"), FPS, {"opening": CAL["opening"], "width": own["width"]})
+    torch.testing.assert_close(partial, full, atol=0, rtol=0)
+    assert not torch.allclose(partial, retarget(heads["arkit"], traj, ("opening", "width"), FPS, CAL), atol=1e-4)
+
+
 def test_gradient_flows_to_the_trajectory(heads):
     a = load_avatar(heads["vrm"])
     traj = speech(24).requires_grad_()

@@ -85,11 +85,13 @@ def measure(avatar: Avatar) -> MouthGeometry:
 
 
 def _calibration(values: Tensor, names, calibration: dict | None) -> dict:
-    if calibration:
-        return calibration
+    """The given calibration, its missing features estimated from the trajectory's own percentiles."""
+    given = dict(calibration or {})
+    if all(n in given for n in names if n in FEATURES):
+        return given
     from torchlip.features.lips import lip_calibration
 
-    return lip_calibration([values.detach()], list(names))
+    return {**lip_calibration([values.detach()], list(names)), **given}
 
 
 def avatar_targets(values: Tensor, names, geometry: MouthGeometry, calibration: dict | None = None):
@@ -108,9 +110,7 @@ def avatar_targets(values: Tensor, names, geometry: MouthGeometry, calibration: 
         if feat not in names:
             continue
         x = values[:, names.index(feat)]
-        c = cal.get(feat)
-        if c is None:
-            raise ValueError(f"the calibration has no {feat!r} entry (it has {sorted(cal)})")
+        c = cal[feat]
         present[j] = True
         if feat == "opening":
             span = float(c["open"]) - float(c["closed"])
@@ -134,8 +134,8 @@ def retarget(avatar, trajectory, names=None, frame_rate: float | None = None, ca
             ``protrusion``; others are ignored), or a :class:`~torchlip.synthesis.Synthesis` (its trajectory,
             names, frame rate and the model's ``lip_calibration``).
         frame_rate: frames per second of ``trajectory`` (for the smoothness).
-        calibration: the speaker's ``{name: {"closed", "rest", "open"}}`` (mm); default: the trajectory's own
-            5th/50th/95th percentiles.
+        calibration: the speaker's ``{name: {"closed", "rest", "open"}}`` (mm); a feature it lacks (or all, by
+            default) is estimated from the trajectory's own 5th/50th/95th percentiles.
         landmarks: 4 vertex ids overriding the detected ones (with a path).
         smoothing: ``τ`` in seconds; ``λ = (τ · frame_rate)²``.
         ridge: scale of the per-target ridge ``ρ_k = ridge · (1 + 0.1 cost_k / mean cost)``: fewest, strongest targets,
