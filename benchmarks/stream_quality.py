@@ -9,7 +9,9 @@ is synthesised offline (``synth.synth``) and streamed (``torchlip.stream`` at ea
 pushed in blocks of ``--block`` seconds at its own sample rate, then flushed), and both are scored by
 torchlip's evaluation (:func:`torchlip.evaluation.report.evaluate_pairs`: closure F1 with the per-utterance
 thresholds, tolerance 2 frames; Pearson r of the opening per utterance, averaged), the utterances screened as
-``evaluate.py`` screens them. Prints one table per model; ``--json`` writes the numbers.
+``evaluate.py`` screens them. By default the utterances go through one stream in turn, ``reset()`` between
+them, as one live session would (the running global-variance statistics carry on); ``--fresh`` starts a new
+stream for each. Prints one table per model; ``--json`` writes the numbers.
 """
 
 from __future__ import annotations
@@ -27,11 +29,12 @@ import torch
 class _Streamed:
     """A synthesizer-like wrapper: ``synth(waveform, sr)`` streams the waveform through ``torchlip.stream``."""
 
-    def __init__(self, synth, lookahead, block: float):
-        self.model, self.lookahead, self.block = synth, lookahead, block
+    def __init__(self, synth, lookahead, block: float, session: bool):
+        self.model, self.lookahead, self.block, self.session = synth, lookahead, block, session
         self.frame_rate = synth.frame_rate
         self.seconds = 0.0
         self.latency = None
+        self.stream = None
 
     def synth(self, waveform, sample_rate, text=None):
         import torchlip
@@ -40,7 +43,11 @@ class _Streamed:
         w = torch.as_tensor(waveform)
         w = w.mean(0) if w.dim() == 2 else w
         x = w.float().numpy()
-        s = torchlip.stream(self.model, sample_rate=int(sample_rate), lookahead=self.lookahead)
+        if self.stream is None or not self.session or self.stream.sample_rate != int(sample_rate):
+            self.stream = torchlip.stream(self.model, sample_rate=int(sample_rate), lookahead=self.lookahead)
+        else:  # one live session: the running statistics go on from the previous utterances
+            self.stream.reset(keep_statistics=True)
+        s = self.stream
         self.latency = s.latency
         n = max(1, int(round(self.block * sample_rate)))
         t0 = time.perf_counter()
@@ -66,6 +73,8 @@ def main(argv=None) -> int:
     ap.add_argument("models", nargs="+")
     ap.add_argument("--lookaheads", nargs="+", default=["0.02", "0.05", "0.1", "0.2", "inf"])
     ap.add_argument("--block", type=float, default=0.01)
+    ap.add_argument("--fresh", action="store_true",
+                    help="a new stream per utterance (default: one session, the utterances in turn, reset between)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -79,7 +88,7 @@ def main(argv=None) -> int:
         rows = [{"lookahead": "offline", "latency_ms": None, **off}]
         for la in args.lookaheads:
             lookahead = None if math.isinf(float(la)) else float(la)
-            st = _Streamed(synth, lookahead, args.block)
+            st = _Streamed(synth, lookahead, args.block, not args.fresh)
             res = score(st, meta, corpus)
             lat = None if st.latency is None or math.isinf(st.latency) else 1000 * st.latency
             rows.append({"lookahead": la, "latency_ms": lat, **res,

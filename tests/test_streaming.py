@@ -223,7 +223,7 @@ def test_other_sample_rate_reproduces_offline():
     torch.testing.assert_close(_traj(outs), off, rtol=0, atol=5e-3)
 
 
-@pytest.mark.parametrize("lookahead", [0.1, 0.05])
+@pytest.mark.parametrize("lookahead", [0.1, 0.02])
 def test_block_sizes_give_identical_frames(lookahead):
     x = _speech(0.6)
     synth = _joint_synth()
@@ -264,6 +264,29 @@ def test_frames_come_out_within_the_latency_and_flush_gives_the_rest():
     # the streamed trajectory follows the offline one
     off = synth.synth(x, SR).trajectory
     assert float(np.corrcoef(tr[:, 0], off[:, 0])[0, 1]) > 0.5
+
+
+def test_lookahead_split_and_session_statistics():
+    from torchlip.streaming import allocate_lags
+
+    synth = _joint_synth()
+    for la in (0.02, 0.05, 0.1, 0.2, 1.0):
+        lg = allocate_lags(la, synth)
+        s = stream(synth, SR, la)
+        assert s.latency <= la + 1e-9
+        # the latency is the sum of the stages' lags: the pitch analysis, then whole frames
+        assert s.latency == pytest.approx((lg.analysis + 160 * (lg.loudness + lg.path + lg.stages.total)) / SR)
+        assert lg.stages.context <= 3
+        assert stream(synth, 48000, la).latency <= la + 1e-9  # the resampler's latency included
+    x1, x2 = _speech(0.6, seed=1), _speech(0.8, seed=2)
+    s = stream(synth, SR, 0.1)
+    _run(s, x1, 160)
+    s.reset(keep_statistics=True)  # one session: the running GV statistics go on
+    carried = _traj(_run(s, x2, 160)[0])
+    s.reset(keep_statistics=False)
+    fresh = _traj(_run(s, x2, 160)[0])
+    torch.testing.assert_close(fresh, _traj(_run(stream(synth, SR, 0.1), x2, 160)[0]), rtol=0, atol=1e-6)
+    assert float((carried - fresh).abs().max()) > 1e-3
 
 
 def test_ensemble_of_joint_members_streams():

@@ -49,10 +49,14 @@ class StageLags:
     context: int = 0
     smoothing: int = 0
     mlpg: int = 0
+    tail: int = 0  # frames past the MLPG window's end that repeat its last statistics (0: the rows are cut)
 
     @property
     def total(self) -> int:
         return self.interp + self.context + self.smoothing + self.mlpg
+
+
+_EMPTY = StaticFrames(np.zeros((0, 0), np.float32), np.zeros(0, np.float32), np.zeros(0, bool))
 
 
 class JointAdapter:
@@ -74,7 +78,7 @@ class JointAdapter:
             raise NotStreamableError(f"a joint model with [joint] mixture = {cfg.mixture!r} cannot stream: its EM "
                                      "over the mixture is solved over the whole utterance")
 
-    def __init__(self, synth, lags: StageLags):
+    def __init__(self, synth, lags: StageLags, carry: Optional[dict] = None):
         import math
 
         self.check(synth)
@@ -91,7 +95,7 @@ class JointAdapter:
         c = m.conditional
         self.z_means, self.U = npy(c.z_means), npy(c.z_precision_cholesky)
         self.log_norm = np.log(np.diagonal(self.U, axis1=-2, axis2=-1)).sum(-1) - 0.5 * cfg.pca * math.log(2 * math.pi)
-        self.A, self.y_means = npy(c.regression), npy(c.y_means)
+        self.A_t, self.y_means = npy(c.regression).transpose(0, 2, 1).copy(), npy(c.y_means)
         self.var_diag = np.diagonal(npy(c.covariances), axis1=-2, axis2=-1) * npy(m.out_std) ** 2  # (M, K*D)
         self.prec = 1.0 / self.var_diag
         self.out_mean, self.out_std = npy(m.out_mean), npy(m.out_std)
@@ -111,7 +115,12 @@ class JointAdapter:
         gv = None
         if synth.global_variance and cfg.gv_weight > 0:
             gv = (m.gv_mean, 1.0 / m.gv_variance, cfg.gv_weight, cfg.gv_iterations)
-        self._mlpg = SlidingMLPG(self.D, m.windows, lags.mlpg, gv)
+        self._mlpg = SlidingMLPG(self.D, m.windows, lags.mlpg, gv, tail=("hold", lags.tail) if lags.tail else None,
+                                 scale=(carry or {}).get("gv"))
+
+    def statistics(self) -> dict:
+        """The running statistics a new utterance of the same session carries on with (:meth:`LipStream.reset`)."""
+        return {"gv": self._mlpg.scale} if self._mlpg.scale is not None else {}
 
     @property
     def lag_frames(self) -> int:
@@ -178,9 +187,9 @@ class JointAdapter:
 
     def _log_densities(self, z: np.ndarray) -> np.ndarray:
         """``log N(z_t; μ_m, Σ_m)`` ``(n, M)``: ``-½ ||U_mᵀ (z - μ_m)||² + Σ log U_m,ii - ½ P log 2π``."""
-        d = z[:, None, :] - self.z_means[None]
-        y = np.einsum("nmp,mpq->nmq", d, self.U)
-        return -0.5 * (y * y).sum(-1) + self.log_norm
+        d = z[None, :, :] - self.z_means[:, None, :]  # (M, n, P)
+        y = np.matmul(d, self.U)  # (M, n, P): U_mᵀ (z - μ_m) as rows
+        return (-0.5 * (y * y).sum(-1)).T + self.log_norm
 
     def _posteriors(self, z: np.ndarray, final: bool):
         le = self._log_densities(z) if len(z) else np.zeros((0, self.z_means.shape[0]))
@@ -198,15 +207,25 @@ class JointAdapter:
     def _statistics(self, post: np.ndarray, z: np.ndarray):
         """The posterior-weighted MLPG statistics (:func:`torchlip.joint.functional.mixture_statistics` of the
         conditional means and variances, in the data's units)."""
-        d = z[:, None, :] - self.z_means[None]
-        means = (self.y_means[None] + np.einsum("mqp,tmp->tmq", self.A, d)) * self.out_std + self.out_mean
+        d = z[None, :, :] - self.z_means[:, None, :]  # (M, n, P)
+        means = (self.y_means[:, None, :] + np.matmul(d, self.A_t)) * self.out_std + self.out_mean  # (M, n, Q)
         pbar = post @ self.prec
-        mbar = np.einsum("tm,mq,tmq->tq", post, self.prec, means) / pbar
+        mbar = (post.T[:, :, None] * self.prec[:, None, :] * means).sum(0) / pbar
         return mbar, pbar
 
-    def _run(self, f: StaticFrames, final: bool) -> np.ndarray:
-        x = self._statics(f, final)
-        z = self._context(x, final)
+    def front_key(self) -> bytes:
+        """What the statics and context stages depend on: adapters with equal keys compute the same ``z``
+        (the members of an ensemble trained on one corpus share the standardisation and the PCA)."""
+        parts = [self.in_mean, self.in_std, self.pca_mean, self.pca_t, self.pca_scale,
+                 np.array([self.C, self.stride, self.ctx_lag, self.lags.interp, self.nc], dtype=np.float64)]
+        return b"".join(np.ascontiguousarray(p).tobytes() for p in parts)
+
+    def front(self, f: StaticFrames, final: bool) -> np.ndarray:
+        """Front-end frames → the projected speech ``z`` of the frames that are final."""
+        return self._context(self._statics(f, final), final)
+
+    def back(self, z: np.ndarray, final: bool) -> np.ndarray:
+        """``z`` → the trajectory frames that are final (posteriors, statistics, MLPG)."""
         post, zz = self._posteriors(z, final)
         if len(post):
             mbar, pbar = self._statistics(post, zz)
@@ -217,12 +236,14 @@ class JointAdapter:
             c = np.concatenate([c, self._mlpg.flush()])
         return c
 
+    def _run(self, f: StaticFrames, final: bool) -> np.ndarray:
+        return self.back(self.front(f, final), final)
+
     def push(self, f: StaticFrames) -> np.ndarray:
         return self._run(f, False)
 
     def flush(self) -> np.ndarray:
-        empty = StaticFrames(np.zeros((0, self.nc + 1), np.float32), np.zeros(0, np.float32), np.zeros(0, bool))
-        return self._run(empty, True)
+        return self._run(_EMPTY, True)
 
 
 class EnsembleAdapter:
@@ -230,9 +251,10 @@ class EnsembleAdapter:
 
     kind = "ensemble"
 
-    def __init__(self, synth, lags: StageLags):
+    def __init__(self, synth, lags: StageLags, carry: Optional[dict] = None):
+        carry = carry or {}
         self.synth = synth
-        self.members = [adapter_for(m, lags) for m in synth.members]
+        self.members = [adapter_for(m, lags, c) for m, c in zip(synth.members, carry.get("members", [None] * len(synth.members)))]
         w = np.asarray(synth.weights, dtype=np.float64)
         self.w = w / w.sum()
         self.spread = synth.spread
@@ -240,10 +262,18 @@ class EnsembleAdapter:
         self._buf = [np.zeros((0, self.D)) for _ in self.members]
         self._emitted = 0
         if self.spread == "gv":
-            self._scale = RunningScale(synth.target_std.double() ** 2)
+            self._scale = carry.get("scale") or RunningScale(synth.target_std.double() ** 2)
         elif self.spread == "members":
-            self._member_stats = [RunningScale(np.ones(self.D), prior=0.0) for _ in self.members]
-            self._own = RunningScale(np.ones(self.D), prior=0.0)
+            self._member_stats = carry.get("member_stats") or [RunningScale(np.ones(self.D), prior=0.0) for _ in self.members]
+            self._own = carry.get("own") or RunningScale(np.ones(self.D), prior=0.0)
+
+    def statistics(self) -> dict:
+        """The running statistics a new utterance of the same session carries on with."""
+        d = {"members": [m.statistics() for m in self.members]}
+        for k in ("_scale", "_member_stats", "_own"):
+            if hasattr(self, k):
+                d[k.strip("_")] = getattr(self, k)
+        return d
 
     @property
     def lag_frames(self) -> int:
@@ -288,24 +318,35 @@ class EnsembleAdapter:
         self._emitted += n
         return out
 
-    def push(self, f: StaticFrames) -> np.ndarray:
+    def _members(self, f: StaticFrames, final: bool) -> None:
+        zs = {}  # joint members with the same standardisation and PCA: z once
         for k, m in enumerate(self.members):
-            self._buf[k] = np.concatenate([self._buf[k], m.push(f)])
+            if isinstance(m, JointAdapter):
+                key = m.front_key()
+                if key not in zs:
+                    zs[key] = m.front(f, final)
+                out = m.back(zs[key], final)
+            else:
+                out = m.flush() if final else m.push(f)
+            self._buf[k] = np.concatenate([self._buf[k], out])
+
+    def push(self, f: StaticFrames) -> np.ndarray:
+        self._members(f, False)
         return self._fuse(False)
 
     def flush(self) -> np.ndarray:
-        for k, m in enumerate(self.members):
-            self._buf[k] = np.concatenate([self._buf[k], m.flush()])
+        self._members(_EMPTY, True)
         return self._fuse(True)
 
 
-def adapter_for(synth, lags: StageLags):
-    """The adapter of a loaded synthesizer (module docstring); :class:`NotStreamableError` where it cannot stream."""
+def adapter_for(synth, lags: StageLags, carry: Optional[dict] = None):
+    """The adapter of a loaded synthesizer (module docstring); :class:`NotStreamableError` where it cannot stream.
+    ``carry``: the running statistics of a previous utterance's adapter (its ``statistics()``)."""
     kind = getattr(synth, "kind", "")
     if kind == "joint":
-        return JointAdapter(synth, lags)
+        return JointAdapter(synth, lags, carry)
     if kind == "ensemble":
-        return EnsembleAdapter(synth, lags)
+        return EnsembleAdapter(synth, lags, carry)
     if kind == "neural":
         enc = getattr(getattr(getattr(synth, "model", None), "config", None), "encoder", "?")
         raise NotStreamableError(f"a neural model with encoder {enc!r} cannot stream: its bidirectional (or "

@@ -60,7 +60,9 @@ class RunningScale:
         out = np.empty(x.shape)
         for i, xt in enumerate(np.asarray(x, dtype=np.float64)):
             self.update(xt)
-            out[i] = self.mean + np.sqrt(self.target / self.variance) * (xt - self.mean)
+            v = self.variance
+            ratio = np.sqrt(self.target / np.where(v > 0, v, 1.0)) * (v > 0) + (v <= 0)  # 1 while nothing varies
+            out[i] = self.mean + ratio * (xt - self.mean)
         return out
 
 
@@ -110,29 +112,41 @@ class SlidingMLPG:
     ``(gv_mean (D,), gv_precision (D,), gv_weight, iterations)`` for global variance (``None``: plain MLPG)."""
 
     def __init__(self, n_static: int, windows: Sequence = DELTA_WINDOWS, lag: int = 5, gv: Optional[tuple] = None,
-                 prior: float = 100.0):
+                 prior: float = 100.0, tail=None, scale: Optional[RunningScale] = None):
         self.windows = as_windows(windows)
         self.K = len(self.windows)
         self.D = int(n_static)
         self.h = 2 * window_halfwidth(self.windows)  # the band's half-width
         self.lag = int(lag)
         self.gv = gv
-        self.scale = RunningScale(gv[0], prior) if gv is not None and gv[2] > 0 else None
+        self.scale = None
+        if gv is not None and gv[2] > 0:
+            self.scale = scale if scale is not None else RunningScale(gv[0], prior)
         self.mean = np.zeros((0, self.K * self.D))
         self.prec = np.zeros_like(self.mean)
         self.start = 0  # absolute frame of self.mean[0]
         self.n = 0
         self.past = np.zeros((0, self.D))  # the last h plain frames given out
         self.done = 0
+        self.tail = tail
 
-    def _window(self, t: int, b: int) -> np.ndarray:
+    def _window(self, t: int, b: int, final: bool = False) -> np.ndarray:
         """Plain MLPG frames ``t .. b`` given the fixed past (frames ``t - h .. t - 1``)."""
         a = max(0, t - self.h)
         i, j = a - self.start, b + 1 - self.start
         k = t - a
         fixed = self.past[len(self.past) - k:] if k else None
         if j - i <= _DENSE:
-            return window_solve(self.mean[i:j], self.prec[i:j], self.windows, fixed)
+            mean, prec = self.mean[i:j], self.prec[i:j]
+            if self.tail is not None and not final:
+                kind, E = self.tail[0], self.tail[-1]
+                if isinstance(kind, str):
+                    tm, tp = np.repeat(mean[-1:], E, 0), np.repeat(prec[-1:], E, 0)
+                else:
+                    tm, tp = np.repeat(self.tail[0][None], E, 0), np.repeat(self.tail[1][None], E, 0)
+                mean, prec = np.concatenate([mean, tm]), np.concatenate([prec, tp])
+                return window_solve(mean, prec, self.windows, fixed)[: j - i - k]
+            return window_solve(mean, prec, self.windows, fixed)
         # a long window (a large lag at the flush): the banded solver, the past pinned by a large precision
         from torchlip.functional import mlpg
 
@@ -180,15 +194,15 @@ class SlidingMLPG:
                 c = mlpg(m, p, self.windows)[0]
             self.done = self.n
             return c.double().numpy()
-        c = self._window(self.done, self.n - 1)
+        c = self._window(self.done, self.n - 1, final=True)
         self.done = self.n
         return self._out(c)
 
 
 def sliding_mlpg(mean: Tensor, precision: Tensor, lag: int, windows: Sequence = DELTA_WINDOWS,
-                 gv: Optional[tuple] = None) -> Tensor:
+                 gv: Optional[tuple] = None, tail=None) -> Tensor:
     """``(T, D)``: the frames :class:`SlidingMLPG` gives for statistics ``(T, K*D)`` pushed at once and flushed."""
     D = mean.shape[-1] // len(as_windows(windows))
-    s = SlidingMLPG(D, windows, lag, gv)
+    s = SlidingMLPG(D, windows, lag, gv, tail=tail)
     m, p = np.asarray(mean, dtype=np.float64), np.asarray(precision, dtype=np.float64)
     return torch.from_numpy(np.concatenate([s.push(m, p), s.flush()]))

@@ -23,6 +23,7 @@ and the result is :func:`~torchlip.features.f0.track_pitch`'s (a test compares t
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from typing import List, Optional, Tuple
 
 import numba
@@ -58,13 +59,18 @@ def highpass_blocks(block: np.ndarray, coefs: np.ndarray, state: np.ndarray) -> 
     return _biquad_state(np.ascontiguousarray(block, dtype=np.float64), coefs, state)
 
 
+@lru_cache(maxsize=8)
+def _fft_size_cached(L: int) -> int:
+    return _fft_size(L)
+
+
 def frame_candidates(frame: np.ndarray, W: int, tau_max: int, sample_rate: int, tau_min: int, n_candidates: int,
                      octave_cost: float):
     """YIN's cumulative mean normalised difference of one analysis frame ``(2W,)`` float64 and its candidate dips:
     ``(cval (K,), ctau (K,), cf0 (K,), rms)`` — the maths of ``f0._cmnd`` and ``f0._candidates`` for a single
     frame, in NumPy (a frame at a time, the per-call cost of tensor operations would dominate)."""
     L = frame.shape[0]
-    n = _fft_size(L)
+    n = _fft_size_cached(L)
     A = np.fft.rfft(frame[:W], n)
     B = np.fft.rfft(frame, n)
     r = np.fft.irfft(A.conj() * B, n)[: tau_max + 1]

@@ -35,7 +35,8 @@ class StreamingResampler:
                                                             opts["rolloff"], opts["resampling_method"], opts["beta"],
                                                             torch.device("cpu"), torch.float32)
         self.K = self.kernel.shape[-1]
-        self.x = torch.zeros(0)
+        self.taps = self.kernel[:, 0, :].numpy().T.copy()  # (K, n): block j = x[j o - width ...] @ taps
+        self.x = np.zeros(0, dtype=np.float32)
         self.x_start = 0  # absolute index of self.x[0]
         self.N = 0
         self.blocks = 0  # output blocks given out
@@ -45,14 +46,15 @@ class StreamingResampler:
         """Seconds of input past an output sample's time that must be in before it comes out."""
         return (self.width + self.o) / self.orig
 
-    def _blocks(self, j0: int, j1: int) -> torch.Tensor:
+    def _blocks(self, j0: int, j1: int) -> np.ndarray:
+        """Output blocks ``j0 .. j1-1`` (``conv1d`` with stride ``o`` as one product of strided windows)."""
         lo, hi = j0 * self.o - self.width, (j1 - 1) * self.o - self.width + self.K
-        seg = torch.zeros(hi - lo)
+        seg = np.zeros(hi - lo, dtype=np.float32)
         a, b = max(lo, self.x_start), min(hi, self.x_start + self.x.shape[0])
         if b > a:
             seg[a - lo: b - lo] = self.x[a - self.x_start: b - self.x_start]
-        y = torch.nn.functional.conv1d(seg[None, None], self.kernel, stride=self.o)  # (1, n, j1 - j0)
-        return y[0].T.reshape(-1)
+        win = np.lib.stride_tricks.as_strided(seg, (j1 - j0, self.K), (self.o * seg.strides[0], seg.strides[0]))
+        return (win @ self.taps).reshape(-1)
 
     def _trim(self):
         first = self.blocks * self.o - self.width  # the first sample a later block reads
@@ -62,21 +64,21 @@ class StreamingResampler:
             self.x_start += drop
 
     def push(self, x) -> np.ndarray:
-        x = torch.as_tensor(np.asarray(x, dtype=np.float32)).reshape(-1)
-        self.x = torch.cat([self.x, x])
-        self.N += x.numel()
+        x = np.asarray(x, dtype=np.float32).reshape(-1)
+        self.x = np.concatenate([self.x, x])
+        self.N += x.size
         j1 = (self.N - self.width - self.o) // self.o + 1 if self.N >= self.width + self.o else 0
         if j1 <= self.blocks:
             return np.zeros(0, dtype=np.float32)
         y = self._blocks(self.blocks, j1)
         self.blocks = j1
         self._trim()
-        return y.numpy()
+        return y
 
     def flush(self) -> torch.Tensor:
         total = math.ceil(self.n * self.N / self.o)
         jt = -(-total // self.n)
-        y = self._blocks(self.blocks, jt) if jt > self.blocks else torch.zeros(0)
+        y = self._blocks(self.blocks, jt) if jt > self.blocks else np.zeros(0, dtype=np.float32)
         done = self.blocks * self.n
         self.blocks = jt
-        return y[: max(0, total - done)].numpy()
+        return y[: max(0, total - done)]

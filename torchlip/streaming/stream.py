@@ -15,9 +15,10 @@ synthesizer's (a test compares them).
 
 **Where the lookahead goes** (:func:`allocate_lags`): the pitch analysis reads 25 ms past a frame's centre
 (``W + W/2`` samples at ``f_min`` = 60 Hz; the cepstra 12.5 ms) — with less, it reads zeros past the
-budget; what is left, in whole frames ``R``, goes first to the joint model's ``±context`` frames (up to
-``ceil(R / 2)``), then a quarter of the rest each to the pitch path (its loudness and Viterbi lags) and the
-ergodic HMM's fixed-lag smoothing, and the remainder to the sliding-window MLPG. ``lags=`` overrides it.
+budget; what is left, in whole frames ``R``, goes to the joint model's ``±context`` frames (up to
+``ceil(R / 2)``) and the rest to the sliding-window MLPG; the pitch path decides each frame greedily, the
+ergodic HMM's posteriors are forward-filtered (lag 0). That split was the best of those measured on training
+texts of STEM-E2VA (docs/streaming.md); ``lags=`` (:class:`StreamLags`) sets any other.
 
 Frame-determinism: every stage gives frame ``t`` from the frames up to ``t`` + its lag (or, at the flush,
 from all of them), so the frames do not depend on the block sizes (a test pushes 1, 160, 4096 and random
@@ -69,7 +70,8 @@ def _model_shape(synth):
 
 def allocate_lags(lookahead: Optional[float], synth, sample_rate: Optional[int] = None) -> StreamLags:
     """The default split of ``lookahead`` seconds over the stages (module docstring); ``None``: every lag
-    waits for the end of the input."""
+    waits for the end of the input. ``sample_rate``: the input's, when it is not the model's (the resampler's
+    latency is taken from the lookahead first)."""
     fc = synth.feature_config
     sr = fc.model_rate
     hop = int(round(fc.frame_shift * sr))
@@ -83,21 +85,20 @@ def allocate_lags(lookahead: Optional[float], synth, sample_rate: Optional[int] 
     win = int(round(fc.frame_length * sr))
     n_fft = 1 << (win - 1).bit_length()
     minimum = n_fft // 2 + 1  # the cepstra's first frame waits for the reflected start (n_fft / 2 + 1 samples)
+    if sample_rate is not None and int(sample_rate) != sr:  # the resampler's own latency comes first
+        from torchlip.streaming.resample import StreamingResampler
+
+        lookahead = lookahead - StreamingResampler(int(sample_rate), sr).latency
     L = int(math.floor(lookahead * sr + 1e-9))
     if L < minimum:
         raise ValueError(f"lookahead: {lookahead} s is shorter than the front end's shortest window "
                          f"({minimum / sr * 1000:.1f} ms)")
     analysis = min(L, need)
     R = (L - analysis) // hop
-    context, ergodic = _model_shape(synth)
+    context, _ = _model_shape(synth)
     ctx = min(context, (R + 1) // 2)
-    rest = R - ctx
-    pitch = rest // 4
-    smoothing = rest // 4 if ergodic else 0
-    mlpg = rest - pitch - smoothing
-    loud = pitch - pitch // 2
-    return StreamLags(analysis=analysis, loudness=loud, path=pitch // 2,
-                      stages=StageLags(interp=0, context=ctx, smoothing=smoothing, mlpg=mlpg))
+    return StreamLags(analysis=analysis, loudness=0, path=0,
+                      stages=StageLags(interp=0, context=ctx, smoothing=0, mlpg=R - ctx))
 
 
 @dataclass
@@ -142,7 +143,7 @@ class LipStream:
             raise ValueError(f"sample_rate: expected a positive integer, got {sample_rate!r}")
         self.sample_rate = sample_rate
         self.lookahead = lookahead
-        self.lags = lags if lags is not None else allocate_lags(lookahead, self.synth)
+        self.lags = lags if lags is not None else allocate_lags(lookahead, self.synth, sample_rate)
         self.threads = int(threads)
         fc = self.synth.feature_config
         self.frame_rate = float(self.synth.frame_rate)
@@ -150,6 +151,7 @@ class LipStream:
         self.calibration = dict((getattr(self.synth, "meta", None) or {}).get("lip_calibration") or {})
         self._model_rate = fc.model_rate
         self._hop = int(round(fc.frame_shift * fc.model_rate))
+        self._adapter = None
         self.reset()
         fe, ad = self._frontend, self._adapter
         if self.lags.analysis >= _NEVER:
@@ -158,14 +160,17 @@ class LipStream:
             samples = fe.lag_samples + ad.lag_frames * self._hop
             self.latency = samples / self._model_rate + (self._resampler.latency if self._resampler else 0.0)
 
-    def reset(self) -> None:
-        """Forget the input so far: the next ``push`` starts a new utterance."""
+    def reset(self, keep_statistics: bool = True) -> None:
+        """Start a new utterance: the next ``push`` is its first audio. With ``keep_statistics`` the running
+        statistics of global variance and of the ensemble's spread go on from the utterances so far (one
+        session, one speaker); without, they start again."""
         from torchlip.streaming.resample import StreamingResampler
 
+        carry = self._adapter.statistics() if keep_statistics and getattr(self, "_adapter", None) is not None else None
         lg = self.lags
         fc = self.synth.feature_config
         self._frontend = StreamingFrontEnd(fc, analysis=min(lg.analysis, 1 << 30), loud_lag=lg.loudness, path_lag=lg.path)
-        self._adapter = adapter_for(self.synth, lg.stages)
+        self._adapter = adapter_for(self.synth, lg.stages, carry)
         self._resampler = (StreamingResampler(self.sample_rate, fc.model_rate)
                            if self.sample_rate != fc.model_rate else None)
         self._emitted = 0
@@ -173,12 +178,12 @@ class LipStream:
         self._finished = False
 
     def _frames(self, c) -> StreamFrames:
-        c = torch.as_tensor(np.asarray(c, dtype=np.float32))
+        c = np.ascontiguousarray(c, dtype=np.float32).reshape(-1, len(self.names))
         n = c.shape[0]
         start = self._emitted
         self._emitted += n
-        times = torch.arange(start, start + n, dtype=torch.float64) / self.frame_rate
-        return StreamFrames(start, c.float().reshape(n, len(self.names)), times, self.names)
+        times = np.arange(start, start + n, dtype=np.float64) / self.frame_rate
+        return StreamFrames(start, torch.from_numpy(c), torch.from_numpy(times), self.names)
 
     def push(self, samples) -> StreamFrames:
         """Take the next block of audio (``(n,)`` float in [-1, 1]); return the frames it makes final."""
