@@ -195,3 +195,20 @@ def test_files_that_cannot_be_driven(tmp_path):
     with pytest.raises(AvatarError, match=r"brows\.glb: no morph target opens the lips.*browInnerUp, cheekPuff, mouthLeft"):
         load_avatar(tmp_path / "brows.glb")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["brows.glb", "empty.gltf", "notes.glb", "other.gltf", "still.glb"]
+
+
+def test_malformed_files_name_themselves(tmp_path):
+    gltf, blob = procedural_avatar("vrm")
+    (tmp_path / "short.glb").write_bytes(encode_glb(gltf, blob[: len(blob) // 3]))  # the BIN chunk cut short
+    with pytest.raises(AvatarError, match=r"short\.glb: malformed glTF"):
+        load_avatar(tmp_path / "short.glb")
+    loop = json.loads(json.dumps(gltf))
+    loop["nodes"][1]["children"] = [0]  # Avatar -> Head -> Avatar
+    (tmp_path / "loop.glb").write_bytes(encode_glb(loop, blob))
+    with pytest.raises(AvatarError, match=r"loop\.glb: node hierarchy has a cycle"):
+        load_avatar(tmp_path / "loop.glb")
+    odd = json.loads(json.dumps(gltf))
+    odd["meshes"][0]["primitives"][0]["targets"][0] = {"POSITION": 9999}
+    (tmp_path / "odd.glb").write_bytes(encode_glb(odd, blob))
+    with pytest.raises(AvatarError, match=r"odd\.glb: malformed glTF \(IndexError"):
+        load_avatar(tmp_path / "odd.glb")

@@ -263,29 +263,8 @@ def _skin_rest(gltf, buffers, prim, skin: dict, worlds) -> np.ndarray | None:
     return np.einsum("vk,vkij->vij", weights, jm[np.clip(joints, 0, J - 1)])
 
 
-def load_avatar(path: str | os.PathLike, landmarks=None) -> Avatar:
-    """Read an avatar (``.glb``/``.gltf``, e.g. Ready Player Me, VRM, a Blender export) for retargeting.
-
-    Args:
-        landmarks: optional 4 vertex ids of the mouth mesh (upper-lip midpoint, lower-lip midpoint, left corner,
-            right corner; vertices counted over the mesh's primitives in order), overriding the detection.
-
-    Raises:
-        AvatarError: not a glTF file, no meshes, no morph targets, no target that opens the lips, or landmark ids
-            out of range — each naming the file.
-    """
-    path = Path(path)
-    gltf, buffers, _ = read_gltf_raw(path)
-    try:
-        import pygltflib
-
-        pygltflib.GLTF2.from_dict(gltf)  # the structure parses as glTF 2.0
-    except ImportError:  # pragma: no cover - a core dependency
-        pass
-    except Exception as e:
-        raise AvatarError(f"{path}: not a valid glTF document ({e})") from None
-    if not gltf.get("meshes"):
-        raise AvatarError(f"{path}: the glTF has no meshes")
+def _read_meshes(gltf: dict, buffers: list[bytes], path: Path):
+    """``(vrm, expressions, meshes)``: every morph-target mesh shown by a node, in the avatar's frame (mm)."""
     vrm, expressions = _vrm_expressions(gltf)
     worlds = node_world_matrices(gltf)
     flip = np.diag([-1.0, 1.0, -1.0, 1.0]) if vrm == "0.x" else np.eye(4)  # VRM 0.x faces -Z
@@ -336,6 +315,38 @@ def load_avatar(path: str | os.PathLike, landmarks=None) -> Avatar:
         meshes.append(MorphMesh(mi, str(mesh.get("name") or f"mesh{mi}"), users[mi], 1000.0 * np.concatenate(pos),
                                 1000.0 * np.concatenate(dls, axis=1), np.concatenate(faces) if faces else np.zeros((0, 3), np.int64),
                                 names, weights, named))
+    return vrm, expressions, meshes
+
+
+def load_avatar(path: str | os.PathLike, landmarks=None) -> Avatar:
+    """Read an avatar (``.glb``/``.gltf``, e.g. Ready Player Me, VRM, a Blender export) for retargeting.
+
+    Args:
+        landmarks: optional 4 vertex ids of the mouth mesh (upper-lip midpoint, lower-lip midpoint, left corner,
+            right corner; vertices counted over the mesh's primitives in order), overriding the detection.
+
+    Raises:
+        AvatarError: not a glTF file, no meshes, no morph targets, no target that opens the lips, or landmark ids
+            out of range — each naming the file.
+    """
+    path = Path(path)
+    gltf, buffers, _ = read_gltf_raw(path)
+    try:
+        import pygltflib
+
+        pygltflib.GLTF2.from_dict(gltf)  # the structure parses as glTF 2.0
+    except ImportError:  # pragma: no cover - a core dependency
+        pass
+    except Exception as e:
+        raise AvatarError(f"{path}: not a valid glTF document ({e})") from None
+    if not gltf.get("meshes"):
+        raise AvatarError(f"{path}: the glTF has no meshes")
+    try:
+        vrm, expressions, meshes = _read_meshes(gltf, buffers, path)
+    except AvatarError as e:
+        raise AvatarError(str(e) if str(e).startswith(str(path)) else f"{path}: {e}") from None
+    except (KeyError, TypeError, IndexError, AttributeError, ValueError) as e:  # a malformed file
+        raise AvatarError(f"{path}: malformed glTF ({type(e).__name__}: {e})") from None
     if not meshes:
         raise AvatarError(f"{path}: the glTF has no morph targets (blendshapes) on a mesh in the scene; "
                           "export the avatar with its shape keys")
