@@ -22,7 +22,6 @@ import math
 import sys
 import time
 
-import numpy as np
 import torch
 
 

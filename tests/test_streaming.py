@@ -322,6 +322,10 @@ def test_kinds_that_cannot_stream_say_why():
 
     with pytest.raises(NotStreamableError, match="neural"):
         stream(EnsembleLipSynthesizer([_joint_synth(), neural], [0.5, 0.5], "none"))
+    from torchlip.system.synthesizer import HMMLipSynthesizer
+
+    with pytest.raises(NotStreamableError, match="hmm kind cannot stream.*whole utterance"):
+        stream(HMMLipSynthesizer.__new__(HMMLipSynthesizer))  # refused on its kind, before anything is read
 
 
 def test_bad_input_is_refused():

@@ -32,7 +32,7 @@ from torchlip.streaming.frontend import StaticFrames
 from torchlip.streaming.mlpg import RunningScale, SlidingMLPG
 from torchlip.streaming.posteriors import FixedLagPosteriors
 
-__all__ = ["NotStreamableError", "StageLags", "JointAdapter", "EnsembleAdapter", "adapter_for"]
+__all__ = ["NotStreamableError", "StageLags", "JointAdapter", "EnsembleAdapter", "adapter_for", "check_streamable"]
 
 _F64 = torch.float64
 
@@ -339,20 +339,30 @@ class EnsembleAdapter:
         return self._fuse(True)
 
 
-def adapter_for(synth, lags: StageLags, carry: Optional[dict] = None):
-    """The adapter of a loaded synthesizer (module docstring); :class:`NotStreamableError` where it cannot stream.
-    ``carry``: the running statistics of a previous utterance's adapter (its ``statistics()``)."""
+def check_streamable(synth) -> None:
+    """Raise :class:`NotStreamableError` saying why ``synth`` cannot stream (nothing when it can)."""
     kind = getattr(synth, "kind", "")
     if kind == "joint":
-        return JointAdapter(synth, lags, carry)
-    if kind == "ensemble":
-        return EnsembleAdapter(synth, lags, carry)
-    if kind == "neural":
+        JointAdapter.check(synth)
+    elif kind == "ensemble":
+        for m in synth.members:
+            check_streamable(m)
+    elif kind == "neural":
         enc = getattr(getattr(getattr(synth, "model", None), "config", None), "encoder", "?")
         raise NotStreamableError(f"a neural model with encoder {enc!r} cannot stream: its bidirectional (or "
                                  "full-attention) encoder reads the whole utterance for every output frame")
-    if kind == "hmm":
+    elif kind == "hmm":
         raise NotStreamableError("the hmm kind cannot stream: it recognises the unit sequence of the whole "
                                  "utterance before generating lip motion along it")
-    raise NotStreamableError(f"a {kind or type(synth).__name__!r} model cannot stream: only the joint kind and "
-                             "ensembles of joint members can")
+    else:
+        raise NotStreamableError(f"a {kind or type(synth).__name__!r} model cannot stream: only the joint kind and "
+                                 "ensembles of joint members can")
+
+
+def adapter_for(synth, lags: StageLags, carry: Optional[dict] = None):
+    """The adapter of a loaded synthesizer (module docstring); :class:`NotStreamableError` where it cannot stream.
+    ``carry``: the running statistics of a previous utterance's adapter (its ``statistics()``)."""
+    check_streamable(synth)
+    if synth.kind == "joint":
+        return JointAdapter(synth, lags, carry)
+    return EnsembleAdapter(synth, lags, carry)

@@ -31,13 +31,13 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass, field
-from typing import Optional, Union
+from typing import Optional
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from torchlip.streaming.adapters import NotStreamableError, StageLags, adapter_for
+from torchlip.streaming.adapters import StageLags, adapter_for, check_streamable
 from torchlip.streaming.frontend import StreamingFrontEnd
 
 __all__ = ["StreamFrames", "LipStream", "StreamLags", "allocate_lags", "stream"]
@@ -139,6 +139,7 @@ class LipStream:
     def __init__(self, model, sample_rate: int = 16000, lookahead: Optional[float] = 0.1,
                  lags: Optional[StreamLags] = None, threads: int = 1):
         self.synth = _load(model)
+        check_streamable(self.synth)
         if not isinstance(sample_rate, int) or isinstance(sample_rate, bool) or sample_rate <= 0:
             raise ValueError(f"sample_rate: expected a positive integer, got {sample_rate!r}")
         self.sample_rate = sample_rate
