@@ -262,3 +262,36 @@ def test_the_page_animates_the_mouth_from_a_fake_microphone_and_reports_its_dela
     # never before its lookahead, and live (the budget of goal 5 is measured by benchmarks/bench_serve.py; this
     # shared test machine can be loaded several times over)
     assert latency <= delays.min() + 1 and p50 < latency + 1000
+
+
+@pytest.mark.slow
+def test_a_worker_process_that_dies_ends_its_streams_with_1011_and_the_other_worker_goes_on(trained, speech):
+    from torchlip.serve.server import LipServer, ServeConfig
+
+    srv = LipServer.for_model(trained, config=ServeConfig(port=0, max_streams=4, workers=2))
+    url = f"ws://127.0.0.1:{srv.start()}/ws"
+    x, rate = speech
+    try:
+        async def main():
+            doomed = await connect(url)  # the first stream: on the first (least loaded) worker
+            await doomed.send(hello(("trajectory",)))
+            await doomed.recv()
+            good = asyncio.create_task(run_stream(url, x[: rate * 2], pace=True, outputs=("trajectory",)))
+            await asyncio.sleep(0.3)
+            assert [w.streams for w in srv.backend.workers] == [1, 1]
+            victim = srv.backend.workers[0]
+            os.kill(victim.proc.pid, 9)
+            victim.proc.join(5)
+            await doomed.send(float_to_pcm(x[:3200]))
+            try:
+                while True:
+                    await asyncio.wait_for(doomed.recv(), 10)
+            except ConnectionClosed:
+                pass
+            return (doomed.close_code, doomed.close_reason), await good
+
+        (code, reason), (ready, frames, arrival, end, good_code) = asyncio.run(main())
+        assert code == Close.INTERNAL and "worker" in reason and "died" in reason, (code, reason)
+        assert good_code == Close.NORMAL and [f["index"] for f in frames] == list(range(end["frames"]))
+    finally:
+        srv.stop()
