@@ -191,8 +191,9 @@ class JointAdapter:
         y = np.matmul(d, self.U)  # (M, n, P): U_mᵀ (z - μ_m) as rows
         return (-0.5 * (y * y).sum(-1)).T + self.log_norm
 
-    def _posteriors(self, z: np.ndarray, final: bool):
-        le = self._log_densities(z) if len(z) else np.zeros((0, self.z_means.shape[0]))
+    def _posteriors(self, z: np.ndarray, final: bool, le: Optional[np.ndarray] = None):
+        if le is None:
+            le = self._log_densities(z) if len(z) else np.zeros((0, self.z_means.shape[0]))
         if self._fb is None:
             lp = le + self.log_weights
             e = np.exp(lp - lp.max(-1, keepdims=True)) if len(lp) else lp
@@ -224,14 +225,18 @@ class JointAdapter:
         """Front-end frames → the projected speech ``z`` of the frames that are final."""
         return self._context(self._statics(f, final), final)
 
+    def statistics_of(self, z: np.ndarray, final: bool, le: Optional[np.ndarray] = None):
+        """``z`` → the MLPG statistics ``(mean, precision)`` ``(n, K*D)`` of the frames whose posteriors are final
+        (``le``: the log densities of ``z``, when computed already)."""
+        post, zz = self._posteriors(z, final, le)
+        if len(post):
+            return self._statistics(post, zz)
+        KD = len(self.model.windows) * self.D
+        return np.zeros((0, KD)), np.zeros((0, KD))
+
     def back(self, z: np.ndarray, final: bool) -> np.ndarray:
         """``z`` → the trajectory frames that are final (posteriors, statistics, MLPG)."""
-        post, zz = self._posteriors(z, final)
-        if len(post):
-            mbar, pbar = self._statistics(post, zz)
-            c = self._mlpg.push(mbar, pbar)
-        else:
-            c = self._mlpg.push(np.zeros((0, 0)), None)
+        c = self._mlpg.push(*self.statistics_of(z, final))
         if final:
             c = np.concatenate([c, self._mlpg.flush()])
         return c
@@ -261,6 +266,8 @@ class EnsembleAdapter:
         self.D = len(synth.lip_names)
         self._buf = [np.zeros((0, self.D)) for _ in self.members]
         self._emitted = 0
+        self._mlpg = self._shared_mlpg(lags, carry.get("mlpg"))
+        self._stacked = {}
         if self.spread == "gv":
             self._scale = carry.get("scale") or RunningScale(synth.target_std.double() ** 2)
         elif self.spread == "members":
@@ -270,6 +277,8 @@ class EnsembleAdapter:
     def statistics(self) -> dict:
         """The running statistics a new utterance of the same session carries on with."""
         d = {"members": [m.statistics() for m in self.members]}
+        if self._mlpg is not None and self._mlpg.scale is not None:
+            d["mlpg"] = self._mlpg.scale
         for k in ("_scale", "_member_stats", "_own"):
             if hasattr(self, k):
                 d[k.strip("_")] = getattr(self, k)
@@ -278,6 +287,47 @@ class EnsembleAdapter:
     @property
     def lag_frames(self) -> int:
         return max(m.lag_frames for m in self.members)
+
+    def _shared_mlpg(self, lags: StageLags, scale):
+        """One sliding MLPG over the joint members' dimensions side by side (every dimension is solved, and
+        rescaled for GV, on its own: the same frames as one per member, at a third of the calls), when the
+        members agree on the windows and the GV settings; else ``None``."""
+        ms = self.members
+        if not all(isinstance(m, JointAdapter) for m in ms):
+            return None
+        first = ms[0]._mlpg
+        if any(m._mlpg.windows != first.windows or (m._mlpg.gv is None) != (first.gv is None)
+               or (first.gv is not None and tuple(m._mlpg.gv[2:]) != tuple(first.gv[2:])) for m in ms):
+            return None
+        gv = None
+        if first.gv is not None:
+            gv = (torch.cat([m._mlpg.gv[0] for m in ms]), torch.cat([m._mlpg.gv[1] for m in ms]), *first.gv[2:])
+        if gv is not None and gv[2] <= 0:
+            gv = None
+        if (gv is None) != (first.scale is None):
+            return None
+        return SlidingMLPG(self.D * len(ms), first.windows, lags.mlpg, gv, tail=first.tail, scale=scale)
+
+    def _densities(self, key: bytes, z: np.ndarray) -> dict:
+        """The log densities of ``z`` under every member with this ``key``, one product for all their
+        components: ``{id(member): (n, M)}``."""
+        ms = [m for m in self.members if m.front_key() == key]
+        if key not in self._stacked:
+            self._stacked[key] = (np.concatenate([m.z_means for m in ms]), np.concatenate([m.U for m in ms]),
+                                  np.concatenate([m.log_norm for m in ms]), np.cumsum([0] + [len(m.z_means) for m in ms]))
+        zm, U, ln, cuts = self._stacked[key]
+        if not len(z):
+            return {}
+        d = z[None, :, :] - zm[:, None, :]
+        y = np.matmul(d, U)
+        le = (-0.5 * (y * y).sum(-1)).T + ln
+        return {id(m): le[:, cuts[i]: cuts[i + 1]] for i, m in enumerate(ms)}
+
+    def _side_by_side(self, stats):
+        """Member statistics ``[(n, K*D)]`` → ``(n, K * members * D)`` in window-major order."""
+        K = len(self.members[0]._mlpg.windows)
+        n = stats[0].shape[0]
+        return np.concatenate([s.reshape(n, K, self.D) for s in stats], axis=2).reshape(n, K * len(stats) * self.D)
 
     def _members_spread(self, y: np.ndarray, mean: np.ndarray) -> np.ndarray:
         """``spread = "members"`` with running statistics: the fused mean rescaled, frame by frame, to the
@@ -320,6 +370,23 @@ class EnsembleAdapter:
 
     def _members(self, f: StaticFrames, final: bool) -> None:
         zs = {}  # joint members with the same standardisation and PCA: z once
+        if self._mlpg is not None:
+            stats = []
+            les = {}
+            for m in self.members:
+                key = m.front_key()
+                if key not in zs:
+                    zs[key] = m.front(f, final)
+                    les[key] = self._densities(key, zs[key])
+                stats.append(m.statistics_of(zs[key], final, les[key].get(id(m))))
+            if len({s[0].shape[0] for s in stats}) != 1:
+                raise AssertionError("ensemble: the members' statistics are out of step")
+            c = self._mlpg.push(self._side_by_side([s[0] for s in stats]), self._side_by_side([s[1] for s in stats]))
+            if final:
+                c = np.concatenate([c, self._mlpg.flush()])
+            for k in range(len(self.members)):
+                self._buf[k] = np.concatenate([self._buf[k], c[:, k * self.D: (k + 1) * self.D]])
+            return
         for k, m in enumerate(self.members):
             if isinstance(m, JointAdapter):
                 key = m.front_key()
