@@ -24,6 +24,7 @@ nav:
   - Animation and exports: animation.md
   - Your own avatar: avatars.md
   - Weights for engines: engines.md
+  - Streaming synthesis: streaming.md
   - Evaluation: evaluation.md
   - Results: results.md
   - Study results: studies.md
