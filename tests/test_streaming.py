@@ -370,3 +370,34 @@ def test_model_folder_and_top_level_export(tmp_path):
     ref, _ = _run(stream(synth, SR, 0.1), x, 160)
     torch.testing.assert_close(_traj(outs), _traj(ref), rtol=0, atol=1e-6)
     assert isinstance(outs[0], torchlip.StreamFrames)
+    # the avatar weights of a block are those of its frames (frame-local mappings)
+    from torchlip.animation.blendshapes import arkit_weights
+    from torchlip.animation.visemes import viseme_weights
+
+    f = next(o for o in outs if len(o) > 1)
+    torch.testing.assert_close(f.arkit(s.calibration), arkit_weights(f.trajectory, f.names, s.calibration))
+    torch.testing.assert_close(f.visemes(s.frame_rate, s.calibration),
+                               viseme_weights(f.trajectory, f.names, s.frame_rate, s.calibration))
+    assert f.arkit(s.calibration).shape == (len(f), 52) and f.visemes().shape == (len(f), 15)
+
+
+def test_pitch_path_step_is_the_offline_recursion():
+    from torchlip.features.f0 import _pitch_path
+    from torchlip.streaming.pitch import path_step
+
+    rng = np.random.default_rng(0)
+    T, K = 60, 5
+    local = rng.uniform(0, 1, (1, T, K + 1))
+    local[0, rng.uniform(size=T) < 0.2, 2] = np.inf  # candidates that are not dips
+    logf = rng.uniform(6, 9, (1, T, K))
+    ref = _pitch_path(local, logf, 0.5, 0.15)[0]
+    acc, backs = local[0, 0].copy(), []
+    for t in range(1, T):
+        acc, back = path_step(acc, logf[0, t - 1], local[0, t], logf[0, t], K, 0.5, 0.15)
+        backs.append(back)
+    cur, path = int(np.argmin(acc)), []
+    for t in range(T - 1, -1, -1):
+        path.append(cur)
+        if t:
+            cur = int(backs[t - 1][cur])
+    assert path[::-1] == ref.tolist()

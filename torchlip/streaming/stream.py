@@ -121,6 +121,13 @@ class StreamFrames:
 
         return arkit_weights(self.trajectory, self.names, calibration)
 
+    def visemes(self, frame_rate: float = 100.0, calibration: Optional[dict] = None) -> Tensor:
+        """``(n, 15)`` OVR viseme weights of these frames (:func:`torchlip.animation.visemes.viseme_weights`
+        from the trajectory alone, frame-local)."""
+        from torchlip.animation.visemes import viseme_weights
+
+        return viseme_weights(self.trajectory, self.names, frame_rate, calibration)
+
 
 def _load(model):
     from torchlip.synthesis import LipSynthesizer
