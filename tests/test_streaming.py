@@ -261,6 +261,14 @@ def test_frames_come_out_within_the_latency_and_flush_gives_the_rest():
     torch.testing.assert_close(times, torch.arange(total, dtype=torch.float64) / 100)
     assert outs[-1].names == ("opening", "width") and s.names == ("opening", "width") and s.frame_rate == 100.0
     assert s.calibration == {"opening": {}}
+    # at 48 kHz the resampler's latency is part of s.latency: every frame is out once its audio + latency is in
+    x48 = resample(x, SR, 48000)
+    s48 = stream(synth, 48000, 0.1)
+    assert s48.latency <= 0.1
+    _, marks48 = _run(s48, x48, "random")
+    for n_in, n_out in marks48:
+        due = sum(1 for t in range(1 + (n_in * SR // 48000) // 160) if t / 100 + s48.latency <= n_in / 48000 - 1e-9)
+        assert n_out >= due, (n_in, n_out, due)
     # the streamed trajectory follows the offline one
     off = synth.synth(x, SR).trajectory
     assert float(np.corrcoef(tr[:, 0], off[:, 0])[0, 1]) > 0.5
