@@ -131,12 +131,16 @@ class Section:
 
 @dataclass
 class CorpusSection(Section):
-    CHOICES: ClassVar[Dict[str, tuple]] = {"on_error": ("exclude", "fail")}
+    CHOICES: ClassVar[Dict[str, tuple]] = {"on_error": ("exclude", "fail"), "speaker_norm": ("auto", "speaker", "none")}
 
     root: str = "demo"
+    roots: list = field(default_factory=list)  # several corpus folders pooled (train.py --data A --data B); root unread
     layout: str = ""
+    # per-speaker normalisation of the speech and lip features (torchlip.corpus.speakers): "speaker", "none", or
+    # "auto" (per speaker when the training split holds more than one speaker)
+    speaker_norm: str = "auto"
     test_glob: list = field(default_factory=list)
-    max_utterances: int = 0  # 0: all
+    max_utterances: int = 0  # 0: all (per folder of roots)
     # per-utterance screening (torchlip.corpus.screen): an imperfect utterance is masked, warned about or excluded
     on_error: str = "exclude"  # exclude | fail (any exclusion is an error; train.py --strict)
     min_utterances: int = 2  # fewest usable training utterances

@@ -234,10 +234,10 @@ def share_features(cfg, log: Callable[[str], None] = print) -> None:
     if world() <= 1:
         return
     from torchlip.corpus.cache import FeatureCache
-    from torchlip.corpus.readers import open_corpus
+    from torchlip.corpus.readers import open_corpora
 
     try:
-        corpus = open_corpus(cfg.corpus.root, cfg.corpus.layout or None)
+        corpus = open_corpora(cfg.corpus.roots or [cfg.corpus.root], cfg.corpus.layout or None)
         train, test = corpus.split(cfg.corpus.test_glob) if cfg.corpus.test_glob else (corpus, corpus.select([]))
         if cfg.corpus.max_utterances > 0:
             train = train[: cfg.corpus.max_utterances]

@@ -169,6 +169,12 @@ class LipSynthesizer:
     accepts_text: bool = False
     lip_calibration: Optional[dict] = None  # model.json's "lip_calibration"; set on every Synthesis of synth()
     unit_visemes: Optional[dict] = None  # {unit: OVR visemes} of a phone-based unit inventory; likewise
+    # a model trained on several speakers (model.json corpus.speakers, torchlip.corpus.speakers.SpeakerNorm): the
+    # input speech is normalised with `speaker`'s moments (None: the input audio's own, an unseen voice) and the
+    # lips go to `lip_speaker`'s range (None: `speaker`'s, else the pooled one; "pooled": the pooled one)
+    speakers = None
+    speaker: Optional[str] = None
+    lip_speaker: Optional[str] = None
 
     @classmethod
     def load(cls, model_dir: Union[str, os.PathLike], **kwargs) -> "LipSynthesizer":
@@ -176,7 +182,17 @@ class LipSynthesizer:
         target = get_kind(meta["kind"]).synthesizer_class()
         if cls is not LipSynthesizer and not issubclass(target, cls):
             raise ModelFormatError(f"{model_dir}: a {meta['kind']!r} model, not a {cls.__name__}")
+        speaker, lip_speaker = kwargs.pop("speaker", None), kwargs.pop("lip_speaker", None)
         synth = target._load(Path(model_dir), meta, **kwargs)
+        if (meta.get("corpus") or {}).get("speakers") is not None:
+            from torchlip.corpus.speakers import SpeakerNorm
+
+            try:
+                synth.speakers = SpeakerNorm.from_dict(meta["corpus"]["speakers"], f"{model_dir}/model.json corpus.speakers")
+            except ValueError as e:
+                raise ModelFormatError(str(e)) from None
+        if speaker is not None or lip_speaker is not None:
+            synth.set_speaker(speaker, lip_speaker)
         if synth.lip_calibration is None and isinstance(meta.get("lip_calibration"), dict):
             synth.lip_calibration = meta["lip_calibration"]
         inventory = ((meta.get("config") or {}).get("units") or {}).get("inventory")
@@ -188,6 +204,18 @@ class LipSynthesizer:
             except (KeyError, ValueError):  # an inventory or phone set this version does not know: no unit visemes
                 synth.unit_visemes = None
         return synth
+
+    def set_speaker(self, speaker: Optional[str] = None, lip_speaker: Optional[str] = None) -> None:
+        """Whose voice the input is (a speaker the model was trained on, or ``None``: normalised from the input
+        audio itself) and whose lip range the output takes (``None``: the speaker's, or the pooled range for
+        an unseen voice; ``"pooled"``; a speaker's name). Only for models trained with per-speaker
+        normalisation; an unknown name is a :class:`ValueError` listing the known ones."""
+        if self.speakers is None:
+            raise ValueError(f"speaker {speaker!r}: this model was not trained with per-speaker normalisation")
+        self.speakers.stats(speaker)
+        if lip_speaker not in (None, "pooled"):
+            self.speakers.stats(lip_speaker, "lip_speaker")
+        self.speaker, self.lip_speaker = speaker, lip_speaker
 
     @classmethod
     def _load(cls, model_dir: Path, meta: dict, **kwargs) -> "LipSynthesizer":  # pragma: no cover - abstract
@@ -263,30 +291,39 @@ class FrameSynthesizer(LipSynthesizer):
 
     def _synth_batch(self, waveforms: List[Tensor], sample_rate: int) -> List[Synthesis]:
         from torchlip.corpus.cache import waveform_features
-        from torchlip.functional.chunks import speech_chunks, stitch_chunks
         from torchlip.runtime import torch_threads
 
         with torch_threads(self.threads):
             streams = [waveform_features(w, sample_rate, self.feature_config) for w in waveforms]
-            if self.speech_margin is None:
-                return self.synth_features([s.speech for s in streams], [s.lf0 for s in streams],
-                                           [s.lf0_voiced for s in streams])
-            rate = float(self.frame_rate)
-            margin, pause = round(self.speech_margin * rate), round(self.max_pause * rate)
-            chunks = [speech_chunks(s.lf0_voiced[:, 0], margin, pause) for s in streams]
-            pieces = [(s, a, b) for s, cs in zip(streams, chunks) for a, b in cs]
-            outs = iter(self.synth_features([s.speech[a:b] for s, a, b in pieces], [s.lf0[a:b] for s, a, b in pieces],
-                                            [s.lf0_voiced[a:b] for s, a, b in pieces]))
-            res = []
-            for s, cs in zip(streams, chunks):
-                parts = [next(outs) for _ in cs]
-                T = s.speech.shape[0]
-                if len(cs) == 1 and cs[0] == (0, T):
-                    res.append(parts[0])
-                    continue
-                variance = None
-                if all(p.variance is not None for p in parts):
-                    variance = stitch_chunks([p.variance for p in parts], cs, T)
-                res.append(Synthesis(trajectory=stitch_chunks([p.trajectory for p in parts], cs, T),
-                                     lip_names=parts[0].lip_names, frame_rate=parts[0].frame_rate, variance=variance))
-            return res
+            if self.speakers is not None:  # several speakers: normalise the voice, the lips back to a speaker's range
+                from torchlip.corpus.speakers import synth_speaker_normalized
+
+                return synth_speaker_normalized(self, streams, self._synth_streams)
+            return self._synth_streams(streams)
+
+    def _synth_streams(self, streams: List) -> List[Synthesis]:
+        """:meth:`_synth_batch` of the front end's streams (one :class:`~torchlip.corpus.SpeechStreams` each)."""
+        from torchlip.functional.chunks import speech_chunks, stitch_chunks
+
+        if self.speech_margin is None:
+            return self.synth_features([s.speech for s in streams], [s.lf0 for s in streams],
+                                       [s.lf0_voiced for s in streams])
+        rate = float(self.frame_rate)
+        margin, pause = round(self.speech_margin * rate), round(self.max_pause * rate)
+        chunks = [speech_chunks(s.lf0_voiced[:, 0], margin, pause) for s in streams]
+        pieces = [(s, a, b) for s, cs in zip(streams, chunks) for a, b in cs]
+        outs = iter(self.synth_features([s.speech[a:b] for s, a, b in pieces], [s.lf0[a:b] for s, a, b in pieces],
+                                        [s.lf0_voiced[a:b] for s, a, b in pieces]))
+        res = []
+        for s, cs in zip(streams, chunks):
+            parts = [next(outs) for _ in cs]
+            T = s.speech.shape[0]
+            if len(cs) == 1 and cs[0] == (0, T):
+                res.append(parts[0])
+                continue
+            variance = None
+            if all(p.variance is not None for p in parts):
+                variance = stitch_chunks([p.variance for p in parts], cs, T)
+            res.append(Synthesis(trajectory=stitch_chunks([p.trajectory for p in parts], cs, T),
+                                 lip_names=parts[0].lip_names, frame_rate=parts[0].frame_rate, variance=variance))
+        return res

@@ -44,17 +44,20 @@ def _world_size() -> int:
     return world()
 
 
-def train(config="default", data: Union[str, os.PathLike, None] = None, out: Union[str, os.PathLike, None] = None,
+def train(config="default", data: Union[str, os.PathLike, Sequence, None] = None, out: Union[str, os.PathLike, None] = None,
           *, overrides: Sequence[str] = (), resume: bool = False, strict: bool = False,
           log: Callable[[str], None] = print, progress: bool = True) -> Path:
     """Train the model of ``config`` and return its model directory.
 
     ``config``: a recipe name, a TOML path or a :class:`~torchlip.config.Config`; ``data``: the corpus folder
-    (overrides ``[corpus] root``); ``out``: the model directory (default ``models/<recipe name>``);
+    (overrides ``[corpus] root``), or a list of folders pooled into one training set (``[corpus] roots``; the
+    frame-level kinds; each folder's speakers normalised per speaker, :mod:`torchlip.corpus.speakers`); ``out``: the model directory (default ``models/<recipe name>``);
     ``overrides``: ``"section.key=value"`` strings; ``strict``: fail when any utterance cannot be used
     (``[corpus] on_error = "fail"``); ``log``: where progress lines go; ``progress``: progress bars (on a terminal).
     Errors are :class:`ValueError` (:class:`~torchlip.config.ConfigError`, the corpus's and the trainers' errors)
-    or :class:`FileNotFoundError`, naming the file and the problem.
+    or :class:`FileNotFoundError`, naming the file and the problem. Under ``torchrun`` it joins the process group
+    from the environment when the caller has not (:class:`torchlip.distributed.RendezvousError` when the other
+    processes cannot be reached) and every process returns the model directory that process 0 wrote.
     """
     import copy
 
@@ -69,19 +72,27 @@ def train(config="default", data: Union[str, os.PathLike, None] = None, out: Uni
     else:
         cfg = load_config(config, overrides=overrides)
         name = Path(str(config)).stem
+    kind = get_kind(cfg.model.kind)
     if data is not None:
-        cfg.corpus.root = str(data)
+        roots = [str(d) for d in data] if isinstance(data, (list, tuple)) else [str(data)]
+        if not roots:
+            raise ValueError("data: no corpus folders given")
+        cfg.corpus.root = roots[0]
+        cfg.corpus.roots = roots if len(roots) > 1 else []
+    if cfg.corpus.roots and not kind.frame_level:
+        raise ValueError(f"{cfg.source}: [corpus] roots (several --data folders): the {kind.name!r} kind trains on "
+                         f"one folder; the frame-level kinds {[k.name for k in _frame_level_kinds()]} pool several")
     if strict:
         cfg.corpus.on_error = "fail"
-    kind = get_kind(cfg.model.kind)
     if _world_size() > 1 and not kind.distributed:
         raise ValueError(f"{cfg.source}: [model] kind = {kind.name!r} does not train under torchrun (only "
                          f"{[k.name for k in _distributed_kinds()]} split their work over processes); "
                          "run it in one process")
     out = Path(out) if out is not None else Path("models") / name
-    if _world_size() > 1:
-        from torchlip.distributed import is_main, share_features
+    if _world_size() > 1:  # under torchrun: join the group (if the caller has not), the features once
+        from torchlip.distributed import init_from_env, is_main, share_features
 
+        init_from_env()
         share_features(cfg, log if is_main() else (lambda s: None))
     return Path(kind.trainer()(cfg, out, resume=resume, log=log, progress=progress))
 
@@ -192,7 +203,13 @@ def build_parser(default_config: str = "default") -> argparse.ArgumentParser:
     p.add_argument("--config", default=str(default_config),
                    help="a shipped recipe's name (default, stem-e2va, generic, neural, ...) or a TOML file "
                         "(default: %(default)s)")
-    p.add_argument("--data", help="corpus directory, overriding [corpus] root")
+    p.add_argument("--data", action="append", metavar="DIR",
+                   help="corpus directory, overriding [corpus] root; repeat it to pool several corpora (one "
+                        "speaker per folder unless its reader names several), normalised per speaker")
+    p.add_argument("--adapt", metavar="MODEL",
+                   help="adapt this trained model (trained on several speakers) to the speaker of --data: MAP of "
+                        "the joint model's Gaussian means, a few epochs of the neural model at a lower learning "
+                        "rate, every member of an ensemble; writes --out")
     p.add_argument("--out", help="model directory (default: models/<config name>)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint of this --out")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
@@ -250,6 +267,9 @@ def main(argv=None, default_config: str = "default") -> int:
     from torchlip.config import ConfigError, load_config
     from torchlip.io import OutputError, check_writable, writing
 
+    if args.adapt:
+        return _adapt_main(args)
+
     try:
         cfg = load_config(args.config, overrides=args.set)
         out = Path(args.out) if args.out else Path("models") / Path(args.config).stem
@@ -299,6 +319,36 @@ def main(argv=None, default_config: str = "default") -> int:
         return 0
     minutes = (time.perf_counter() - t0) / 60
     print(f"model: {out.resolve()}  (trained in {minutes:.1f} min)")
+    return _score(out, args)
+
+
+def _adapt_main(args) -> int:
+    """``train.py --adapt MODEL --data NEW --out M2`` (:func:`torchlip.adaptation.adapt`), then its held-out score."""
+    from torchlip.adaptation import adapt
+    from torchlip.config import ConfigError
+    from torchlip.io import OutputError, check_writable, writing
+
+    if not args.data or len(args.data) != 1 or not args.out:
+        print(f"{PROG}: --adapt MODEL needs one --data folder (the new speaker's) and --out", file=sys.stderr)
+        return 2
+    if _world_size() > 1:
+        print(f"{PROG}: --adapt runs in one process", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    try:
+        check_writable(out, folder=True)
+        with writing(out, folder=True):
+            adapt(args.adapt, args.data[0], out, overrides=args.set)
+    except (ConfigError, ValueError, FileNotFoundError, OutputError) as e:
+        print(f"{PROG}: {e}", file=sys.stderr)
+        return 2
+    print(f"model: {out.resolve()}  (adapted in {(time.perf_counter() - t0) / 60:.1f} min)")
+    return _score(out, args)
+
+
+def _score(out: Path, args) -> int:
+    """The held-out closure score line of a written model (unless ``--no-eval``); the exit status."""
     if not args.no_eval:
         from torchlip.evaluation.heldout import held_out, held_out_line
 

@@ -21,6 +21,7 @@ layout         files                                                            
 from __future__ import annotations
 
 import json
+import os
 import re
 from functools import partial
 from pathlib import Path
@@ -474,3 +475,29 @@ def open_corpus(root, layout: Optional[str] = None) -> Corpus:
     if layout not in LAYOUTS:
         raise CorpusError(f"unknown layout {layout!r}; expected one of {sorted(LAYOUTS)}")
     return LAYOUTS[layout](root)
+
+
+def open_corpora(roots, layout: Optional[str] = None) -> Corpus:
+    """Several corpus folders as one :class:`~torchlip.corpus.base.Corpus` (``train.py --data A --data B``): the
+    utterances of each folder in order, each with the speaker its reader names (STEM-E2VA: the first three
+    letters of the id; the generic layout: ``corpus.json`` ``speaker``, else the folder name; MOCHA, Haskins,
+    XRMB: the id before ``_``); ``.folders`` maps every id to its folder. ``layout`` applies to every folder (``None``: guessed per folder). One folder
+    is :func:`open_corpus`; an utterance id in two folders is an error naming both."""
+    roots = [roots] if isinstance(roots, (str, os.PathLike)) else list(roots)
+    if not roots:
+        raise CorpusError("no corpus folders given")
+    if len(roots) == 1:
+        return open_corpus(roots[0], layout)
+    corpora = [open_corpus(r, layout) for r in roots]
+    seen, utts = {}, []
+    for c in corpora:
+        for u in c:
+            if u.id in seen:
+                raise CorpusError(f"utterance {u.id!r} is in both {seen[u.id]} and {c.root}: pooled corpora need "
+                                  "distinct utterance ids")
+            seen[u.id] = c.root
+            utts.append(u)
+    layouts = sorted({c.layout for c in corpora})
+    pooled = Corpus("+".join(c.name for c in corpora), corpora[0].root, utts, layouts[0] if len(layouts) == 1 else "")
+    pooled.folders = {k: str(v) for k, v in seen.items()}  # utterance id -> its folder (max_utterances per folder)
+    return pooled

@@ -266,12 +266,22 @@ class Splits:
     root: str = ""
     layout: str = ""
     test_glob: tuple = ()
+    roots: tuple = ()
+    speakers: object = None
 
     def record(self) -> dict:
-        """The ``corpus`` entry of ``model.json``: root, layout, test split and the utterance ids."""
-        return {"root": self.root or str(self.corpus.root), "layout": self.layout or self.corpus.layout,
-                "test_glob": list(self.test_glob), "train_ids": [f.id for f in self.train],
-                "test_ids": [u.id for u in self.test_utterances]}
+        """The ``corpus`` entry of ``model.json``: root, layout, test split and the utterance ids; with several
+        folders their ``roots``; with per-speaker normalisation (``speakers``, a
+        :class:`~torchlip.corpus.speakers.SpeakerNorm`) the speakers' moments and every utterance's speaker."""
+        out = {"root": self.root or str(self.corpus.root), "layout": self.layout or self.corpus.layout,
+               "test_glob": list(self.test_glob), "train_ids": [f.id for f in self.train],
+               "test_ids": [u.id for u in self.test_utterances]}
+        if self.roots:
+            out["roots"] = list(self.roots)
+        if self.speakers is not None:
+            out["speakers"] = self.speakers.to_dict()
+            out["utterance_speakers"] = {u.id: u.speaker for u in list(self.train_utterances) + list(self.test_utterances)}
+        return out
 
 
 def screened_splits(cfg, log: Callable[[str], None] = print, *, findings: bool = True) -> Splits:
@@ -287,14 +297,21 @@ def screened_splits(cfg, log: Callable[[str], None] = print, *, findings: bool =
     import time
 
     from torchlip.corpus.cache import FeatureCache
-    from torchlip.corpus.readers import open_corpus
+    from torchlip.corpus.readers import open_corpora
 
-    corpus = open_corpus(cfg.corpus.root, cfg.corpus.layout or None)
+    roots = tuple(str(r) for r in cfg.corpus.roots)
+    corpus = open_corpora(roots or [cfg.corpus.root], cfg.corpus.layout or None)
     if not cfg.corpus.test_glob:
         raise ValueError(f"{cfg.source}: [corpus] test_glob: name the held-out utterances (e.g. [\"vtl013?\"])")
     train_c, test_c = corpus.split(cfg.corpus.test_glob)
-    if cfg.corpus.max_utterances > 0:
-        train_c = train_c[: cfg.corpus.max_utterances]
+    if cfg.corpus.max_utterances > 0:  # per folder when several are pooled
+        folder = getattr(corpus, "folders", None) or {u.id: "" for u in train_c}
+        kept, n = [], {}
+        for u in train_c:
+            n[folder[u.id]] = n.get(folder[u.id], 0) + 1
+            if n[folder[u.id]] <= cfg.corpus.max_utterances:
+                kept.append(u)
+        train_c = Corpus(train_c.name, train_c.root, kept, train_c.layout)
     fc = cfg.features.feature_config()
     policy = cfg.corpus.screen_policy(fc.tolerance)
     cache = FeatureCache(cfg.features.cache, fc)
@@ -307,5 +324,11 @@ def screened_splits(cfg, log: Callable[[str], None] = print, *, findings: bool =
     train_r.require(policy, str(corpus.root))
     log(f"features: {len(train_f)} training + {len(test_f)} test utterances of {corpus.name} "
         f"({cache.hits} cached, {cache.misses} computed, {time.perf_counter() - t0:.1f}s)")
-    return Splits(corpus, train_c, test_c, fc, train_f, test_f, {"train": train_r.to_dict(), "test": test_r.to_dict()},
-                  str(cfg.corpus.root), cfg.corpus.layout, tuple(cfg.corpus.test_glob))
+    splits = Splits(corpus, train_c, test_c, fc, train_f, test_f, {"train": train_r.to_dict(), "test": test_r.to_dict()},
+                    str(roots[0] if roots else cfg.corpus.root), cfg.corpus.layout, tuple(cfg.corpus.test_glob), roots)
+    mode = getattr(cfg.corpus, "speaker_norm", "auto")
+    if mode == "speaker" or (mode == "auto" and len({u.speaker for u in train_c}) > 1):
+        from torchlip.corpus.speakers import normalize_splits
+
+        normalize_splits(splits, list(cfg.features.motion), log)
+    return splits

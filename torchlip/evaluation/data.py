@@ -76,6 +76,7 @@ def feature_config(meta: dict):
 def test_corpus(meta: dict, data: Optional[str] = None, model_dir=None):
     """The utterances to evaluate (see the module docstring)."""
     from torchlip.corpus import Corpus, CorpusError, open_corpus
+    from torchlip.corpus.readers import open_corpora
 
     where = data if data is not None else f"{model_dir}/model.json corpus.root"
     c = meta.get("corpus") or {}
@@ -87,7 +88,7 @@ def test_corpus(meta: dict, data: Optional[str] = None, model_dir=None):
         else:
             if not c.get("root"):
                 raise EvaluationError(f"{model_dir}: model.json names no corpus; pass --data DIR")
-            corpus = open_corpus(c["root"], c.get("layout") or None)
+            corpus = open_corpora(c.get("roots") or [c["root"]], c.get("layout") or None)
     except CorpusError as e:
         raise EvaluationError(f"{where}: {e}") from None
     if data is None:
@@ -185,6 +186,8 @@ def synthesize_pairs(synth, meta: dict, corpus, cache_dir=None, progress: bool =
         D = len(feats.lip_names) // 3
         try:
             audio = utt.load_audio()
+            if getattr(synth, "speakers", None) is not None:  # a pooled model: a known voice by its moments
+                synth.speaker = utt.speaker if utt.speaker in synth.speakers.speakers else None
             out = synth.synth(audio.waveform, audio.sample_rate)
         except ValueError as e:  # AudioError and the synthesizer's input checks
             report.add(utt.id, "exclude", f"not synthesised: {e}", files)

@@ -290,10 +290,12 @@ def _load_checkpoint(path: Path, model, opt, fingerprint: dict, data: Optional[b
 
 
 def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], None] = print, progress: bool = True,
-                 splits=None) -> Path:
+                 splits=None, init: Optional[dict] = None) -> Path:
     """Train the neural lip model of ``cfg`` (a :class:`torchlip.config.Config`) into the model directory
     ``out_dir`` (see the module docstring); returns ``out_dir``. ``splits``: the corpus already screened
-    (:func:`torchlip.corpus.screened_splits`); ``progress``: epoch bars (with ``[neural] progress``)."""
+    (:func:`torchlip.corpus.screened_splits`); ``progress``: epoch bars (with ``[neural] progress``); ``init``:
+    a trained model's state dict to start from, its normalisation and GV statistics kept (fine-tuning,
+    :mod:`torchlip.adaptation`)."""
     from torchlip.corpus.screen import screened_splits
     from torchlip.evaluation.heldout import evaluate_split
     from torchlip.evaluation.report import to_json
@@ -329,7 +331,10 @@ def train_neural(cfg, out_dir, *, resume: bool = False, log: Callable[[str], Non
     with torch.random.fork_rng(devices=[]), torch_threads(ncfg.threads):
         torch.manual_seed(ncfg.seed)
         model = NeuralLipModel(D, ncfg, fc.windows, fc.speech_dim, fc.lf0_dim)
-        fit_normalization(model, fit_items)
+        if init is not None:
+            model.load_state_dict(init)
+        else:
+            fit_normalization(model, fit_items)
         opt = torch.optim.Adam(model.parameters(), lr=ncfg.learning_rate, weight_decay=ncfg.weight_decay)
         state = {"epoch": 0, "best_val": None, "best_epoch": 0, "bad_epochs": 0, "stopped": False, "history": [],
                  "fingerprint": fingerprint}
