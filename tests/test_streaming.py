@@ -312,6 +312,14 @@ def test_ensemble_of_joint_members_streams():
         b = _traj(_run(stream(ens, SR, 0.1), x, "random")[0])
         torch.testing.assert_close(a, b, rtol=0, atol=1e-4)
         assert a.shape == off.shape
+    # one MLPG over the members side by side (and the HMM's predicted tail) = each member streamed alone, averaged
+    from torchlip.streaming import StageLags, StreamLags
+
+    lg = StreamLags(401, 0, 0, StageLags(0, 2, 0, 3, 10))
+    ens = EnsembleLipSynthesizer(members, [0.5, 0.5], "none")
+    fused = _traj(_run(stream(ens, SR, lags=lg), x, 160)[0])
+    alone = sum(_traj(_run(stream(m, SR, lags=lg), x, 160)[0]) for m in members) / 2
+    torch.testing.assert_close(fused, alone, rtol=0, atol=1e-4)
 
 
 def test_kinds_that_cannot_stream_say_why():

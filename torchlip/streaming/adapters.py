@@ -115,8 +115,33 @@ class JointAdapter:
         gv = None
         if synth.global_variance and cfg.gv_weight > 0:
             gv = (m.gv_mean, 1.0 / m.gv_variance, cfg.gv_weight, cfg.gv_iterations)
-        self._mlpg = SlidingMLPG(self.D, m.windows, lags.mlpg, gv, tail=("hold", lags.tail) if lags.tail else None,
-                                 scale=(carry or {}).get("gv"))
+        # the MLPG window's future: cut (tail 0) or, for the ergodic HMM, `tail` frames of the statistics its
+        # transitions predict from the last posterior (the components' marginal lips Gaussians, no speech yet)
+        self._post_hist: List[np.ndarray] = []
+        self._post_start = 0
+        tail = None
+        if lags.tail and self._fb is not None:
+            F = m.covariances.shape[-1]
+            P = cfg.pca
+            self.marg_mean = npy(m.means)[:, P:] * self.out_std + self.out_mean  # (M, K*D)
+            self.marg_prec = 1.0 / (np.diagonal(npy(m.covariances)[:, P:, P:], axis1=-2, axis2=-1) * self.out_std ** 2)
+            self.trans = np.exp(npy(m.log_transitions))
+            self.n_tail = int(lags.tail)
+            tail = self._predicted_tail
+            del F
+        self._mlpg = SlidingMLPG(self.D, m.windows, lags.mlpg, gv, tail=tail, scale=(carry or {}).get("gv"))
+
+    def _predicted_tail(self, b: int):
+        """``(mean, precision)`` ``(tail, K*D)``: the mixture statistics of frames ``b+1 .. b+tail`` under the
+        component weights ``γ_b Aᵏ`` the HMM predicts from frame ``b``'s posterior."""
+        g = self._post_hist[b - self._post_start]
+        means, precs = [], []
+        for _ in range(self.n_tail):
+            g = g @ self.trans
+            pbar = g @ self.marg_prec
+            means.append((g @ (self.marg_prec * self.marg_mean)) / pbar)
+            precs.append(pbar)
+        return np.stack(means), np.stack(precs)
 
     def statistics(self) -> dict:
         """The running statistics a new utterance of the same session carries on with (:meth:`LipStream.reset`)."""
@@ -229,6 +254,12 @@ class JointAdapter:
         """``z`` → the MLPG statistics ``(mean, precision)`` ``(n, K*D)`` of the frames whose posteriors are final
         (``le``: the log densities of ``z``, when computed already)."""
         post, zz = self._posteriors(z, final, le)
+        if self._mlpg.tail is not None and len(post):
+            self._post_hist.extend(post)
+            drop = len(self._post_hist) - (self.lags.mlpg + 4)
+            if drop > 64:
+                del self._post_hist[:drop]
+                self._post_start += drop
         if len(post):
             return self._statistics(post, zz)
         KD = len(self.model.windows) * self.D
@@ -306,7 +337,12 @@ class EnsembleAdapter:
             gv = None
         if (gv is None) != (first.scale is None):
             return None
-        return SlidingMLPG(self.D * len(ms), first.windows, lags.mlpg, gv, tail=first.tail, scale=scale)
+        tail = first.tail
+        if callable(tail):  # every member's predicted future, side by side
+            def tail(b):
+                parts = [m._predicted_tail(b) for m in ms]
+                return self._side_by_side([p[0] for p in parts]), self._side_by_side([p[1] for p in parts])
+        return SlidingMLPG(self.D * len(ms), first.windows, lags.mlpg, gv, tail=tail, scale=scale)
 
     def _densities(self, key: bytes, z: np.ndarray) -> dict:
         """The log densities of ``z`` under every member with this ``key``, one product for all their

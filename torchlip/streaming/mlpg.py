@@ -139,6 +139,10 @@ class SlidingMLPG:
         if j - i <= _DENSE:
             mean, prec = self.mean[i:j], self.prec[i:j]
             if self.tail is not None and not final:
+                if callable(self.tail):  # statistics predicted for the frames past b
+                    tm, tp = self.tail(b)
+                    mean, prec = np.concatenate([mean, tm]), np.concatenate([prec, tp])
+                    return window_solve(mean, prec, self.windows, fixed)[: j - i - k]
                 kind, E = self.tail[0], self.tail[-1]
                 if isinstance(kind, str):
                     tm, tp = np.repeat(mean[-1:], E, 0), np.repeat(prec[-1:], E, 0)
