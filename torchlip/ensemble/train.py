@@ -183,7 +183,7 @@ def train_ensemble(cfg, out_dir, *, resume: bool = False, log: Callable[[str], N
 
         log(f"ensemble: {len(todo)} member models, {workers} at a time (one process each)")
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {job[2]: pool.submit(_train_member, *job, log=job_log, progress=False) for job in todo}
+            futures = {job[2]: pool.submit(_train_member, *job, progress=False) for job in todo}
             try:
                 for key, f in futures.items():
                     seconds[key] = f.result()  # a member's error is raised here, naming its file and key
