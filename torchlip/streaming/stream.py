@@ -16,8 +16,9 @@ synthesizer's (a test compares them).
 **Where the lookahead goes** (:func:`allocate_lags`): the pitch analysis reads 25 ms past a frame's centre
 (``W + W/2`` samples at ``f_min`` = 60 Hz; the cepstra 12.5 ms) — with less, it reads zeros past the
 budget; what is left, in whole frames ``R``, goes to the joint model's ``±context`` frames (up to
-``ceil(R / 2)``) and the rest to the sliding-window MLPG; the pitch path decides each frame greedily, the
-ergodic HMM's posteriors are forward-filtered (lag 0). That split was the best of those measured on training
+``ceil(R / 2)``) and the rest to the sliding-window MLPG, whose window ends in 10 frames of the statistics the
+ergodic HMM predicts (``StageLags.tail``); the pitch path decides each frame greedily, the ergodic HMM's
+posteriors are forward-filtered (lag 0). That split was the best of those measured on training
 texts of STEM-E2VA (docs/streaming.md); ``lags=`` (:class:`StreamLags`) sets any other.
 
 Frame-determinism: every stage gives frame ``t`` from the frames up to ``t`` + its lag (or, at the flush,
@@ -95,10 +96,10 @@ def allocate_lags(lookahead: Optional[float], synth, sample_rate: Optional[int] 
                          f"({minimum / sr * 1000:.1f} ms)")
     analysis = min(L, need)
     R = (L - analysis) // hop
-    context, _ = _model_shape(synth)
+    context, ergodic = _model_shape(synth)
     ctx = min(context, (R + 1) // 2)
     return StreamLags(analysis=analysis, loudness=0, path=0,
-                      stages=StageLags(interp=0, context=ctx, smoothing=0, mlpg=R - ctx))
+                      stages=StageLags(interp=0, context=ctx, smoothing=0, mlpg=R - ctx, tail=10 if ergodic else 0))
 
 
 @dataclass
