@@ -131,6 +131,39 @@ def test_map_means_is_the_conjugate_gaussian_posterior_mean():
         map_means(mu0, gamma.sum(0), gamma.T @ o, -1.0)
 
 
+def test_map_covariances_oracle():
+    """Oracle: the brute-force sums over frames of the MAP covariance formula; tau -> 0 gives the weighted
+    maximum likelihood covariance about the MAP (= weighted) mean, a large tau the prior."""
+    from torchlip.joint.adapt import map_covariances, map_means
+
+    g = torch.Generator().manual_seed(2)
+    M, F, N = 2, 3, 30
+    mu0 = torch.randn(M, F, generator=g, dtype=torch.float64)
+    A = torch.randn(M, F, F, generator=g, dtype=torch.float64)
+    cov0 = A @ A.transpose(-1, -2) + torch.eye(F, dtype=torch.float64)
+    o = torch.randn(N, F, generator=g, dtype=torch.float64)
+    gamma = torch.softmax(torch.randn(N, M, generator=g, dtype=torch.float64), -1)
+    occ, first, second = gamma.sum(0), gamma.T @ o, torch.einsum("nm,nf,ng->mfg", gamma, o, o)
+    tau = 4.0
+    mu = map_means(mu0, occ, first, tau)
+    got = map_covariances(cov0, mu0, mu, occ, first, second, tau)
+    for m in range(M):
+        d = mu0[m] - mu[m]
+        scatter = sum(gamma[t, m] * torch.outer(o[t] - mu[m], o[t] - mu[m]) for t in range(N))
+        want = (tau * (cov0[m] + torch.outer(d, d)) + scatter) / (tau + occ[m])
+        assert torch.allclose(got[m], want, atol=1e-10)
+        assert bool((torch.linalg.eigvalsh(got[m]) > 0).all())
+    ml_mu = map_means(mu0, occ, first, 0.0)
+    ml = map_covariances(cov0, mu0, ml_mu, occ, first, second, 1e-9)
+    for m in range(M):
+        w = gamma[:, m] / occ[m]
+        assert torch.allclose(ml[m], torch.cov(o.T, correction=0, aweights=w), atol=1e-6)
+    big = map_covariances(cov0, mu0, map_means(mu0, occ, first, 1e12), occ, first, second, 1e12)
+    assert torch.allclose(big, cov0, atol=1e-8)
+    with pytest.raises(ValueError, match="tau"):
+        map_covariances(cov0, mu0, mu, occ, first, second, 0.0)
+
+
 def test_speaker_statistics_round_trip_and_malformed():
     from torchlip.corpus.speakers import SpeakerNorm, SpeakerStats
 
@@ -278,7 +311,14 @@ def test_adapt_to_a_new_speaker(pooled, tmp_path):
     before = load_file(str(pooled["norm"] / "model.safetensors"))
     after = load_file(str(tmp_path / "adapted" / "model.safetensors"))
     assert not torch.allclose(before["means"], after["means"])
-    assert torch.equal(before["covariances"], after["covariances"])
+    assert not torch.allclose(before["covariances"], after["covariances"])
+    assert torch.equal(before["log_transitions"], after["log_transitions"])
+    r = train_py(["--adapt", str(pooled["norm"]), "--data", str(c), "--out", str(tmp_path / "means"), "--no-eval",
+                  "--map-means-only", "--tau", "5", "--set", 'corpus.test_glob=["c_vtl014?"]'], cwd=tmp)
+    assert r.returncode == 0, r.stderr[-2000:]
+    means_only = load_file(str(tmp_path / "means" / "model.safetensors"))
+    assert torch.equal(before["covariances"], means_only["covariances"])
+    assert json.loads((tmp_path / "means" / "model.json").read_text())["training"]["tau"] == 5.0
     # a model trained without per-speaker normalisation cannot be adapted: one line, status 2
     r = train_py(["--adapt", str(pooled["plain"]), "--data", str(c), "--out", str(tmp_path / "no")], cwd=tmp)
     assert r.returncode == 2 and r.stderr.startswith("train.py: ") and "per-speaker" in r.stderr

@@ -77,3 +77,14 @@ def __getattr__(name):  # the streaming classes, imported when first used
 
 
 __all__ += ["stream", *_STREAMING]
+
+
+def adapt(model_dir, data, out, **kwargs):
+    """Adapt a model trained on several speakers to the speaker of the corpus folder ``data``, written to ``out``
+    (``train.py --adapt``; :func:`torchlip.adaptation.adapt`: ``tau``, ``iterations``, ``epochs``, ``lr_factor``)."""
+    from torchlip.adaptation import adapt as _adapt
+
+    return _adapt(model_dir, data, out, **kwargs)
+
+
+__all__ += ["adapt"]

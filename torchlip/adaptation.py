@@ -10,8 +10,8 @@ split by the model's ``[corpus] test_glob`` (``overrides`` such as ``corpus.test
 training utterances (:mod:`torchlip.corpus.speakers`), which maps its speech and lips onto the model's pooled
 reference. Then, per kind:
 
-* ``joint``: MAP adaptation of the mixture's Gaussian means with prior weight ``tau`` frames
-  (:func:`torchlip.joint.adapt.map_adapt`);
+* ``joint``: MAP adaptation of the mixture's Gaussian means and (``covariances``, the default) full covariances
+  with prior weight ``tau`` frames (:func:`torchlip.joint.adapt.map_adapt`; docs/speakers.md measures both);
 * ``neural``: ``epochs`` more epochs from the trained weights at ``lr_factor`` times the learning rate (the
   normalisation and GV statistics of the pooled model are kept);
 * ``ensemble``: every member adapted by its kind, the ensemble reassembled with the same weights and spread.
@@ -76,7 +76,8 @@ def _record(meta: dict, splits, model_dir: Path, how: dict, metrics) -> dict:
     return out
 
 
-def _adapt_joint(model_dir: Path, meta: dict, splits, out: Path, tau: float, iterations: int, log) -> Path:
+def _adapt_joint(model_dir: Path, meta: dict, splits, out: Path, tau: float, iterations: int, covariances: bool,
+                 log) -> Path:
     from torchlip.evaluation.heldout import evaluate_split, split_summary
     from torchlip.io import atomic_dir
     from torchlip.joint.adapt import map_adapt
@@ -86,10 +87,11 @@ def _adapt_joint(model_dir: Path, meta: dict, splits, out: Path, tau: float, ite
     synth = LipSynthesizer.load(model_dir)
     jc, fc, motion = synth.model.config, splits.feature_config, list(meta["lip_names"])
     args = (motion, fc.windows, fc.n_ceps, jc.normalize, jc.position)
-    info = map_adapt(synth.model, joint_items(splits.train, *args), tau, iterations, log)
+    info = map_adapt(synth.model, joint_items(splits.train, *args), tau, iterations, log, covariances)
     metrics = evaluate_split(synth, joint_items(splits.test, *args))
     log(split_summary(metrics, motion))
-    synth.meta = _record(meta, splits, model_dir, {"method": "map", "tau": tau, "iterations": iterations, **info},
+    synth.meta = _record(meta, splits, model_dir, {"method": "map", "tau": tau, "iterations": iterations,
+                                                          "covariances": covariances, **info},
                          metrics)
     with atomic_dir(out) as tmp:
         synth.save(tmp)
@@ -147,7 +149,7 @@ def _adapt_ensemble(model_dir: Path, meta: dict, cfg, splits, out: Path, opts: d
 def _adapt_kind(model_dir: Path, meta: dict, cfg, splits, out: Path, opts: dict, log) -> Path:
     kind = meta.get("kind")
     if kind == "joint":
-        return _adapt_joint(model_dir, meta, splits, out, opts["tau"], opts["iterations"], log)
+        return _adapt_joint(model_dir, meta, splits, out, opts["tau"], opts["iterations"], opts["covariances"], log)
     if kind == "neural":
         return _adapt_neural(model_dir, meta, cfg, splits, out, opts["epochs"], opts["lr_factor"], log)
     if kind == "ensemble":
@@ -156,7 +158,7 @@ def _adapt_kind(model_dir: Path, meta: dict, cfg, splits, out: Path, opts: dict,
 
 
 def adapt(model_dir: Union[str, os.PathLike], data: Union[str, os.PathLike], out: Union[str, os.PathLike], *,
-          tau: float = 20.0, iterations: int = 3, epochs: int = 5, lr_factor: float = 0.1,
+          tau: float = 20.0, iterations: int = 3, covariances: bool = True, epochs: int = 5, lr_factor: float = 0.1,
           overrides: Sequence[str] = (), log: Callable[[str], None] = print) -> Path:
     """Adapt the model in ``model_dir`` to the speaker of the corpus folder ``data`` and write ``out`` (see the
     module docstring); returns ``out``. Errors are :class:`ValueError` naming the folder or file."""
@@ -175,7 +177,8 @@ def adapt(model_dir: Union[str, os.PathLike], data: Union[str, os.PathLike], out
         cfg = config_from_dict(apply_overrides(cfg.to_dict(), overrides), f"{cfg.source or model_dir} with --set")
     cfg.corpus.root, cfg.corpus.roots, cfg.corpus.speaker_norm = str(data), [], "none"
     splits = _splits(cfg, meta, model_dir, log)
-    opts = {"tau": float(tau), "iterations": int(iterations), "epochs": int(epochs), "lr_factor": float(lr_factor)}
+    opts = {"tau": float(tau), "iterations": int(iterations), "covariances": bool(covariances), "epochs": int(epochs),
+            "lr_factor": float(lr_factor)}
     _adapt_kind(model_dir, meta, cfg, splits, out, opts, log)
     log(f"model written to {out}")
     return out

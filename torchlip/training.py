@@ -210,6 +210,13 @@ def build_parser(default_config: str = "default") -> argparse.ArgumentParser:
                    help="adapt this trained model (trained on several speakers) to the speaker of --data: MAP of "
                         "the joint model's Gaussian means, a few epochs of the neural model at a lower learning "
                         "rate, every member of an ensemble; writes --out")
+    p.add_argument("--tau", type=float, default=20.0,
+                   help="--adapt: the MAP prior's weight in frames (default: %(default)s)")
+    p.add_argument("--map-means-only", action="store_true",
+                   help="--adapt: MAP-adapt only the joint model's means (by default the covariances, which hold "
+                        "the speech -> lips regression, follow too)")
+    p.add_argument("--adapt-epochs", type=int, default=5,
+                   help="--adapt: fine-tuning epochs of neural members (default: %(default)s)")
     p.add_argument("--out", help="model directory (default: models/<config name>)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint of this --out")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
@@ -339,7 +346,8 @@ def _adapt_main(args) -> int:
     try:
         check_writable(out, folder=True)
         with writing(out, folder=True):
-            adapt(args.adapt, args.data[0], out, overrides=args.set)
+            adapt(args.adapt, args.data[0], out, overrides=args.set, tau=args.tau, covariances=not args.map_means_only,
+                  epochs=args.adapt_epochs)
     except (ConfigError, ValueError, FileNotFoundError, OutputError) as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 2

@@ -10,6 +10,13 @@ maximum a posteriori mean under a conjugate prior of weight ``τ`` (Gauvain & Le
 
 ``τ`` counts frames: a component seen for far fewer than ``τ`` frames keeps its prior mean, one seen for
 many more moves to the speaker's own mean; ``τ → 0`` is the maximum likelihood re-estimate of the means.
+With ``covariances=True`` the full covariances ``Σ_m`` follow too, under the conjugate (normal-Wishart) prior
+centred on the trained ``Σ_m`` with the same weight:
+
+    Σ̂_m = (τ (Σ_m + (μ_m − μ̂_m)(μ_m − μ̂_m)ᵀ) + Σ_t γ_t(m) (o_t − μ̂_m)(o_t − μ̂_m)ᵀ) / (τ + Σ_t γ_t(m))
+
+(positive definite for ``τ > 0``), which moves the speech → lips regression ``Σ_yz Σ_zz⁻¹`` of each
+component as well as its centre.
 ``iterations`` repeats the E-step with the adapted means (MAP-EM; the prior stays the trained mean).
 Covariances, weights and transitions are kept.
 """
@@ -23,7 +30,7 @@ from torch import Tensor
 
 from torchlip.joint import functional as JF
 
-__all__ = ["map_means", "map_adapt", "occupancies"]
+__all__ = ["map_means", "map_covariances", "map_adapt", "occupancies"]
 
 _F64 = torch.float64
 
@@ -38,6 +45,21 @@ def map_means(prior: Tensor, occupancy: Tensor, first_order: Tensor, tau: float)
     num = tau * prior.to(_F64) + first_order.to(_F64)
     den = tau + occ
     return torch.where(den > 0, num / den.clamp_min(1e-300), prior.to(_F64))
+
+
+def map_covariances(prior_cov: Tensor, prior: Tensor, means: Tensor, occupancy: Tensor, first_order: Tensor,
+                    second_order: Tensor, tau: float) -> Tensor:
+    """``(M, F, F)`` MAP covariances (see the module docstring) from the prior ``(M, F, F)`` and its means
+    ``(M, F)``, the MAP means ``μ̂`` ``(M, F)``, the occupancies ``(M,)``, ``Σ γ o`` ``(M, F)`` and
+    ``Σ γ o oᵀ`` ``(M, F, F)``; ``tau > 0``."""
+    if tau <= 0:
+        raise ValueError(f"tau: the covariances' prior weight must be > 0, got {tau}")
+    occ = occupancy.to(_F64)[:, None, None]
+    d = (prior - means).to(_F64)
+    outer = lambda a, b: a[:, :, None] * b[:, None, :]  # noqa: E731
+    scatter = second_order.to(_F64) - outer(means, first_order) - outer(first_order, means) + occ * outer(means, means)
+    cov = (tau * (prior_cov.to(_F64) + outer(d, d)) + scatter) / (tau + occ)
+    return 0.5 * (cov + cov.transpose(-1, -2))
 
 
 def occupancies(model, zs: List[Tensor], ys: List[Tensor], usable: List[Tensor], gmm: JF.GMM,
@@ -63,7 +85,7 @@ def occupancies(model, zs: List[Tensor], ys: List[Tensor], usable: List[Tensor],
 
 @torch.no_grad()
 def map_adapt(model, items: List[dict], tau: float = 10.0, iterations: int = 3,
-              log: Callable[[str], None] = print) -> dict:
+              log: Callable[[str], None] = print, covariances: bool = False) -> dict:
     """Adapt the means of a :class:`~torchlip.joint.JointDensityModel` in place to ``items``
     (:func:`torchlip.joint.train.joint_items` of the new speaker's normalised features); returns
     ``{"frames", "occupancy" (per component), "log_likelihood" (per usable frame, per iteration)}``."""
@@ -73,7 +95,7 @@ def map_adapt(model, items: List[dict], tau: float = 10.0, iterations: int = 3,
     J = torch.cat([torch.cat([z[u], y[u]], 1) for z, y, u in zip(zs, ys, usable)])
     if J.shape[0] == 0:
         raise ValueError("MAP adaptation: no usable frames (valid lips) in the adaptation utterances")
-    prior = model.means.clone()
+    prior, prior_cov = model.means.clone(), model.covariances.clone()
     gmm = model.gmm
     history = []
     occ = torch.zeros(prior.shape[0], dtype=_F64)
@@ -81,14 +103,19 @@ def map_adapt(model, items: List[dict], tau: float = 10.0, iterations: int = 3,
         post = occupancies(model, zs, ys, usable, gmm, model.config.transitions)
         resp = torch.cat([p[u] for p, u in zip(post, usable)])  # (N, M)
         occ = resp.sum(0)
-        means = map_means(prior, occ, resp.T @ J, tau)
-        gmm = JF.GMM(gmm.log_weights, means, gmm.covariances)
+        first = resp.T @ J
+        means = map_means(prior, occ, first, tau)
+        cov = gmm.covariances
+        if covariances:
+            cov = map_covariances(prior_cov, prior, means, occ, first, torch.einsum("nm,nf,ng->mfg", resp, J, J), tau)
+        gmm = JF.GMM(gmm.log_weights, means, cov)
         U = JF.precision_cholesky(gmm.covariances)
         ll = torch.logsumexp(JF.gaussian_log_densities(J, gmm.means, U) + gmm.log_weights, -1).mean()
         history.append(float(ll))
     model.means.copy_(gmm.means)
+    model.covariances.copy_(gmm.covariances)
     model.refresh()
-    log(f"joint: MAP adaptation (tau {tau:g}) on {J.shape[0]} frames, {iterations} iterations, log-likelihood "
+    log(f"joint: MAP adaptation (tau {tau:g}{', covariances too' if covariances else ''}) on {J.shape[0]} frames, {iterations} iterations, log-likelihood "
         f"per frame {history[0]:.3f} -> {history[-1]:.3f}; {int((occ > tau).sum())} of {occ.numel()} components "
         f"seen for more than tau frames")
     return {"frames": int(J.shape[0]), "occupancy": occ.tolist(), "log_likelihood": history}
