@@ -79,41 +79,11 @@ def free_port() -> int:
 
 
 async def client(url, x, rate, block, paced=True, on_progress=None):
-    from websockets.asyncio.client import connect
+    from torchlip.serve.client import send_audio
 
-    from torchlip.serve.protocol import PROTOCOL, float_to_pcm
-
-    # no keepalive pings: a client sending faster than real time is held back by the server, which then reads
-    # (and answers) nothing until it has caught up; the server's idle timeout stands for them
-    async with connect(url, max_size=None, ping_interval=None) as ws:
-        await ws.send(json.dumps({"type": "hello", "protocol": PROTOCOL, "sample_rate": rate,
-                                  "outputs": ["trajectory", "arkit", "visemes"]}))
-        ready = json.loads(await ws.recv())
-        if ready.get("type") != "ready":
-            raise RuntimeError(f"no ready: {ready}")
-        index, times, arrival = [], [], []
-        t0 = time.monotonic()
-
-        async def read():
-            async for m in ws:
-                msg = json.loads(m)
-                if msg["type"] == "end":
-                    return msg
-                index.append(msg["index"])
-                times.append(msg["time"])
-                arrival.append(time.monotonic() - t0)
-
-        reader = asyncio.create_task(read())
-        n = int(block * rate)
-        for k in range(0, len(x), n):
-            if paced:
-                await asyncio.sleep(max(0.0, t0 + (k + n) / rate - time.monotonic()))
-            await ws.send(float_to_pcm(x[k:k + n]))
-            if on_progress is not None:
-                on_progress(k + n)
-        await ws.send(json.dumps({"type": "end"}))
-        end = await asyncio.wait_for(reader, 120)
-    return ready, np.array(index), np.array(times), np.array(arrival), end
+    r = await send_audio(url, x, rate, block=block, paced=paced, on_progress=on_progress)
+    t = np.array([f["time"] for f in r.frames])
+    return r.ready, np.array([f["index"] for f in r.frames]), t, r.arrival, r.end
 
 
 def pct(a, q):

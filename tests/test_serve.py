@@ -24,6 +24,7 @@ pytest.importorskip("websockets")
 from websockets.asyncio.client import connect  # noqa: E402
 from websockets.exceptions import ConnectionClosed  # noqa: E402
 
+from torchlip.serve.client import send_audio  # noqa: E402
 from torchlip.serve.protocol import PROTOCOL, Close, float_to_pcm  # noqa: E402
 
 AUDIO = REPO / "torchlip" / "corpus" / "vtl_demo" / "audio"
@@ -62,33 +63,8 @@ def hello(outputs=("trajectory", "arkit", "visemes"), rate=16000, **kw):
 
 async def run_stream(url, x, rate=16000, block=0.02, pace=None, outputs=("trajectory", "arkit", "visemes")):
     """hello, PCM blocks (each sent at its real time when ``pace``), end; frames with their arrival delays."""
-    async with connect(url) as ws:
-        await ws.send(hello(outputs, rate))
-        ready = json.loads(await ws.recv())
-        frames, arrival = [], []
-        t0 = time.monotonic()
-
-        async def read():
-            async for m in ws:
-                msg = json.loads(m)
-                if msg["type"] == "end":
-                    return msg
-                frames.append(msg)
-                arrival.append(time.monotonic() - t0)
-
-        reader = asyncio.create_task(read())
-        n = int(block * rate)
-        for k in range(0, len(x), n):
-            if pace:
-                await asyncio.sleep(max(0.0, t0 + (k + n) / rate - time.monotonic()))
-            await ws.send(float_to_pcm(x[k:k + n]))
-        await ws.send(json.dumps({"type": "end"}))
-        end = await asyncio.wait_for(reader, 60)
-        try:
-            await asyncio.wait_for(ws.recv(), 10)
-        except ConnectionClosed:
-            pass
-        return ready, frames, np.array(arrival), end, ws.close_code
+    r = await send_audio(url, x, rate, block=block, paced=bool(pace), outputs=outputs)
+    return r.ready, r.frames, r.arrival, r.end, r.code
 
 
 def _offline_stream(model, x, rate=16000):

@@ -22,6 +22,7 @@ pytest.importorskip("websockets")
 from websockets.asyncio.client import connect  # noqa: E402
 from websockets.exceptions import ConnectionClosed  # noqa: E402
 
+from torchlip.serve.client import send_audio  # noqa: E402
 from torchlip.serve.protocol import (PROTOCOL, Close, ProtocolError, float_to_pcm, parse_control,  # noqa: E402
                                      parse_hello, pcm_to_float)
 from torchlip.serve.server import LipServer, ServeConfig  # noqa: E402
@@ -65,7 +66,7 @@ class EnvelopeStream:
 def server():
     srv = LipServer(lambda rate: EnvelopeStream(rate), ServeConfig(port=0, max_streams=3, workers=2,
                                                                    hello_timeout=1.0, idle_timeout=1.0,
-                                                                   send_queue=0.5),
+                                                                   send_queue=0.5, close_timeout=0.5),
                     outputs=("trajectory",))
     port = srv.start()
     yield srv, f"ws://127.0.0.1:{port}/ws"
@@ -81,30 +82,11 @@ def hello(**kw):
     return json.dumps({"type": "hello", "protocol": PROTOCOL, "sample_rate": RATE, "outputs": ["trajectory"], **kw})
 
 
-async def healthy(url, seconds=1.0, block=0.02, pace=0.0):
-    """A well-behaved client: hello, PCM blocks (paced), end; returns (ready, frames, end)."""
-    async with connect(url) as ws:
-        await ws.send(hello())
-        ready = json.loads(await ws.recv())
-        frames = []
-
-        async def read():
-            async for m in ws:
-                msg = json.loads(m)
-                if msg["type"] == "end":
-                    return msg
-                frames.append(msg)
-
-        reader = asyncio.create_task(read())
-        x = tone(seconds)
-        n = int(block * RATE)
-        for i in range(0, len(x), n):
-            await ws.send(float_to_pcm(x[i:i + n]))
-            await asyncio.sleep(pace)
-        await ws.send(json.dumps({"type": "end"}))
-        end = await asyncio.wait_for(reader, 20)
-        code, _ = await closed_with(ws)
-        return ready, frames, end, code
+async def healthy(url, seconds=1.0, block=0.02, paced=False):
+    """A well-behaved client (torchlip.serve.client, on websockets): hello, PCM blocks, end; (ready, frames, end,
+    close code)."""
+    r = await send_audio(url, tone(seconds), RATE, block=block, paced=paced, outputs=("trajectory",))
+    return r.ready, r.frames, r.end, r.code
 
 
 async def closed_with(ws, timeout=10):
@@ -210,7 +192,7 @@ def test_each_fault_gets_its_close_code_and_a_log_line_while_a_healthy_stream_go
     srv, url = server
 
     async def main():
-        good = asyncio.create_task(healthy(url, seconds=0.8, pace=0.005))
+        good = asyncio.create_task(healthy(url, seconds=0.8, paced=True))
         async with connect(url) as ws:
             await fault(ws)
             got = await closed_with(ws)
@@ -229,7 +211,7 @@ def test_a_client_that_disconnects_mid_stream_is_logged_and_the_others_go_on(ser
     srv, url = server
 
     async def main():
-        good = asyncio.create_task(healthy(url, seconds=0.8, pace=0.005))
+        good = asyncio.create_task(healthy(url, seconds=0.8, paced=True))
         ws = await connect(url)
         await ws.send(hello())
         await ws.recv()
@@ -251,29 +233,47 @@ def test_a_client_that_disconnects_mid_stream_is_logged_and_the_others_go_on(ser
 def test_a_client_that_stops_reading_is_closed_with_too_slow(server, caplog):
     srv, url = server
 
-    async def main():
-        good = asyncio.create_task(healthy(url, seconds=0.8, pace=0.005))
+    def never_reads():
+        """A client that sends audio and never reads a byte: websockets' sans-I/O protocol on a raw socket with a
+        small receive buffer (set before connecting, so the TCP window stays small)."""
+        from websockets.client import ClientProtocol
+        from websockets.uri import parse_uri
+
         sock = socket.socket()
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # before connecting: a small TCP window
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
         sock.connect(("127.0.0.1", srv.port))
-        ws = await connect(url, sock=sock, max_queue=1)  # its library stops reading once one message waits
-        await ws.send(hello())
-        pcm = float_to_pcm(tone(0.5))
+        proto = ClientProtocol(parse_uri(url))
+        proto.send_request(proto.connect())
+        sock.sendall(b"".join(proto.data_to_send()))
+        head = b""
+        while b"\r\n\r\n" not in head:  # the handshake's answer, then nothing more is read
+            head += sock.recv(1)
+        assert b" 101 " in head, head
+        proto.receive_data(head)
+        proto.send_text(hello().encode())
+        sock.settimeout(5)
+        pcm = float_to_pcm(tone(1.0))
         t0 = time.monotonic()
-        while srv.active and time.monotonic() - t0 < 20:
-            for _ in range(3):
-                try:
-                    await ws.send(pcm[:32000])  # 1 s of audio; never reads the frames
-                except ConnectionClosed:
-                    break
-            await asyncio.sleep(0.05)
-        ws.transport.abort()
-        return await good
+        try:
+            while time.monotonic() - t0 < 20:
+                proto.send_binary(pcm[:32000])  # 1 s of audio every 20 ms
+                sock.sendall(b"".join(proto.data_to_send()))
+                time.sleep(0.02)
+        except OSError:  # the server closed the connection
+            pass
+        finally:
+            sock.close()
+        return time.monotonic() - t0
+
+    async def main():
+        good = asyncio.create_task(healthy(url, seconds=0.8, paced=True))
+        took = await asyncio.to_thread(never_reads)
+        return took, await good
 
     with caplog.at_level(logging.INFO, logger="torchlip.serve"):
-        ready, frames, end, good_code = asyncio.run(main())
+        took, (ready, frames, end, good_code) = asyncio.run(main())
         time.sleep(0.3)
-    assert good_code == Close.NORMAL and len(frames) == 80
+    assert good_code == Close.NORMAL and len(frames) == 80 and took < 20
     lines = [r.getMessage() for r in caplog.records if r.name == "torchlip.serve"]
     assert any("closed 4008 (client is not reading" in m for m in lines), lines
 
@@ -286,7 +286,7 @@ def test_past_capacity_new_streams_are_refused_with_busy_and_the_running_ones_ke
         for ws in held:
             await ws.send(hello())
             await ws.recv()
-        good = asyncio.create_task(healthy(url, seconds=0.6, pace=0.01))
+        good = asyncio.create_task(healthy(url, seconds=0.6, paced=True))
         await asyncio.sleep(0.1)
         async with connect(url) as extra:
             refused = await closed_with(extra)
