@@ -11,6 +11,7 @@ import asyncio
 import json
 import logging
 import socket
+import sys
 import time
 import urllib.request
 from types import SimpleNamespace
@@ -342,3 +343,22 @@ def test_the_page_and_status_are_served_and_foreign_origins_refused(server):
             await connect(url, origin="http://evil.example")
 
     asyncio.run(main())
+
+
+# --- the commands' own checks (before any model loads) ----------------------------------------------------------
+
+def test_serve_off_loopback_needs_a_token_and_live_mic_names_what_is_missing(monkeypatch, capsys, tmp_path):
+    from torchlip.cli import main
+
+    monkeypatch.delenv("TORCHLIP_TOKEN", raising=False)
+    assert main(["serve", "--model", str(tmp_path), "--host", "0.0.0.0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("torchlip: --host 0.0.0.0 opens the server to the network: pass --token") and err.count("\n") == 1
+    monkeypatch.setitem(sys.modules, "sounddevice", None)  # as on a machine without the mic extra
+    assert main(["live", "--model", str(tmp_path), "--mic"]) == 2
+    err = capsys.readouterr().err
+    assert "--mic needs the sounddevice package" in err and "pip install 'torchlip[mic]'" in err
+    assert main(["live", "--model", str(tmp_path)]) == 2
+    assert "give --audio FILE.wav or --mic" in capsys.readouterr().err
+    assert main(["serve", "--model", str(tmp_path / "none")]) == 2
+    assert "no trained model at" in capsys.readouterr().err
