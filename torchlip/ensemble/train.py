@@ -201,7 +201,8 @@ def train_ensemble(cfg, out_dir, *, resume: bool = False, log: Callable[[str], N
             _gather_members(stage, owner)
             seconds = {str(stage / m): s for sh in shares for m, s in zip(sh["members"], sh.get("member_seconds", []))}
         for sh in shares:
-            log(f"ensemble: process {sh['process']}: {len(sh['members'])} members {sh['members']} in "
+            n = len(sh["members"])
+            log(f"ensemble: process {sh['process']}: {n} member{'' if n == 1 else 's'} {sh['members']} in "
                 f"{sh['seconds']:.0f} s, peak resident memory {sh['peak_rss_mb']:.0f} MB")
         if not main:
             TD.barrier()  # process 0 scores and writes the ensemble
