@@ -25,6 +25,7 @@ nav:
   - Your own avatar: avatars.md
   - Weights for engines: engines.md
   - Streaming synthesis: streaming.md
+  - Live lip sync (serve, live): serving.md
   - Evaluation: evaluation.md
   - Results: results.md
   - Study results: studies.md
