@@ -125,8 +125,8 @@ class JointAdapter:
             P = cfg.pca
             self.marg_mean = npy(m.means)[:, P:] * self.out_std + self.out_mean  # (M, K*D)
             self.marg_prec = 1.0 / (np.diagonal(npy(m.covariances)[:, P:, P:], axis1=-2, axis2=-1) * self.out_std ** 2)
-            self.trans = np.exp(npy(m.log_transitions))
-            self.n_tail = int(lags.tail)
+            A = np.exp(npy(m.log_transitions))
+            self.trans_powers = np.stack([np.linalg.matrix_power(A, k) for k in range(1, int(lags.tail) + 1)])
             tail = self._predicted_tail
             del F
         self._mlpg = SlidingMLPG(self.D, m.windows, lags.mlpg, gv, tail=tail, scale=(carry or {}).get("gv"))
@@ -134,14 +134,9 @@ class JointAdapter:
     def _predicted_tail(self, b: int):
         """``(mean, precision)`` ``(tail, K*D)``: the mixture statistics of frames ``b+1 .. b+tail`` under the
         component weights ``γ_b Aᵏ`` the HMM predicts from frame ``b``'s posterior."""
-        g = self._post_hist[b - self._post_start]
-        means, precs = [], []
-        for _ in range(self.n_tail):
-            g = g @ self.trans
-            pbar = g @ self.marg_prec
-            means.append((g @ (self.marg_prec * self.marg_mean)) / pbar)
-            precs.append(pbar)
-        return np.stack(means), np.stack(precs)
+        g = self._post_hist[b - self._post_start] @ self.trans_powers  # (tail, M): γ_b A, γ_b A², ...
+        pbar = g @ self.marg_prec
+        return (g @ (self.marg_prec * self.marg_mean)) / pbar, pbar
 
     def statistics(self) -> dict:
         """The running statistics a new utterance of the same session carries on with (:meth:`LipStream.reset`)."""

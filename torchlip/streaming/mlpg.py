@@ -93,8 +93,10 @@ def window_solve(mean: np.ndarray, prec: np.ndarray, windows: Sequence, fixed: O
     K = W.shape[0]
     D = mean.shape[1] // K
     P = prec.reshape(n, K, D)
-    R = np.einsum("kti,tkd,ktj->dij", W, P, W)
-    r = np.einsum("kti,tkd->di", W, P * mean.reshape(n, K, D))
+    Pk = P.transpose(1, 2, 0)  # (K, D, n)
+    WtP = W.transpose(0, 2, 1)[:, None] * Pk[:, :, None, :]  # (K, D, n, n): W_kᵀ diag(p_kd)
+    R = (WtP @ W[:, None]).sum(0)  # (D, n, n)
+    r = (WtP @ mean.reshape(n, K, D).transpose(1, 2, 0)[..., None]).sum(0)[..., 0]  # (D, n)
     f = 0 if fixed is None else fixed.shape[0]
     if f:
         r = r[:, f:] - np.einsum("dij,jd->di", R[:, f:, :f], fixed)
