@@ -323,3 +323,73 @@ def test_adapt_to_a_new_speaker(pooled, tmp_path):
     r = train_py(["--adapt", str(pooled["plain"]), "--data", str(c), "--out", str(tmp_path / "no")], cwd=tmp)
     assert r.returncode == 2 and r.stderr.startswith("train.py: ") and "per-speaker" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "no").exists()
+
+
+TINY_ENSEMBLE = """
+[model]
+kind = "ensemble"
+[ensemble]
+members = ["joint", "neural"]
+seeds = 1
+weights = [0.5, 0.5]
+workers = 1
+[corpus]
+root = "demo"
+test_glob = ["*vtl014[01]"]
+[features]
+cache = "{cache}"
+[joint]
+components = 4
+context = 2
+pca = 8
+iterations = 25
+[neural]
+hidden = 8
+layers = 1
+epochs = 2
+head = "regression"
+progress = false
+"""
+
+
+@pytest.mark.slow
+def test_pooled_ensemble_adapts_every_member(pooled, tmp_path):
+    """An ensemble of a joint and a neural member pooled over A and B keeps each range (B's = the map of A's), and
+    --adapt adapts both members: MAP for the joint one, two epochs from the pooled weights for the neural one."""
+    from safetensors.torch import load_file
+
+    from torchlip.corpus.readers import open_corpora
+    from torchlip.synthesis import LipSynthesizer
+
+    toml = tmp_path / "ens.toml"
+    toml.write_text(TINY_ENSEMBLE.format(cache=pooled["dir"] / "cache"))
+    r = train_py(["--config", str(toml), "--data", str(pooled["A"]), "--data", str(pooled["B"]), "--out",
+                  str(tmp_path / "ens"), "--quiet", "--no-eval"], cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    meta = json.loads((tmp_path / "ens" / "model.json").read_text())
+    assert sorted(meta["corpus"]["speakers"]["speakers"]) == ["A", "B"]
+    audio = open_corpora([pooled["A"]])["a_vtl0140"].load_audio()
+    synth = LipSynthesizer.load(tmp_path / "ens", speaker="A")
+    ya = synth.synth(audio.waveform, audio.sample_rate).trajectory.double()
+    synth.set_speaker("A", "B")
+    yb = synth.synth(audio.waveform, audio.sample_rate).trajectory.double()
+    assert torch.allclose(yb, SCALE * ya + torch.tensor([0.0, OFFSET], dtype=torch.float64), atol=1e-3)
+
+    c = make_speaker(tmp_path / "C", IDS[:6] + IDS[-2:], "C", "c_", scale=0.8, offset=-3.0, gain=2.0, tilt=0.3)
+    r = train_py(["--adapt", str(tmp_path / "ens"), "--data", str(c), "--out", str(tmp_path / "adapted"),
+                  "--adapt-epochs", "2", "--set", 'corpus.test_glob=["c_vtl014?"]'], cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "held-out (2 utterances)" in r.stdout
+    out = json.loads((tmp_path / "adapted" / "model.json").read_text())
+    assert sorted(out["corpus"]["speakers"]["speakers"]) == ["A", "B", "C"]
+    for e in out["members"]:
+        m = json.loads((tmp_path / "adapted" / e["dir"] / "model.json").read_text())
+        assert m["training"]["adapted_from"] == str(tmp_path / "ens" / e["dir"])
+        assert m["training"]["method"] == ("map" if e["kind"] == "joint" else "fine-tune")
+        assert "C" in m["corpus"]["speakers"]["speakers"]
+        before = load_file(str(tmp_path / "ens" / e["dir"] / "model.safetensors"))
+        after = load_file(str(tmp_path / "adapted" / e["dir"] / "model.safetensors"))
+        assert any(not torch.equal(before[k], after[k]) for k in before)
+        if e["kind"] == "neural":  # the pooled normalisation is kept
+            assert torch.equal(before["in_mean"], after["in_mean"]) and torch.equal(before["out_std"], after["out_std"])
+    LipSynthesizer.load(tmp_path / "adapted", speaker="C")
