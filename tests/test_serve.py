@@ -67,12 +67,13 @@ async def run_stream(url, x, rate=16000, block=0.02, pace=None, outputs=("trajec
     return r.ready, r.frames, r.arrival, r.end, r.code
 
 
-def _offline_stream(model, x, rate=16000):
+def _offline_stream(model, x, rate=16000, block=320):
+    """The stream's own frames, pushed in 20 ms blocks as the clients send them."""
     from torchlip.streaming import stream
 
     s = stream(str(model), sample_rate=rate, lookahead=0.1)
-    f1, f2 = s.push(x), s.flush()
-    return s, torch.cat([f1.trajectory, f2.trajectory]).numpy()
+    parts = [s.push(x[k:k + block]).trajectory for k in range(0, len(x), block)]
+    return s, torch.cat(parts + [s.flush().trajectory]).numpy()
 
 
 @pytest.mark.slow
@@ -271,3 +272,24 @@ def test_a_worker_process_that_dies_ends_its_streams_with_1011_and_the_other_wor
         assert good_code == Close.NORMAL and [f["index"] for f in frames] == list(range(end["frames"]))
     finally:
         srv.stop()
+
+
+@needs_browser
+@pytest.mark.slow
+def test_the_page_plays_a_file_through_the_stream_to_its_end(server, tmp_path):
+    srv, port = server
+    wav = AUDIO / "vtl0001.wav"
+    n = soundfile.info(str(wav)).frames
+    with open_page(None, "", "!!(window.torchlipLive && document.getElementById('file'))",
+                   url=f"http://127.0.0.1:{port}/") as dt:
+        node = dt.call("DOM.querySelector", nodeId=dt.call("DOM.getDocument")["root"]["nodeId"], selector="#file")
+        dt.call("DOM.setFileInputFiles", files=[str(wav)], nodeId=node["nodeId"])  # as a user picks the file
+        dt.wait_for("torchlipLive.closeCode !== null", timeout=30)
+        state = dt.evaluate("({frames: torchlipLive.frames, gaps: torchlipLive.gaps, status: torchlipLive.status,"
+                            " code: torchlipLive.closeCode, opens: torchlipLive.opens, rate: torchlipLive.ready.sample_rate})")
+        errors = dt.errors()
+    assert not errors and state["status"] == "ended" and state["code"] == 1000 and state["gaps"] == 0
+    # every block of the file went through: the frames cover it (the page's last partial block stays unsent)
+    want = 1 + int(n / 16000 * state["rate"]) // int(state["rate"] / 100)
+    assert want - 3 <= state["frames"] <= want, (state["frames"], want)
+    assert np.ptp(state["opens"]) > 0.2
