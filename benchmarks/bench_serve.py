@@ -151,7 +151,7 @@ def bare_stream(model, x, rate, block, lookahead):
     (:func:`torchlip.serve.live.simulate`): its frame delays are the latency plus synthesis, nothing else."""
     import torchlip
     from torchlip.serve.live import percentiles, simulate
-    from torchlip.serve.server import warm_up
+    from torchlip.serve.session import warm_up
 
     warm_up(torchlip.stream(model, sample_rate=rate, lookahead=lookahead))
     r = simulate(torchlip.stream(model, sample_rate=rate, lookahead=lookahead), x, block=block, realtime=False)

@@ -81,7 +81,7 @@ def _worker(conn, model_dir: str, lookahead) -> None:
     """A worker process: load the model, warm it up, then serve ``(op, sid, arg)`` requests until the pipe closes."""
     import torch
 
-    from torchlip.serve.server import warm_up
+    from torchlip.serve.session import warm_up
     from torchlip.streaming import stream
     from torchlip.synthesis import LipSynthesizer
 

@@ -86,7 +86,7 @@ def serve_command(args) -> int:
 
 def live_command(args) -> int:
     from torchlip.serve.live import MicrophoneUnavailable, run_microphone, simulate
-    from torchlip.serve.server import warm_up
+    from torchlip.serve.session import warm_up
 
     if (args.audio is None) == (not args.mic):
         raise CommandError("give --audio FILE.wav or --mic")

@@ -8,7 +8,9 @@ the streams (protocol: :mod:`torchlip.serve.protocol`). Each stream runs three t
   slows the client down: memory stays bounded);
 * a worker, handing the queued audio (coalesced into one block) to the backend (:mod:`torchlip.serve.backends`:
   ``workers`` worker processes for a model folder, or threads), so synthesis never runs on the loop and one
-  stream cannot stall the others;
+  stream cannot stall the others; a push is at most 0.1 s of audio (smaller messages are joined up to that
+  when synthesis is behind, bigger ones split), so a client's 2 s message does not hold a worker from its
+  other streams;
 * a sender, writing frame messages from a bounded queue (``send_queue`` seconds of frames) into a socket
   whose kernel buffer is kept small; a client that stops reading fills it and is closed with
   :attr:`Close.TOO_SLOW` instead of growing the server's memory.
@@ -35,7 +37,7 @@ from urllib.parse import urlsplit
 
 from torchlip.serve.protocol import (MAX_RATE, MIN_RATE, Close, ProtocolError, parse_control, parse_hello,
                                      ready_message)
-from torchlip.serve.session import available_outputs, output_names
+from torchlip.serve.session import available_outputs, output_names, warm_up
 
 __all__ = ["ServeConfig", "LipServer", "default_max_streams", "warm_up", "STATIC"]
 
@@ -99,15 +101,6 @@ class ServeConfig:
         for name in ("send_queue", "hello_timeout", "idle_timeout", "close_timeout"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-
-
-def warm_up(stream) -> None:
-    """Push half a second of quiet noise through a throwaway stream and flush it: the first push compiles the
-    kernels (one to a few seconds), which would otherwise hold up the first client's first frames."""
-    import numpy as np
-
-    stream.push(np.random.default_rng(0).normal(0, 0.01, int(stream.sample_rate) // 2).astype(np.float32))
-    stream.flush()
 
 
 class _Stats:
@@ -318,7 +311,7 @@ class LipServer:
         limit = max(1, int(round(c.send_queue * info.frame_rate)))
         inq: asyncio.Queue = asyncio.Queue(maxsize=c.input_queue)
         outq: asyncio.Queue = asyncio.Queue()
-        chunk = int(hello.sample_rate * 2 * 0.25)
+        chunk = 2 * max(1, int(hello.sample_rate * 0.1))  # bytes of one push: 0.1 s of audio
 
         async def receive():
             while True:
@@ -339,12 +332,14 @@ class LipServer:
             while True:
                 items = [await inq.get()]
                 size = len(items[0]) if items[0] is not _END else 0
-                while not inq.empty() and items[-1] is not _END and size < chunk:  # coalesce up to 0.25 s
+                while not inq.empty() and items[-1] is not _END and size < chunk:  # coalesce up to 0.1 s
                     items.append(inq.get_nowait())
                     size += len(items[-1]) if items[-1] is not _END else 0
                 end = items[-1] is _END
                 data = b"".join(i for i in items if i is not _END)
-                msgs = await self.backend.push(handle, data) if data else []
+                msgs = []
+                for k in range(0, len(data), chunk):  # a big message in 0.1 s pushes: the worker's other
+                    msgs += await self.backend.push(handle, data[k:k + chunk])  # streams get their turns
                 if end:
                     msgs += await self.backend.finish(handle)
                 st.samples += len(data) // 2

@@ -19,7 +19,7 @@ import numpy as np
 
 from torchlip.serve.protocol import Close, Hello, ProtocolError, end_message, frame_messages, pcm_to_float
 
-__all__ = ["LiveSession", "available_outputs", "output_names"]
+__all__ = ["LiveSession", "available_outputs", "output_names", "warm_up"]
 
 
 def _optional(module: str, *names):
@@ -104,6 +104,17 @@ def _array(x) -> np.ndarray:
     if hasattr(x, "detach"):
         x = x.detach().cpu().numpy()
     return np.asarray(x, dtype=np.float64)
+
+
+def warm_up(stream) -> None:
+    """Push half a second of quiet noise through a throwaway stream in 20 ms blocks, as live clients send it,
+    and flush it: the first pushes compile the kernels (one to a few seconds), which would otherwise hold up
+    the first client's first frames."""
+    x = np.random.default_rng(0).normal(0, 0.01, int(stream.sample_rate) // 2).astype(np.float32)
+    n = max(1, int(stream.sample_rate) // 50)
+    for k in range(0, len(x), n):
+        stream.push(x[k:k + n])
+    stream.flush()
 
 
 class LiveSession:
