@@ -20,6 +20,7 @@ nav:
   - Getting started: getting-started.md
   - Recipes and data layouts: recipes.md
   - Model kinds: models.md
+  - Several speakers and adaptation: speakers.md
   - Real English speech: recognition.md
   - Animation and exports: animation.md
   - Your own avatar: avatars.md
