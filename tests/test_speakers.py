@@ -203,6 +203,11 @@ def test_pooled_folders_errors(tmp_path):
                                  lips, torch.ones(T, dtype=torch.bool),
                                  tuple(p + n for p in ("", "d_", "dd_") for n in names))
 
+    import torchlip
+
+    with pytest.raises(ValueError, match="'hmm' kind trains on one folder"):
+        torchlip.train("default", data=[a, b], out=tmp_path / "never")
+    assert not (tmp_path / "never").exists()
     with pytest.raises(ValueError, match="speaker 'B' .*protrusion.*same lip features"):
         fit_speaker_norm({"A": [feats("a1", ["opening", "width"])], "B": [feats("b1", ["opening", "protrusion"])]},
                          DELTA_WINDOWS, "A + B")
