@@ -11,9 +11,10 @@ from dataclasses import dataclass
 
 from torchlip.config import Section
 
-__all__ = ["NeuralConfig", "ENCODERS", "HEADS", "LOSSES"]
+__all__ = ["NeuralConfig", "ENCODERS", "STREAMING_ENCODERS", "HEADS", "LOSSES"]
 
-ENCODERS = ("bigru", "bilstm", "conformer")
+ENCODERS = ("bigru", "bilstm", "conformer", "lstm", "gru")
+STREAMING_ENCODERS = ("lstm", "gru")  # unidirectional: frame t's output reads the input up to t + lookahead
 HEADS = ("mlpg", "regression")
 LOSSES = ("mge", "trajectory")
 
@@ -21,7 +22,8 @@ LOSSES = ("mge", "trajectory")
 @dataclass
 class NeuralConfig(Section):
     # network
-    encoder: str = "bilstm"  # bilstm | bigru | conformer
+    encoder: str = "bilstm"  # bilstm | bigru | conformer | lstm | gru (unidirectional, bounded lookahead: streams)
+    lookahead: int = 0  # lstm/gru: frames of future input read before a frame's output (its output read L steps later)
     hidden: int = 64  # recurrent units per direction; the conformer's model width
     layers: int = 2  # recurrent layers / conformer blocks
     dropout: float = 0.1
@@ -56,6 +58,10 @@ class NeuralConfig(Section):
                 raise ValueError(f"{key} = {getattr(self, key)!r}: {msg}")
 
         need(self.encoder in ENCODERS, "encoder", f"expected one of {list(ENCODERS)}")
+        need(self.lookahead >= 0, "lookahead", "must be >= 0 (frames)")
+        need(self.lookahead == 0 or self.encoder in STREAMING_ENCODERS, "lookahead",
+             f"only the unidirectional encoders {list(STREAMING_ENCODERS)} take a lookahead (the others read the "
+             "whole utterance)")
         need(self.head in HEADS, "head", f"expected one of {list(HEADS)}")
         need(self.loss in LOSSES, "loss", f"expected one of {list(LOSSES)}")
         need(self.correlation_weight >= 0.0, "correlation_weight", "must be >= 0")

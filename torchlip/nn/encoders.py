@@ -1,4 +1,5 @@
-"""Sequence encoders of the neural lip model: a bidirectional GRU/LSTM over padded batches and a small
+"""Sequence encoders of the neural lip model: a bidirectional GRU/LSTM over padded batches, a unidirectional
+GRU/LSTM with a bounded lookahead (:class:`DelayedRecurrentEncoder`, the one that streams) and a small
 conformer (convolution-augmented transformer), each ``(B, T, input_dim) -> (B, T, out_dim)``."""
 
 from __future__ import annotations
@@ -10,7 +11,8 @@ from torch import Tensor, nn
 
 from torchlip.nn.functional import length_mask
 
-__all__ = ["reverse_padded", "RecurrentEncoder", "ConformerEncoder", "sinusoidal_positions"]
+__all__ = ["reverse_padded", "extend_last", "RecurrentEncoder", "DelayedRecurrentEncoder", "ConformerEncoder",
+           "sinusoidal_positions"]
 
 
 def reverse_padded(x: Tensor, lengths: Tensor) -> Tensor:
@@ -21,6 +23,41 @@ def reverse_padded(x: Tensor, lengths: Tensor) -> Tensor:
     L = lengths.to(x.device)[:, None]
     idx = torch.where(t < L, L - 1 - t, t)
     return x.gather(1, idx[..., None].expand_as(x))
+
+
+def extend_last(x: Tensor, lengths: Tensor, extra: int) -> Tensor:
+    """``x (B, T, F)`` → ``(B, T + extra, F)``: each sequence followed by ``extra`` copies of its last valid
+    frame, ``out[b, t] = x[b, min(t, L_b - 1)]`` for ``t < L_b + extra`` (zero after)."""
+    B, T, F = x.shape
+    t = torch.arange(T + extra, device=x.device)[None, :]
+    L = lengths.to(x.device)[:, None]
+    idx = torch.minimum(t, (L - 1).clamp_min(0)).clamp_max(T - 1)
+    out = x.gather(1, idx[..., None].expand(B, T + extra, F))
+    return out.masked_fill((t >= L + extra)[..., None], 0.0)
+
+
+class DelayedRecurrentEncoder(nn.Module):
+    """Unidirectional GRU/LSTM with ``lookahead`` frames of future input: ``(B, T, F), lengths → (B, T, H)``.
+
+    The stacked RNN reads ``x_0 … x_{T-1}`` followed by ``lookahead`` copies of the last frame
+    (:func:`extend_last`, as the feature windows treat the end of an utterance), and the output of frame ``t``
+    is its top layer's state after step ``t + L``: ``out_t = h_{t+L}``, a function of ``x_0 … x_{t+L}`` only.
+    So a stream can give frame ``t`` once frame ``t + L`` is in, carrying the RNN's state from block to block
+    (:mod:`torchlip.streaming.neural`). Padding follows the valid frames and cannot reach them.
+    """
+
+    def __init__(self, in_dim: int, hidden: int, layers: int, dropout: float, kind: str = "lstm", lookahead: int = 0):
+        super().__init__()
+        rnn = {"gru": nn.GRU, "lstm": nn.LSTM}[kind]
+        self.rnn = rnn(in_dim, hidden, num_layers=layers, dropout=dropout if layers > 1 else 0.0, batch_first=True)
+        self.lookahead = int(lookahead)
+        self.out_dim = hidden
+
+    def forward(self, x: Tensor, lengths: Tensor) -> Tensor:
+        L, T = self.lookahead, x.shape[1]
+        h, _ = self.rnn(extend_last(x, lengths, L) if L else x)
+        pad = ~length_mask(lengths.to(x.device), T)[..., None]
+        return h[:, L: L + T].masked_fill(pad, 0.0)
 
 
 class RecurrentEncoder(nn.Module):

@@ -45,7 +45,8 @@ from torch import Tensor, nn
 from torchlip.functional.gv import gv_statistics, mlpg_gv
 from torchlip.functional.paramgen import mlpg
 from torchlip.nn.config import NeuralConfig
-from torchlip.nn.encoders import ConformerEncoder, RecurrentEncoder, reverse_padded  # noqa: F401
+from torchlip.nn.encoders import (ConformerEncoder, DelayedRecurrentEncoder, RecurrentEncoder,  # noqa: F401
+                                  reverse_padded)
 from torchlip.nn.functional import (MLPG_ENGINE, correlation_loss, head_statistics, length_mask,  # noqa: F401
                                     mge_loss, normalize_inputs, trajectory_nll)
 from torchlip.windows import DELTA_WINDOWS, as_windows
@@ -99,6 +100,9 @@ class NeuralLipModel(nn.Module):
         if config.encoder == "conformer":
             self.encoder = ConformerEncoder(input_dim, config.hidden, config.layers, config.conformer_heads,
                                             config.conformer_kernel, config.conformer_ff, config.dropout)
+        elif config.encoder in ("lstm", "gru"):
+            self.encoder = DelayedRecurrentEncoder(input_dim, config.hidden, config.layers, config.dropout,
+                                                   config.encoder, config.lookahead)
         else:
             self.encoder = RecurrentEncoder(input_dim, config.hidden, config.layers, config.dropout,
                                             "gru" if config.encoder == "bigru" else "lstm")

@@ -17,8 +17,10 @@ the stage's lag (or on the end of the input, at the flush), never on how the aud
   ensemble's weights; ``spread = "gv"`` / ``"members"`` rescale the fused mean with running statistics
   (:class:`~torchlip.streaming.mlpg.RunningScale`), ``fuse_trajectories`` itself when the whole utterance
   is in view before the first frame. An ensemble streams when all its members do.
-* ``neural`` members are bidirectional recurrent or conformer networks, whose every output reads the whole
-  input; ``hmm`` recognises units over the whole utterance: both raise :class:`NotStreamableError`.
+* ``neural`` (:class:`~torchlip.streaming.neural.NeuralAdapter`): a unidirectional GRU/LSTM with a bounded
+  lookahead, its state carried from block to block (:mod:`torchlip.streaming.neural`). The bidirectional
+  recurrent and conformer encoders read the whole input for every output, and ``hmm`` recognises units over
+  the whole utterance: those raise :class:`NotStreamableError`.
 """
 
 from __future__ import annotations
@@ -292,6 +294,7 @@ class EnsembleAdapter:
         self.D = len(synth.lip_names)
         self._buf = [np.zeros((0, self.D)) for _ in self.members]
         self._emitted = 0
+        self._joint = [k for k, m in enumerate(self.members) if isinstance(m, JointAdapter)]
         self._mlpg = self._shared_mlpg(lags, carry.get("mlpg"))
         self._stacked = {}
         if self.spread == "gv":
@@ -317,9 +320,9 @@ class EnsembleAdapter:
     def _shared_mlpg(self, lags: StageLags, scale):
         """One sliding MLPG over the joint members' dimensions side by side (every dimension is solved, and
         rescaled for GV, on its own: the same frames as one per member, at a third of the calls), when the
-        members agree on the windows and the GV settings; else ``None``."""
-        ms = self.members
-        if not all(isinstance(m, JointAdapter) for m in ms):
+        joint members agree on the windows and the GV settings; else ``None`` (other members run alone)."""
+        ms = [self.members[k] for k in self._joint]
+        if not ms:
             return None
         first = ms[0]._mlpg
         if any(m._mlpg.windows != first.windows or (m._mlpg.gv is None) != (first.gv is None)
@@ -342,7 +345,7 @@ class EnsembleAdapter:
     def _densities(self, key: bytes, z: np.ndarray) -> dict:
         """The log densities of ``z`` under every member with this ``key``, one product for all their
         components: ``{id(member): (n, M)}``."""
-        ms = [m for m in self.members if m.front_key() == key]
+        ms = [self.members[k] for k in self._joint if self.members[k].front_key() == key]
         if key not in self._stacked:
             self._stacked[key] = (np.concatenate([m.z_means for m in ms]), np.concatenate([m.U for m in ms]),
                                   np.concatenate([m.log_norm for m in ms]), np.cumsum([0] + [len(m.z_means) for m in ms]))
@@ -356,7 +359,7 @@ class EnsembleAdapter:
 
     def _side_by_side(self, stats):
         """Member statistics ``[(n, K*D)]`` → ``(n, K * members * D)`` in window-major order."""
-        K = len(self.members[0]._mlpg.windows)
+        K = len(self.members[self._joint[0]]._mlpg.windows)
         n = stats[0].shape[0]
         return np.concatenate([s.reshape(n, K, self.D) for s in stats], axis=2).reshape(n, K * len(stats) * self.D)
 
@@ -404,7 +407,7 @@ class EnsembleAdapter:
         if self._mlpg is not None:
             stats = []
             les = {}
-            for m in self.members:
+            for m in (self.members[k] for k in self._joint):
                 key = m.front_key()
                 if key not in zs:
                     zs[key] = m.front(f, final)
@@ -415,8 +418,11 @@ class EnsembleAdapter:
             c = self._mlpg.push(self._side_by_side([s[0] for s in stats]), self._side_by_side([s[1] for s in stats]))
             if final:
                 c = np.concatenate([c, self._mlpg.flush()])
-            for k in range(len(self.members)):
-                self._buf[k] = np.concatenate([self._buf[k], c[:, k * self.D: (k + 1) * self.D]])
+            for i, k in enumerate(self._joint):
+                self._buf[k] = np.concatenate([self._buf[k], c[:, i * self.D: (i + 1) * self.D]])
+            for k, m in enumerate(self.members):
+                if k not in self._joint:
+                    self._buf[k] = np.concatenate([self._buf[k], m.flush() if final else m.push(f)])
             return
         for k, m in enumerate(self.members):
             if isinstance(m, JointAdapter):
@@ -446,15 +452,15 @@ def check_streamable(synth) -> None:
         for m in synth.members:
             check_streamable(m)
     elif kind == "neural":
-        enc = getattr(getattr(getattr(synth, "model", None), "config", None), "encoder", "?")
-        raise NotStreamableError(f"a neural model with encoder {enc!r} cannot stream: its bidirectional (or "
-                                 "full-attention) encoder reads the whole utterance for every output frame")
+        from torchlip.streaming.neural import NeuralAdapter
+
+        NeuralAdapter.check(synth)
     elif kind == "hmm":
         raise NotStreamableError("the hmm kind cannot stream: it recognises the unit sequence of the whole "
                                  "utterance before generating lip motion along it")
     else:
-        raise NotStreamableError(f"a {kind or type(synth).__name__!r} model cannot stream: only the joint kind and "
-                                 "ensembles of joint members can")
+        raise NotStreamableError(f"a {kind or type(synth).__name__!r} model cannot stream: only the joint kind, "
+                                 "neural models with a unidirectional encoder and ensembles of those can")
 
 
 def adapter_for(synth, lags: StageLags, carry: Optional[dict] = None):
@@ -463,4 +469,8 @@ def adapter_for(synth, lags: StageLags, carry: Optional[dict] = None):
     check_streamable(synth)
     if synth.kind == "joint":
         return JointAdapter(synth, lags, carry)
+    if synth.kind == "neural":
+        from torchlip.streaming.neural import NeuralAdapter
+
+        return NeuralAdapter(synth, lags, carry)
     return EnsembleAdapter(synth, lags, carry)

@@ -66,6 +66,10 @@ def _model_shape(synth):
     if getattr(synth, "kind", "") == "joint":
         cfg = synth.model.config
         return cfg.context * cfg.context_stride, synth.transitions == "ergodic"
+    if getattr(synth, "kind", "") == "neural":
+        from torchlip.streaming.neural import model_reach
+
+        return model_reach(synth), False
     return 0, False
 
 
