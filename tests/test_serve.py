@@ -284,8 +284,8 @@ def test_the_page_plays_a_file_through_the_stream_to_its_end(server, tmp_path):
     n = soundfile.info(str(wav)).frames
     with open_page(None, "", "!!(window.torchlipLive && document.getElementById('file'))",
                    url=f"http://127.0.0.1:{port}/") as dt:
-        node = dt.call("DOM.querySelector", nodeId=dt.call("DOM.getDocument")["root"]["nodeId"], selector="#file")
-        dt.call("DOM.setFileInputFiles", files=[str(wav)], nodeId=node["nodeId"])  # as a user picks the file
+        node = dt.call("Runtime.evaluate", expression="document.getElementById('file')")["result"]["objectId"]
+        dt.call("DOM.setFileInputFiles", files=[str(wav)], objectId=node)  # as a user picks the file
         dt.wait_for("torchlipLive.closeCode !== null", timeout=30)
         state = dt.evaluate("({frames: torchlipLive.frames, gaps: torchlipLive.gaps, status: torchlipLive.status,"
                             " code: torchlipLive.closeCode, opens: torchlipLive.opens, rate: torchlipLive.ready.sample_rate})")
