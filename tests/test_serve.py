@@ -295,3 +295,48 @@ def test_the_page_plays_a_file_through_the_stream_to_its_end(server, tmp_path):
     want = 1 + int(n / 16000 * state["rate"]) // int(state["rate"] / 100)
     assert want - 3 <= state["frames"] <= want, (state["frames"], want)
     assert np.ptp(state["opens"]) > 0.2
+
+
+@pytest.mark.slow
+def test_live_mic_streams_the_input_device_through_the_stream(trained, speech, monkeypatch):
+    """``torchlip live --mic``'s loop with the real stream; the sound card is a stand-in module with
+    sounddevice's two calls (``query_devices``, ``InputStream`` with a callback), fed from a WAV in real time."""
+    import io
+    import threading
+    import types
+
+    from torchlip.serve.live import run_microphone
+    from torchlip.streaming import stream
+
+    x, rate = speech
+    block = 160
+
+    class InputStream:
+        def __init__(self, samplerate, channels, dtype, blocksize, device, callback):
+            assert (samplerate, channels, dtype, blocksize) == (rate, 1, "float32", block)
+            self.callback, self.stop = callback, threading.Event()
+
+        def __enter__(self):
+            def feed():
+                t0 = time.monotonic()
+                for k in range(0, len(x) - block + 1, block):
+                    time.sleep(max(0.0, t0 + (k + block) / rate - time.monotonic()))
+                    if self.stop.is_set():
+                        return
+                    self.callback(x[k:k + block, None].copy(), block, None, None)
+            self.thread = threading.Thread(target=feed, daemon=True)
+            self.thread.start()
+            return self
+
+        def __exit__(self, *exc):
+            self.stop.set()
+            self.thread.join()
+
+    fake = types.SimpleNamespace(query_devices=lambda device, kind: {"default_samplerate": float(rate)},
+                                 InputStream=InputStream)
+    monkeypatch.setitem(sys.modules, "sounddevice", fake)
+    out = io.StringIO()
+    r = run_microphone(lambda sr: stream(str(trained), sample_rate=sr, lookahead=0.1), seconds=2.0, out=out)
+    assert 1.8 <= r.audio_seconds <= 2.05 and len(r.trajectory) >= int((r.audio_seconds - r.latency) * 100) - 2
+    assert r.delays.min() >= r.latency - 0.011 and np.median(r.delays) < r.latency + 0.5
+    assert "opening" in out.getvalue() and np.ptp(r.trajectory[:, 0]) > 0.5
