@@ -12,8 +12,9 @@ reference. Then, per kind:
 
 * ``joint``: MAP adaptation of the mixture's Gaussian means and (``covariances``, the default) full covariances
   with prior weight ``tau`` frames (:func:`torchlip.joint.adapt.map_adapt`; docs/speakers.md measures both);
-* ``neural``: ``epochs`` more epochs from the trained weights at ``lr_factor`` times the learning rate (the
-  normalisation and GV statistics of the pooled model are kept);
+* ``neural``: up to ``epochs`` more epochs from the trained weights at ``lr_factor`` times the learning rate,
+  the best on the new speaker's validation utterances kept (the normalisation and GV statistics of the pooled
+  model are kept; 20 epochs at the trained rate won over 5 at a tenth, docs/speakers.md);
 * ``ensemble``: every member adapted by its kind, the ensemble reassembled with the same weights and spread.
 
 The adapted model folder records the new speaker among ``corpus.speakers`` (so its synthesis maps the lips
@@ -158,7 +159,7 @@ def _adapt_kind(model_dir: Path, meta: dict, cfg, splits, out: Path, opts: dict,
 
 
 def adapt(model_dir: Union[str, os.PathLike], data: Union[str, os.PathLike], out: Union[str, os.PathLike], *,
-          tau: float = 20.0, iterations: int = 3, covariances: bool = True, epochs: int = 5, lr_factor: float = 0.1,
+          tau: float = 20.0, iterations: int = 3, covariances: bool = True, epochs: int = 20, lr_factor: float = 1.0,
           overrides: Sequence[str] = (), log: Callable[[str], None] = print) -> Path:
     """Adapt the model in ``model_dir`` to the speaker of the corpus folder ``data`` and write ``out`` (see the
     module docstring); returns ``out``. Errors are :class:`ValueError` naming the folder or file."""

@@ -208,14 +208,14 @@ def build_parser(default_config: str = "default") -> argparse.ArgumentParser:
                         "speaker per folder unless its reader names several), normalised per speaker")
     p.add_argument("--adapt", metavar="MODEL",
                    help="adapt this trained model (trained on several speakers) to the speaker of --data: MAP of "
-                        "the joint model's Gaussian means, a few epochs of the neural model at a lower learning "
-                        "rate, every member of an ensemble; writes --out")
+                        "the joint model's Gaussians, more epochs of the neural model from its weights, every "
+                        "member of an ensemble; writes --out")
     p.add_argument("--tau", type=float, default=20.0,
                    help="--adapt: the MAP prior's weight in frames (default: %(default)s)")
     p.add_argument("--map-means-only", action="store_true",
                    help="--adapt: MAP-adapt only the joint model's means (by default the covariances, which hold "
                         "the speech -> lips regression, follow too)")
-    p.add_argument("--adapt-epochs", type=int, default=5,
+    p.add_argument("--adapt-epochs", type=int, default=20,
                    help="--adapt: fine-tuning epochs of neural members (default: %(default)s)")
     p.add_argument("--out", help="model directory (default: models/<config name>)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint of this --out")
