@@ -243,6 +243,17 @@ def test_block_sizes_give_identical_frames(lookahead):
         assert starts == sorted(starts) and starts[0] == 0
 
 
+def test_long_input_in_large_blocks_gives_identical_frames():
+    """Past the bookkeeping's pruning (over 64 frames held): an ergodic model's predicted MLPG tail reads the
+    posterior of each window's last frame whatever the block size (a block of 1 s brings 100 frames at once)."""
+    x = _speech(3.0)
+    synth = _joint_synth()
+    ref = _traj(_run(stream(synth, SR, 0.1), x, 160)[0])
+    assert ref.shape[0] > 256
+    for block in (1600, 16000, "random"):
+        torch.testing.assert_close(_traj(_run(stream(synth, SR, 0.1), x, block)[0]), ref, rtol=0, atol=1e-4)
+
+
 def test_frames_come_out_within_the_latency_and_flush_gives_the_rest():
     x = _speech()
     synth = _joint_synth()

@@ -136,7 +136,14 @@ class JointAdapter:
     def _predicted_tail(self, b: int):
         """``(mean, precision)`` ``(tail, K*D)``: the mixture statistics of frames ``b+1 .. b+tail`` under the
         component weights ``γ_b Aᵏ`` the HMM predicts from frame ``b``'s posterior."""
-        g = self._post_hist[b - self._post_start] @ self.trans_powers  # (tail, M): γ_b A, γ_b A², ...
+        i = b - self._post_start
+        if not 0 <= i < len(self._post_hist):  # the windows' ends b only move forward (SlidingMLPG.push)
+            raise RuntimeError(f"posterior of frame {b} is not held (frames {self._post_start}.."
+                               f"{self._post_start + len(self._post_hist) - 1})")
+        g = self._post_hist[i] @ self.trans_powers  # (tail, M): γ_b A, γ_b A², ...
+        if i > 64:  # frames before b are never asked for again
+            del self._post_hist[:i]
+            self._post_start += i
         pbar = g @ self.marg_prec
         return (g @ (self.marg_prec * self.marg_mean)) / pbar, pbar
 
@@ -252,11 +259,7 @@ class JointAdapter:
         (``le``: the log densities of ``z``, when computed already)."""
         post, zz = self._posteriors(z, final, le)
         if self._mlpg.tail is not None and len(post):
-            self._post_hist.extend(post)
-            drop = len(self._post_hist) - (self.lags.mlpg + 4)
-            if drop > 64:
-                del self._post_hist[:drop]
-                self._post_start += drop
+            self._post_hist.extend(post)  # pruned by _predicted_tail as the windows move on
         if len(post):
             return self._statistics(post, zz)
         KD = len(self.model.windows) * self.D
