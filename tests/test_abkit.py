@@ -175,7 +175,9 @@ def kit_dir(tmp_path_factory):
 def test_kit_progress_in_a_log_file_is_plain_lines(kit_dir):
     text = (kit_dir.parent / "log").read_text()
     assert "\r" not in text  # no redrawn bars
-    assert re.fullmatch(r"render: 6/6 clip \(100 %\) in \d+(\.\d)? s\n", text), text
+    # a slow render (a loaded machine) also logs its progress every 30 s, one plain line each, before the last
+    assert re.fullmatch(r"(render: [1-5]/6 clip \(\d+ %\), \d+(\.\d)? s\n)*render: 6/6 clip \(100 %\) in \d+(\.\d)? s\n",
+                        text), text
 
 
 @pytest.mark.slow
