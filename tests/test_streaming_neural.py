@@ -86,6 +86,23 @@ def test_delayed_encoder_reads_no_more_than_its_lookahead(kind):
     assert bool((ext[1, 9:] == 0).all())
 
 
+@pytest.mark.parametrize("kind", ["lstm", "gru"])
+def test_numpy_steps_are_the_torch_rnn(kind):
+    from torchlip.streaming.neural import rnn_steps, rnn_weights
+
+    torch.manual_seed(1)
+    rnn = {"lstm": torch.nn.LSTM, "gru": torch.nn.GRU}[kind](5, 7, num_layers=2, batch_first=True)
+    x = torch.randn(3, 9, 5)
+    with torch.no_grad():
+        ref, ref_state = rnn(x)
+        w = rnn_weights(rnn)
+        a, st = rnn_steps(w, kind == "lstm", x[:, :4].numpy(), None)  # in two pieces, the state carried
+        b, st = rnn_steps(w, kind == "lstm", x[:, 4:].numpy(), st)
+    np.testing.assert_allclose(np.concatenate([a, b], 1), ref.numpy(), rtol=0, atol=1e-5)
+    for got, want in zip(st if kind == "lstm" else (st,), ref_state if kind == "lstm" else (ref_state,)):
+        np.testing.assert_allclose(got, want.numpy(), rtol=0, atol=1e-5)
+
+
 def test_config_keeps_the_bilstm_by_default_and_checks_the_lookahead():
     cfg = NeuralConfig()
     assert cfg.encoder == "bilstm" and cfg.lookahead == 0

@@ -35,7 +35,7 @@ from torchlip.streaming.frontend import StaticFrames
 from torchlip.streaming.mlpg import SlidingMLPG
 from torchlip.windows import as_windows, window_halfwidth
 
-__all__ = ["NeuralAdapter", "network_inputs", "model_reach"]
+__all__ = ["NeuralAdapter", "network_inputs", "model_reach", "rnn_weights", "rnn_steps"]
 
 
 def model_reach(synth) -> int:
@@ -76,6 +76,55 @@ def network_inputs(ceps: np.ndarray, lf0: np.ndarray, voiced: np.ndarray, t: np.
     return np.concatenate([speech, lf, mask.astype(np.float32)], 1).astype(np.float32)
 
 
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * x))
+
+
+def rnn_weights(rnn) -> list:
+    """The per-layer float32 ``(W_ih, W_hh, b_ih, b_hh)`` of an ``nn.LSTM`` / ``nn.GRU`` (batch-first, one direction)."""
+    g = lambda name: getattr(rnn, name).detach().float().numpy().copy()  # noqa: E731
+    return [(g(f"weight_ih_l{k}"), g(f"weight_hh_l{k}"), g(f"bias_ih_l{k}"), g(f"bias_hh_l{k}"))
+            for k in range(rnn.num_layers)]
+
+
+def rnn_steps(weights: list, lstm: bool, x: np.ndarray, state):
+    """The stacked RNN of :func:`rnn_weights` over ``x (B, n, F)`` float32 from ``state`` (``None``: zeros;
+    LSTM ``(h, c)``, GRU ``h``, each ``(layers, B, H)``): ``(top layer's outputs (B, n, H), new state)``. The
+    recursions of ``torch.nn.LSTM`` (gates ``i, f, g, o``: ``c' = σ(f) c + σ(i) tanh(g)``, ``h' = σ(o) tanh(c')``)
+    and ``torch.nn.GRU`` (``r, z, n``: ``n = tanh(W_in x + b_in + σ(r) (W_hn h + b_hn))``, ``h' = (1 - σ(z)) n + σ(z) h``),
+    in NumPy: one step of this small network costs a few matrix-vector products, less than a torch call."""
+    B, n, _ = x.shape
+    H = weights[0][1].shape[1]
+    Lr = len(weights)
+    if state is None:
+        z = np.zeros((Lr, B, H), np.float32)
+        state = (z, z.copy()) if lstm else z
+    hs = [s.copy() for s in (state[0] if lstm else state)]
+    cs = [s.copy() for s in state[1]] if lstm else None
+    inp = x
+    for k, (Wi, Wh, bi, bh) in enumerate(weights):
+        xi = inp @ Wi.T + bi  # (B, n, G·H)
+        out = np.empty((B, n, H), np.float32)
+        h = hs[k]
+        for t in range(n):
+            hh = h @ Wh.T + bh
+            if lstm:
+                gi = xi[:, t] + hh
+                i, f, g, o = _sigmoid(gi[:, :H]), _sigmoid(gi[:, H:2 * H]), np.tanh(gi[:, 2 * H:3 * H]), _sigmoid(gi[:, 3 * H:])
+                cs[k] = f * cs[k] + i * g
+                h = o * np.tanh(cs[k])
+            else:
+                r = _sigmoid(xi[:, t, :H] + hh[:, :H])
+                zg = _sigmoid(xi[:, t, H:2 * H] + hh[:, H:2 * H])
+                nn_ = np.tanh(xi[:, t, 2 * H:] + r * hh[:, 2 * H:])
+                h = (1.0 - zg) * nn_ + zg * h
+            out[:, t] = h
+        hs[k] = h
+        inp = out
+    new = (np.stack(hs), np.stack(cs)) if lstm else np.stack(hs)
+    return inp, new
+
+
 class NeuralAdapter:
     """The ``neural`` kind frame by frame (module docstring): ``push(StaticFrames) → (m, D)`` float64,
     ``flush()``, ``lag_frames``, ``statistics()``."""
@@ -109,6 +158,11 @@ class NeuralAdapter:
         npy = lambda t: np.asarray(t.detach().float()).copy()  # noqa: E731
         self.in_mean, self.in_std = npy(m.in_mean), npy(m.in_std)
         self.rnn, self.head = m.encoder.rnn, m.head
+        self._lstm = cfg.encoder == "lstm"
+        self._weights = rnn_weights(self.rnn)
+        self._head_w = m.head.weight.detach().float().numpy().T.copy()
+        self._head_b = m.head.bias.detach().float().numpy().copy()
+        self._reg = ((m.out_mean[: m.n_static]).detach().float().numpy(), m.static_scale.detach().float().numpy())
         self.D = m.n_static
         self._head_stats = lambda h: head_statistics(h[..., : self.KD], h[..., self.KD:], m.out_mean, m.out_std,  # noqa: E731
                                                      cfg.max_log_precision)
@@ -170,8 +224,8 @@ class NeuralAdapter:
 
     def _step(self, x: np.ndarray, state):
         """The RNN over ``x (n, F)`` from ``state``: the top layer's outputs ``(n, H)`` and the new state."""
-        h, st = self.rnn(torch.from_numpy(np.ascontiguousarray(x))[None], state)
-        return h[0].numpy(), st
+        h, st = rnn_steps(self._weights, self._lstm, np.ascontiguousarray(x, np.float32)[None], state)
+        return h[0], st
 
     def _encode(self, x: np.ndarray, final: bool) -> np.ndarray:
         L, e = self.L, self.e_lag
@@ -196,17 +250,16 @@ class NeuralAdapter:
                 self._x_last = x[i: i + 1]
                 j = self._h_start + len(self._h) - 1
                 if j - e >= self._n_enc + len(starts):
-                    starts.append(tuple(s.clone() for s in self._state) if isinstance(self._state, tuple)
-                                  else self._state.clone())
+                    starts.append(self._state)
                     xs.append(x[i])
-            if starts:
-                if isinstance(starts[0], tuple):
-                    st = tuple(torch.cat([s[k] for s in starts], 1) for k in range(len(starts[0])))
+            if starts:  # every pending frame's continuation as one batch
+                if self._lstm:
+                    st = tuple(np.concatenate([s[k] for s in starts], 1) for k in range(2))
                 else:
-                    st = torch.cat(starts, 1)
+                    st = np.concatenate(starts, 1)
                 seq = np.repeat(np.stack(xs)[:, None, :], L - e, 1)
-                h, _ = self.rnn(torch.from_numpy(np.ascontiguousarray(seq)), st)
-                out.append(h[:, -1].numpy())
+                h, _ = rnn_steps(self._weights, self._lstm, np.ascontiguousarray(seq, np.float32), st)
+                out.append(h[:, -1])
         h = np.concatenate(out) if out else np.zeros((0, self._h.shape[1]), np.float32)
         self._n_enc += len(h)
         drop = max(0, self._n_enc + L - 1) - self._h_start
@@ -219,12 +272,12 @@ class NeuralAdapter:
         m = self.model
         if not len(h) and not (final and self._mlpg is not None):
             return np.zeros((0, self.D))
-        z = self.head(torch.from_numpy(h)) if len(h) else None
+        z = (h @ self._head_w + self._head_b).astype(np.float32) if len(h) else None
         if not self.mlpg_head:
-            return (m.out_mean[: self.D] + m.static_scale * z).double().numpy()
+            return (self._reg[0] + self._reg[1] * z).astype(np.float64)
         c = np.zeros((0, self.D))
         if z is not None:
-            mean, prec = self._head_stats(z)
+            mean, prec = self._head_stats(torch.from_numpy(z))
             c = self._mlpg.push(mean.double().numpy(), prec.double().numpy())
         if final:
             c = np.concatenate([c, self._mlpg.flush()])
