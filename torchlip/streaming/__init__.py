@@ -10,6 +10,7 @@
 * :mod:`~torchlip.streaming.posteriors`: the ergodic HMM's state posteriors by fixed-lag forward-backward;
 * :mod:`~torchlip.streaming.mlpg`: MLPG over a sliding window, global variance from running statistics;
 * :mod:`~torchlip.streaming.adapters`: what each model kind does frame by frame, and why some cannot stream;
+* :mod:`~torchlip.streaming.neural`: the neural kind's unidirectional encoder with its bounded lookahead;
 * :mod:`~torchlip.streaming.stream`: the stream itself and the split of the lookahead over the stages.
 """
 
