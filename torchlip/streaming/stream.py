@@ -19,7 +19,9 @@ budget; what is left, in whole frames ``R``, goes to the joint model's ``±conte
 ``ceil(R / 2)``) and the rest to the sliding-window MLPG, whose window ends in 10 frames of the statistics the
 ergodic HMM predicts (``StageLags.tail``); the pitch path decides each frame greedily, the ergodic HMM's
 posteriors are forward-filtered (lag 0). That split was the best of those measured on training
-texts of STEM-E2VA (docs/streaming.md); ``lags=`` (:class:`StreamLags`) sets any other.
+texts of STEM-E2VA (docs/streaming.md); ``lags=`` (:class:`StreamLags`) sets any other. A neural model's
+future frames (the feature windows' frame and its encoder's ``lookahead``) count as its context; its
+regression head has no MLPG window and takes both shares (:mod:`~torchlip.streaming.neural`).
 
 Frame-determinism: every stage gives frame ``t`` from the frames up to ``t`` + its lag (or, at the flush,
 from all of them), so the frames do not depend on the block sizes (a test pushes 1, 160, 4096 and random
