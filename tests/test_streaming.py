@@ -353,6 +353,15 @@ def test_kinds_that_cannot_stream_say_why():
 
     with pytest.raises(NotStreamableError, match="hmm kind cannot stream.*whole utterance"):
         stream(HMMLipSynthesizer.__new__(HMMLipSynthesizer))  # refused on its kind, before anything is read
+    from torchlip.corpus.speakers import SpeakerNorm, SpeakerStats
+
+    pooled = _joint_synth()  # a model of several speakers: its speakers' moments are not applied by the stream
+    st = SpeakerStats(torch.zeros(3), torch.ones(3), 10)
+    pooled.speakers = SpeakerNorm({"A": st, "B": st}, st, [1.0])
+    with pytest.raises(NotStreamableError, match="per-speaker normalisation"):
+        stream(pooled)
+    with pytest.raises(NotStreamableError, match="per-speaker normalisation"):
+        stream(EnsembleLipSynthesizer([_joint_synth(), pooled], [0.5, 0.5], "none"))
 
 
 def test_bad_input_is_refused():

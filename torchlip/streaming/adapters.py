@@ -449,6 +449,10 @@ class EnsembleAdapter:
 def check_streamable(synth) -> None:
     """Raise :class:`NotStreamableError` saying why ``synth`` cannot stream (nothing when it can)."""
     kind = getattr(synth, "kind", "")
+    if getattr(synth, "speakers", None) is not None:
+        raise NotStreamableError("this model was trained with per-speaker normalisation ([corpus] speaker_norm: "
+                                 "model.json corpus.speakers); the stream does not apply the speakers' moments, so "
+                                 "its frames would be in the pooled units, not the offline synthesizer's")
     if kind == "joint":
         JointAdapter.check(synth)
     elif kind == "ensemble":
